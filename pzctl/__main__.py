@@ -1,0 +1,5 @@
+import sys
+
+from pzctl.cli import main
+
+sys.exit(main())

@@ -1,0 +1,54 @@
+"""The ``pzctl`` command line.
+
+Each command lives in its own module and registers its sub-parser through ``register(subparsers)``;
+this file only collects them, so adding a command means adding one module name to ``COMMAND_MODULES``.
+Errors a user caused (``PzctlError``) print one clear line to stderr and exit with their code
+(2 for bad input); anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from pzctl import __version__
+from pzctl.errors import PzctlError
+
+#: modules under pzctl.commands, each with register(subparsers)
+COMMAND_MODULES: tuple[str, ...] = (
+    "pzctl.commands.fit",
+    "pzctl.commands.bench",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pzctl",
+        description="Controller for piezo nano-positioning stages: inverse-mPI compensation with online "
+        "identification over recursive databases, and linear decoupling.",
+    )
+    parser.add_argument("--version", action="version", version=f"pzctl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except PzctlError as exc:
+        print(f"pzctl {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

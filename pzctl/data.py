@@ -1,0 +1,200 @@
+"""Recorded data as plain arrays: the CSV format shared by ``fit``, ``analyze`` and the recorder's export.
+
+Format: a header row ``t,u_<axis>...,y_<axis>...[,r_<axis>...]`` then one row per sample.
+t in s, u = commanded amplifier input [V], y = measured position [µm], r = reference [µm]; axes are
+named x, y, z; column order is free. Other columns are ignored (and listed in ``Record.extra``).
+
+Treatment of bad data is explicit, never silent:
+- a missing column, a non-numeric cell, fewer than ``min_samples`` rows: DataError naming file and line;
+- NaN/empty cells: DataError naming the first bad line, unless ``nan_policy="drop"`` (rows removed, count kept);
+- non-increasing t: DataError; irregular sampling (spread of dt > ``dt_tolerance`` of the median):
+  DataError unless ``resample=True``, which interpolates linearly onto the median-dt grid.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pzctl.errors import DataError
+
+AXIS_NAMES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class Record:
+    """A multi-axis recording on a uniform time grid."""
+
+    t: np.ndarray  # (N,)
+    u: dict[str, np.ndarray]  # axis -> (N,) commanded volts
+    y: dict[str, np.ndarray]  # axis -> (N,) measured µm
+    r: dict[str, np.ndarray] = field(default_factory=dict)  # axis -> (N,) reference µm
+    source: str = "<memory>"
+    dropped_rows: int = 0
+    resampled: bool = False
+    extra: tuple[str, ...] = ()
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        return tuple(a for a in AXIS_NAMES if a in self.u)
+
+    @property
+    def ts(self) -> float:
+        return float(np.median(np.diff(self.t)))
+
+    @property
+    def n(self) -> int:
+        return int(self.t.size)
+
+    def slice_time(self, t0: float | None = None, t1: float | None = None) -> Record:
+        lo = 0 if t0 is None else int(np.searchsorted(self.t, t0, side="left"))
+        hi = self.n if t1 is None else int(np.searchsorted(self.t, t1, side="left"))
+        sl = slice(lo, hi)
+        return Record(
+            t=self.t[sl],
+            u={a: v[sl] for a, v in self.u.items()},
+            y={a: v[sl] for a, v in self.y.items()},
+            r={a: v[sl] for a, v in self.r.items()},
+            source=f"{self.source}[{lo}:{hi}]",
+        )
+
+    def U(self) -> np.ndarray:
+        """Inputs as an (N, n_axes) array in axis order."""
+        return np.column_stack([self.u[a] for a in self.axes])
+
+    def Y(self) -> np.ndarray:
+        return np.column_stack([self.y[a] for a in self.axes])
+
+
+def read_csv(
+    path: str | Path,
+    *,
+    min_samples: int = 20,
+    nan_policy: str = "error",
+    resample: bool = False,
+    dt_tolerance: float = 0.01,
+) -> Record:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DataError(f"cannot read: {exc.strerror}", str(path)) from exc
+    return parse_csv(
+        text, source=str(path), min_samples=min_samples, nan_policy=nan_policy,
+        resample=resample, dt_tolerance=dt_tolerance,
+    )
+
+
+def parse_csv(
+    text: str,
+    *,
+    source: str = "<string>",
+    min_samples: int = 20,
+    nan_policy: str = "error",
+    resample: bool = False,
+    dt_tolerance: float = 0.01,
+) -> Record:
+    rows = list(csv.reader(io.StringIO(text)))
+    # first non-comment line is the header; '#' lines are metadata (the recorder writes some)
+    start = 0
+    while start < len(rows) and (not rows[start] or rows[start][0].startswith("#")):
+        start += 1
+    if start >= len(rows):
+        raise DataError("empty file: expected a header row t,u_<axis>...,y_<axis>...", source)
+    header = [h.strip() for h in rows[start]]
+    if "t" not in header:
+        raise DataError(f"header (line {start + 1}) has no 't' column: {header}", source)
+    axes = [a for a in AXIS_NAMES if f"u_{a}" in header or f"y_{a}" in header]
+    if not axes:
+        raise DataError(f"header (line {start + 1}) has no u_<axis>/y_<axis> columns (axes x, y, z)", source)
+    for a in axes:
+        for kind in ("u", "y"):
+            if f"{kind}_{a}" not in header:
+                raise DataError(f"axis {a}: column {kind}_{a} missing from header (line {start + 1})", source)
+    known = {"t"} | {f"{k}_{a}" for a in axes for k in ("u", "y", "r")}
+    extra = tuple(h for h in header if h not in known)
+    body = rows[start + 1 :]
+    width = len(header)
+    data = np.full((len(body), width), np.nan)
+    keep = np.ones(len(body), dtype=bool)
+    for i, row in enumerate(body):
+        line = start + 2 + i
+        if not row or (len(row) == 1 and not row[0].strip()):
+            keep[i] = False
+            continue
+        if row[0].startswith("#"):
+            keep[i] = False
+            continue
+        if len(row) != width:
+            raise DataError(f"line {line}: {len(row)} fields, header has {width}", source)
+        for j, cell in enumerate(row):
+            cell = cell.strip()
+            if cell == "" or cell.lower() == "nan":
+                continue  # stays NaN
+            try:
+                data[i, j] = float(cell)
+            except ValueError:
+                raise DataError(f"line {line}, column {header[j]}: not a number: {cell!r}", source) from None
+    data = data[keep]
+    lines = np.arange(len(body))[keep] + start + 2
+    cols = [header.index("t")] + [header.index(k) for k in sorted(known & set(header)) if k != "t"]
+    bad = ~np.isfinite(data[:, cols]).all(axis=1)
+    dropped = 0
+    if bad.any():
+        if nan_policy == "drop":
+            dropped = int(bad.sum())
+            data, lines = data[~bad], lines[~bad]
+        else:
+            first = int(lines[np.argmax(bad)])
+            raise DataError(
+                f"line {first}: empty or NaN value ({int(bad.sum())} such rows); "
+                "use nan_policy='drop' (--drop-nan) to remove them",
+                source,
+            )
+    if data.shape[0] < min_samples:
+        raise DataError(f"only {data.shape[0]} usable samples, need at least {min_samples}", source)
+    t = data[:, header.index("t")]
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        k = int(np.argmax(dt <= 0))
+        raise DataError(f"line {int(lines[k + 1])}: time does not increase (t={t[k + 1]!r} after {t[k]!r})", source)
+    med = float(np.median(dt))
+    resampled = False
+    cols_by_name = {h: data[:, j] for j, h in enumerate(header)}
+    if dropped or np.max(np.abs(dt - med)) > dt_tolerance * med:
+        if not resample and not dropped:
+            k = int(np.argmax(np.abs(dt - med)))
+            raise DataError(
+                f"irregular sampling near line {int(lines[k + 1])}: dt={dt[k]:.6g} s vs median {med:.6g} s; "
+                "use resample=True (--resample) to interpolate onto a uniform grid",
+                source,
+            )
+        grid = t[0] + med * np.arange(int(np.floor((t[-1] - t[0]) / med)) + 1)
+        cols_by_name = {h: (grid if h == "t" else np.interp(grid, t, v)) for h, v in cols_by_name.items()}
+        t = grid
+        resampled = True
+    u = {a: np.ascontiguousarray(cols_by_name[f"u_{a}"]) for a in axes}
+    y = {a: np.ascontiguousarray(cols_by_name[f"y_{a}"]) for a in axes}
+    for a in axes:
+        if np.ptp(u[a]) == 0:
+            raise DataError(f"axis {a}: input u_{a} is constant ({u[a][0]!r}); nothing to identify", source)
+    r = {a: np.ascontiguousarray(cols_by_name[f"r_{a}"]) for a in axes if f"r_{a}" in header}
+    return Record(
+        t=np.ascontiguousarray(t), u=u, y=y, r=r, source=source, dropped_rows=dropped,
+        resampled=resampled, extra=extra,
+    )
+
+
+def write_csv(path: str | Path, t: np.ndarray, columns: dict[str, np.ndarray], comments: list[str] = ()) -> None:
+    """Write ``t`` and named columns (``u_x``, ``y_x``, ...) in the shared format."""
+    names = ["t", *columns]
+    arr = np.column_stack([t, *columns.values()])
+    with open(path, "w", newline="") as fh:
+        for c in comments:
+            fh.write(f"# {c}\n")
+        fh.write(",".join(names) + "\n")
+        np.savetxt(fh, arr, delimiter=",", fmt="%.10g")

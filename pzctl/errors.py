@@ -1,0 +1,48 @@
+"""Errors that name what went wrong and where.
+
+Every error a user can cause (a bad config value, a malformed data file, a fault on an axis) carries
+the location in words a person can act on: a config key path with file and line, a CSV file and row,
+an axis name. The CLI maps them to exit status 2 (bad input) or 1 (runtime fault).
+"""
+
+from __future__ import annotations
+
+
+class PzctlError(Exception):
+    """Base of all pzctl errors."""
+
+    exit_code = 1
+
+
+class ConfigError(PzctlError, ValueError):
+    """A configuration value is missing, of the wrong type or out of range.
+
+    `path` is the dotted key path (``loop.rate_hz``, ``axes[1].limits.v_max``); `where` is
+    ``file:line`` when the value came from a YAML file whose position is known.
+    """
+
+    exit_code = 2
+
+    def __init__(self, path: str, value: object, expected: str, where: str | None = None):
+        self.path = path
+        self.value = value
+        self.expected = expected
+        self.where = where
+        loc = f"{where}: " if where else ""
+        super().__init__(f"{loc}{path}: got {value!r}, expected {expected}")
+
+
+class DataError(PzctlError, ValueError):
+    """A data file (CSV recording, parameter file) cannot be used as it is."""
+
+    exit_code = 2
+
+    def __init__(self, message: str, where: str | None = None):
+        self.where = where
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class ModelError(PzctlError, ValueError):
+    """A parameter set violates the model's invariants (e.g. it is not invertible)."""
+
+    exit_code = 2

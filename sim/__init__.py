@@ -1,0 +1,1 @@
+"""Simulated hardware (installed as ``pzctl.sim``): the rich piezo stage and emulated devices."""
