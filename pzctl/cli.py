@@ -20,6 +20,7 @@ from pzctl.errors import PzctlError
 COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.fit",
     "pzctl.commands.bench",
+    "pzctl.commands.sim",
 )
 
 
