@@ -1,0 +1,180 @@
+"""The real-time compensator: x = x0 + H⁻¹[S⁻¹[y_d] − K[x] − offset], all axes at once, per tick.
+
+Real-time path. ``step`` and ``commit`` run inside the control tick: they only call numpy ufuncs with
+``out=`` on buffers allocated in ``__init__``/``swap`` (no array allocation, no logging, no locks).
+At 3 axes numpy's per-call overhead dominates, so the layout minimises the number of calls:
+
+- S⁻¹ elements and creep states sit side by side in one row buffer ``_sk`` per axis, and one
+  ``vecdot`` with weights [w'_s, −w_k, −offset] gives v = S⁻¹[y_d] − K − offset directly
+  (the offset rides on a constant column whose creep gain is 0);
+- the input centre x0 rides on an extra inverse play with infinite threshold whose state is 1.
+
+Two-phase use per tick (predict, then commit what was really applied), as hardware limits
+(voltage range, slew rate) sit between the compensator and the amplifier:
+
+    comp.step(y_d, u)        # u <- unlimited command
+    limit(u)                 # the loop's limits
+    comp.commit(u)           # states follow the applied value (mpi-notes pitfall 9)
+
+``commit`` is also called in open-loop mode, so the states always track the actuator and switching
+compensation on is bumpless. ``swap`` installs new weights at a tick boundary: the inverse play states
+are recomputed from the forward play states (z0' formula), so the output does not jump.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pzctl.errors import ModelError
+from pzctl.mpi.operators import creep_alpha, deadzone_bounds
+from pzctl.mpi.params import ModelSet, play_state_matrix
+
+
+class Compensator:
+    def __init__(self, model: ModelSet):
+        p0 = model.params[0]
+        for a, p in zip(model.axes, model.params, strict=True):
+            if (p.n_h, p.n_s, p.r_k.size, p.lam.size) != (p0.n_h, p0.n_s, p0.r_k.size, p0.lam.size):
+                raise ModelError(f"axis {a}: operator counts differ from axis {model.axes[0]}; "
+                                 "the compensator needs the same grid sizes on every axis")
+        self.axes = model.axes
+        A = model.n_axes
+        nh, ns, nc = p0.n_h, p0.n_s, p0.n_c
+        self._A, self._nh, self._ns, self._nc = A, nh, ns, nc
+        # inverse plays (+1 constant column for x0)
+        self._rhi = np.empty((A, nh + 1))
+        self._whi = np.empty((A, nh + 1))
+        self._zi = np.zeros((A, nh + 1))
+        self._zi_pred = np.zeros((A, nh + 1))
+        self._lo = np.empty((A, nh + 1))
+        self._hi = np.empty((A, nh + 1))
+        # forward-play state maps (for swap and saturation): z' = Mf z, z = Mi z'
+        self._mf = np.empty((A, nh, nh))
+        self._mi = np.empty((A, nh, nh))
+        self._rh = np.empty((A, nh))
+        # S⁻¹ elements | creep states | constant 1 (offset)
+        self._rsi = np.zeros((A, ns))
+        self._slo = np.empty((A, ns))
+        self._shi = np.empty((A, ns))
+        self._sk = np.zeros((A, ns + nc + 1))
+        self._wv = np.empty((A, ns + nc + 1))
+        self._ds = np.empty((A, ns))
+        # creep
+        self._rk = np.empty((A, nc))
+        self._alpha = np.empty((A, nc))
+        self._e = np.empty((A, nc))
+        self._c = np.empty((A, nc))
+        # per-axis scalars
+        self._v = np.empty(A)
+        self._x0 = np.empty(A)
+        self._xrel = np.empty(A)
+        self._pred = np.empty(A)
+        self._col = np.empty((A, 1))
+        self._zf = np.empty((A, nh, 1))
+        self._zf2 = np.empty((A, nh, 1))
+        self.model: ModelSet | None = None
+        self._load(model, states_from=None)
+        self._sk[:, -1] = 1.0
+        self._zi[:, -1] = 1.0
+        self._zi_pred[:, -1] = 1.0
+
+    # ---- parameter installation (not per tick) ---------------------------------------------------------
+    def _load(self, model: ModelSet, states_from: np.ndarray | None) -> None:
+        ns, nc = self._ns, self._nc
+        for i, p in enumerate(model.params):
+            inv = p.inverse()
+            self._rhi[i, :-1] = inv.r_h
+            self._rhi[i, -1] = np.inf
+            self._whi[i, :-1] = inv.w_h
+            self._whi[i, -1] = p.x0
+            self._x0[i] = p.x0
+            self._mf[i] = play_state_matrix(p.w_h)
+            self._mi[i] = play_state_matrix(inv.w_h)
+            self._rh[i] = p.r_h
+            self._rsi[i] = inv.r_s
+            lo, hi = deadzone_bounds(inv.r_s)
+            self._slo[i], self._shi[i] = lo, hi
+            self._wv[i, :ns] = inv.w_s
+            self._wv[i, ns : ns + nc] = -p.w_k.ravel()
+            self._wv[i, -1] = -p.offset
+            self._rk[i] = np.repeat(p.r_k, p.lam.size)
+            self._alpha[i] = np.tile(creep_alpha(p.lam, p.ts), p.r_k.size)
+        if states_from is not None:
+            # forward play states are model independent: map them to the new inverse states
+            np.matmul(self._mf, states_from, out=self._zf2)
+            self._zi[:, :-1] = self._zf2[:, :, 0]
+        self.model = model
+
+    def swap(self, model: ModelSet) -> None:
+        """Install new weights at a tick boundary; the output stays continuous."""
+        if model.axes != self.axes:
+            raise ModelError(f"new model axes {model.axes} differ from {self.axes}")
+        old = self.model
+        for p, q in zip(model.params, old.params, strict=True):
+            if (p.n_h, p.n_s, p.r_k.size, p.lam.size) != (q.n_h, q.n_s, q.r_k.size, q.lam.size):
+                raise ModelError("new model has different operator counts; restart the compensator")
+            if not np.array_equal(p.r_h, q.r_h) or not np.array_equal(p.r_k, q.r_k) \
+                    or not np.array_equal(p.lam, q.lam):
+                raise ModelError("new model has different play/creep grids; states cannot be carried over")
+        self._zf[:, :, 0] = self._zi[:, :-1]
+        zf = np.matmul(self._mi, self._zf)  # forward states under the old model
+        self._load(model, states_from=zf)
+
+    # ---- real time -------------------------------------------------------------------------------------
+    def step(self, y_d: np.ndarray, out: np.ndarray) -> None:
+        """Unlimited command for desired positions y_d (n_axes,) [µm] into ``out`` [V]."""
+        col = self._col
+        col[:, 0] = y_d
+        np.subtract(col, self._rsi, out=self._ds)
+        sk = self._sk[:, : self._ns]
+        np.maximum(self._ds, self._slo, out=sk)
+        np.minimum(sk, self._shi, out=sk)
+        np.vecdot(self._wv, self._sk, out=self._v)
+        col[:, 0] = self._v
+        # play update clip(z, v − r', v + r') as two ufuncs: np.clip's Python wrapper costs ~3 µs
+        np.add(col, self._rhi, out=self._hi)
+        np.minimum(self._zi, self._hi, out=self._zi_pred)
+        np.subtract(col, self._rhi, out=self._lo)
+        np.maximum(self._zi_pred, self._lo, out=self._zi_pred)
+        np.vecdot(self._whi, self._zi_pred, out=out)
+        self._pred[:] = out
+
+    def commit(self, u: np.ndarray) -> None:
+        """Advance the states with the voltages actually applied this tick."""
+        # bytes comparison: the cheapest exact "was it applied as predicted" test (~0.2 µs)
+        if u.tobytes() != self._pred.tobytes():
+            self._follow_applied(u)
+        else:
+            self._zi[:] = self._zi_pred
+        # creep states (previous-sample convention: used from the next tick on)
+        np.subtract(u, self._x0, out=self._xrel)
+        self._col[:, 0] = self._xrel
+        zc = self._sk[:, self._ns : self._ns + self._nc]
+        np.subtract(self._col, zc, out=self._e)
+        # d_r(e) = e − clip(e, −r, r) = max(e − r, 0) + min(e + r, 0)
+        np.subtract(self._e, self._rk, out=self._c)
+        np.maximum(self._c, 0.0, out=self._c)
+        np.add(self._e, self._rk, out=self._e)
+        np.minimum(self._e, 0.0, out=self._e)
+        np.add(self._e, self._c, out=self._e)
+        np.multiply(self._e, self._alpha, out=self._e)
+        np.add(zc, self._e, out=zc)
+
+    def _follow_applied(self, u: np.ndarray) -> None:
+        # the applied value differs from the prediction (limits, open loop): advance the forward plays
+        # with it and map them to inverse states, so the model keeps describing the real actuator.
+        self._zf[:, :, 0] = self._zi[:, :-1]
+        np.matmul(self._mi, self._zf, out=self._zf2)
+        np.subtract(u, self._x0, out=self._xrel)
+        x = self._xrel[:, None, None]
+        np.clip(self._zf2, x - self._rh[:, :, None], x + self._rh[:, :, None], out=self._zf2)
+        np.matmul(self._mf, self._zf2, out=self._zf)
+        self._zi[:, :-1] = self._zf[:, :, 0]
+
+    # ---- inspection (not real time) --------------------------------------------------------------------
+    def forward_play_states(self) -> np.ndarray:
+        self._zf[:, :, 0] = self._zi[:, :-1]
+        return np.matmul(self._mi, self._zf)[:, :, 0].copy()
+
+    def creep_states(self) -> np.ndarray:
+        return self._sk[:, self._ns : self._ns + self._nc].copy()

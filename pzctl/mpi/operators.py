@@ -1,0 +1,117 @@
+"""The mPI operators as plain functions over arrays (no hidden state).
+
+Conventions (paper §2, mpi-notes §1–3):
+- play (backlash) operator with threshold r:  z(k) = max(x(k) − r, min(x(k) + r, z(k−1))) = clip(z(k−1), x−r, x+r)
+- one-sided dead zone (superposition element) with threshold r:
+      r > 0: max(v − r, 0);   r = 0: v;   r < 0: min(v − r, 0)     == clip(v − r, lo(r), hi(r))
+- creep element with threshold r and eigenvalue λ, exact exponential discretisation, *previous-sample*
+  convention (so the compensator has no algebraic loop):
+      z(k) = z(k−1) + (1 − e^{−λ T_s}) · d_r(x(k−1) − z(k−1)),   d_r(e) = e − clip(e, −r, r)
+
+"bank" functions run a whole signal through a bank of operators and return the operator outputs per
+sample (rows = samples); "step" functions advance one sample, writing into caller-owned buffers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# ---- play (hysteresis) operators -------------------------------------------------------------------
+
+
+def play_step(x: float | np.ndarray, r: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """One sample of a play bank: returns the new states (broadcast x over the last axis of r/z)."""
+    xa = np.asarray(x, dtype=float)[..., None]
+    return np.clip(z, xa - r, xa + r)
+
+
+def play_bank(x: np.ndarray, r: np.ndarray, z0: np.ndarray | None = None) -> np.ndarray:
+    """States of plays with thresholds ``r`` (n,) driven by ``x`` (N,): returns (N, n).
+
+    ``z0`` are the states before the first sample (default 0: a virgin actuator at x = 0).
+    """
+    x = np.asarray(x, dtype=float)
+    r = np.asarray(r, dtype=float)
+    out = np.empty((x.size, r.size))
+    lo = x[:, None] - r
+    hi = x[:, None] + r
+    z = np.zeros(r.size) if z0 is None else np.array(z0, dtype=float)
+    clip = np.clip
+    for k in range(x.size):
+        z = clip(z, lo[k], hi[k], out=out[k])
+    return out
+
+
+def consistent_play_states(x0: float, r: np.ndarray) -> np.ndarray:
+    """Play states reachable from a virgin actuator by a monotone move to ``x0`` (the loading branch)."""
+    r = np.asarray(r, dtype=float)
+    return np.where(x0 >= 0, np.maximum(x0 - r, 0.0), np.minimum(x0 + r, 0.0))
+
+
+# ---- superposition (one-sided dead-zone) operators ---------------------------------------------------
+
+
+def deadzone_bounds(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clip bounds such that the dead zone with threshold r is clip(v − r, lo, hi)."""
+    r = np.asarray(r, dtype=float)
+    lo = np.where(r > 0, 0.0, -np.inf)
+    hi = np.where(r < 0, 0.0, np.inf)
+    return lo, hi
+
+
+def superposition_elements(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Elementary dead zones of ``v`` (..., ) for thresholds ``r`` (n,): returns (..., n)."""
+    lo, hi = deadzone_bounds(r)
+    return np.clip(np.asarray(v, dtype=float)[..., None] - r, lo, hi)
+
+
+def superposition(v: np.ndarray, r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """S[v] = Σ w_i S_{r_i}(v), memoryless, elementwise over v."""
+    return superposition_elements(v, r) @ np.asarray(w, dtype=float)
+
+
+# ---- creep operators -------------------------------------------------------------------------------------
+
+
+def creep_alpha(lam: np.ndarray, ts: float) -> np.ndarray:
+    """Per-sample gain of the exact exponential discretisation: 1 − e^{−λ T_s}."""
+    return -np.expm1(-np.asarray(lam, dtype=float) * ts)
+
+
+def creep_bank(
+    x: np.ndarray, r: np.ndarray, lam: np.ndarray, ts: float, z0: np.ndarray | None = None
+) -> np.ndarray:
+    """States of creep elements (thresholds r (n_k,) × eigenvalues lam (m,)) driven by x (N,).
+
+    Returns (N, n_k, m): the states *used at* sample k, i.e. after the update with x(k−1)
+    (previous-sample convention). ``z0`` (n_k, m) are the states at k = 0 (default 0).
+    """
+    x = np.asarray(x, dtype=float)
+    r = np.asarray(r, dtype=float)
+    lam = np.asarray(lam, dtype=float)
+    n_k, m = r.size, lam.size
+    alpha = np.broadcast_to(creep_alpha(lam, ts), (n_k, m)).ravel()
+    rr = np.broadcast_to(r[:, None], (n_k, m)).ravel()
+    out = np.empty((x.size, n_k * m))
+    z = np.zeros(n_k * m) if z0 is None else np.array(z0, dtype=float).ravel()
+    if not rr.any():
+        # all thresholds zero: each element is a first-order lag, an exact linear filter
+        from scipy.signal import lfilter
+
+        for j in range(n_k * m):
+            a = alpha[j]
+            out[0, j] = z[j]
+            if x.size > 1:
+                out[1:, j] = lfilter([a], [1.0, a - 1.0], x[:-1], zi=[(1 - a) * z[j]])[0]
+        return out.reshape(x.size, n_k, m)
+    clip = np.clip
+    e = np.empty_like(z)
+    c = np.empty_like(z)
+    for k in range(x.size):
+        out[k] = z
+        np.subtract(x[k], z, out=e)
+        clip(e, -rr, rr, out=c)
+        e -= c
+        e *= alpha
+        z = z + e
+    return out.reshape(x.size, n_k, m)
