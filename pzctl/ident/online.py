@@ -1,0 +1,156 @@
+"""Online identification over recursive databases: feed samples, get parameter sets.
+
+Synchronous and pure-Python-object based, so it can run anywhere: the daemon runs it in a solver
+process (PIQP holds the GIL while solving) and ships the resulting ``ModelSet`` back to the loop.
+
+Per axis: raw (applied input, measured output) samples are collected; every ``n_k`` samples the
+regressor operators run over the window (states carried across windows, never reset), one matrix
+product forms the database, and if the window was excited enough it enters the FIFO of the last
+``n_t`` databases; then the QP over their sum is re-solved. A failed or invalid solve leaves that
+axis's previous parameters in place; the reason is counted.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pzctl.ident.database import Database, DatabaseWindow
+from pzctl.ident.grids import Grids
+from pzctl.ident.qp import IdentQP, QPSettings, SolveResult
+from pzctl.ident.regressor import RegressorState, regressor
+from pzctl.mpi.params import ModelSet
+
+
+@dataclass(frozen=True, eq=False)
+class IdentUpdate:
+    """What one completed database round produced."""
+
+    model: ModelSet | None  # the new model (None: nothing accepted this round)
+    ok: bool
+    reason: str
+    solve_s: float
+    sample_index: int  # index (since start) of the last sample of the completed databases
+    per_axis: dict[str, SolveResult | str] = field(default_factory=dict)
+
+
+class _AxisIdent:
+    def __init__(self, g: Grids, n_k: int, n_t: int, delay: int, settings: QPSettings, eps_scale: float):
+        self.g = g
+        self.n_k = n_k
+        self.delay = delay
+        self.window = DatabaseWindow(n_t)
+        self.qp = IdentQP(g, settings, eps_scale)
+        self.state = RegressorState.zeros(g)
+        self.hist = np.full(delay, np.nan)  # inputs still in flight (x(k−d) pairs with y(k))
+        self.xbuf = np.empty(n_k)
+        self.ybuf = np.empty(n_k)
+        self.fill = 0
+        self.last_x_ptp = 0.0
+
+
+class OnlineIdentifier:
+    def __init__(
+        self,
+        grids: Sequence[Grids],
+        model: ModelSet,
+        *,
+        n_k: int,
+        n_t: int,
+        delay: int = 0,
+        min_excitation: float = 0.02,
+        settings: QPSettings | None = None,
+    ):
+        if len(grids) != model.n_axes:
+            raise ValueError(f"{len(grids)} grids for {model.n_axes} axes")
+        if n_k < 10:
+            raise ValueError("n_k (samples per database) must be >= 10")
+        self.model = model
+        self.min_excitation = min_excitation
+        self.counters: Counter[str] = Counter()
+        self.samples = 0
+        st = settings or QPSettings()
+        self._axes = []
+        for g, p in zip(grids, model.params, strict=True):
+            # S⁻¹ slope floor ε in units of V/µm: scale by the grid's input/output ranges
+            eps_scale = (g.r_h[-1] if g.n_h > 1 else 1.0) / max(abs(g.r_s_inv).max(), 1e-12)
+            self._axes.append(_AxisIdent(g, n_k, n_t, delay, st, eps_scale))
+            if p.x0 != g.x0:
+                raise ValueError(f"model x0 {p.x0} differs from grid x0 {g.x0}")
+
+    @property
+    def n_k(self) -> int:
+        return self._axes[0].n_k
+
+    def push(self, U: np.ndarray, Y: np.ndarray) -> list[IdentUpdate]:
+        """Feed applied inputs U (N, n_axes) [V] and measured outputs Y (N, n_axes) [µm]."""
+        U = np.asarray(U, dtype=float).reshape(-1, len(self._axes))
+        Y = np.asarray(Y, dtype=float).reshape(-1, len(self._axes))
+        updates: list[IdentUpdate] = []
+        pos = 0
+        n = U.shape[0]
+        while pos < n:
+            ax0 = self._axes[0]
+            take = min(ax0.n_k - ax0.fill, n - pos)
+            for i, ax in enumerate(self._axes):
+                x = U[pos : pos + take, i] - ax.g.x0
+                if ax.delay:
+                    xs = np.concatenate((ax.hist, x))
+                    ax.hist = xs[-ax.delay :].copy()
+                    x = xs[: take]
+                ax.xbuf[ax.fill : ax.fill + take] = x
+                ax.ybuf[ax.fill : ax.fill + take] = Y[pos : pos + take, i]
+                ax.fill += take
+            pos += take
+            self.samples += take
+            if ax0.fill == ax0.n_k:
+                updates.append(self._complete())
+        return updates
+
+    def _complete(self) -> IdentUpdate:
+        self.counters["databases"] += 1
+        per_axis: dict[str, SolveResult | str] = {}
+        model = self.model
+        accepted = 0
+        solve_s = 0.0
+        for a, ax in zip(model.axes, self._axes, strict=True):
+            x, y = ax.xbuf, ax.ybuf
+            ax.fill = 0
+            valid = np.isfinite(x) & np.isfinite(y)
+            if not valid.all():
+                # samples still inside the delay line at start-up (NaN) or bad sensor values: skip the
+                # window but keep the operator states running on the finite part
+                self.counters["rejected_nonfinite"] += 1
+                xf = np.where(np.isfinite(x), x, 0.0)
+                _, ax.state = regressor(xf, np.where(np.isfinite(y), y, 0.0), ax.g, ax.state)
+                per_axis[a] = "rejected: non-finite samples in window"
+                continue
+            phi, ax.state = regressor(x, y, ax.g, ax.state)
+            db = Database.from_regressor(phi, x)
+            ax.last_x_ptp = db.x_ptp
+            full_range = 2.0 * (ax.g.r_h[-1] * ax.g.n_h / max(ax.g.n_h - 1, 1)) if ax.g.n_h > 1 else 1.0
+            if db.x_ptp < self.min_excitation * full_range:
+                self.counters["rejected_excitation"] += 1
+                per_axis[a] = f"rejected: input moved {db.x_ptp:.3g} V < {self.min_excitation:g} of range"
+                continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
+            ax.window.push(db)
+            res = ax.qp.solve(ax.window.total(), delay=ax.delay)
+            solve_s += res.solve_s
+            self.counters["solves"] += 1
+            per_axis[a] = res
+            if res.ok:
+                model = model.replace_axis(a, res.params, version=model.version)
+                accepted += 1
+            else:
+                self.counters["solve_failures"] += 1
+                self.counters[f"fail: {res.reason.split(':')[0]}"] += 1
+        if accepted:
+            model = ModelSet(model.axes, model.params, self.model.version + 1, model.meta)
+            self.model = model
+            self.counters["updates"] += 1
+            return IdentUpdate(model, True, "ok", solve_s, self.samples - 1, per_axis)
+        reasons = "; ".join(f"{a}: {r if isinstance(r, str) else r.reason}" for a, r in per_axis.items())
+        return IdentUpdate(None, False, reasons, solve_s, self.samples - 1, per_axis)

@@ -1,0 +1,184 @@
+"""The identification QP, ½ wᵀAw + bᵀw with Kuhnen's inequality constraints, solved with PIQP.
+
+Constraints (mpi-notes §1.2, §2.2, §4): play weights w̃_h ≥ 0 (with w_h0 = 1 this keeps H invertible),
+partial sums of the inverse-superposition weights, outward from the zero threshold, ≥ ε (S⁻¹ and hence
+S strictly increasing), creep weights ≥ 0, offset free.
+
+Neighbouring play columns are strongly correlated, so the problem is solved in scaled variables
+w = D w̃ with D = diag(A)^−½ and a tiny ridge (relative ``ridge``) on the scaled Hessian; the scaled
+Hessian's condition number is checked against ``max_cond``. A solve that fails, is ill-conditioned or
+gives weights that fail validation returns ``ok=False`` with the reason; nothing else changes.
+
+``IdentQP`` keeps one PIQP DenseSolver per problem size and re-solves with ``update`` (warm, no
+reallocation) when only A and b change.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+from pzctl.errors import ModelError
+from pzctl.ident.database import Database
+from pzctl.ident.grids import Grids
+from pzctl.mpi.params import AxisParams, superposition_inverse
+
+
+@dataclass(frozen=True)
+class QPSettings:
+    eps_sup: float = 1e-6  # ε for the S⁻¹ partial sums, relative to (x range / y range)
+    ridge: float = 1e-12  # relative to the unit diagonal of the scaled Hessian
+    max_cond: float = 1e13
+    eps_abs: float = 1e-11
+    eps_rel: float = 1e-11
+    max_iter: int = 200
+
+
+@dataclass(frozen=True, eq=False)
+class SolveResult:
+    ok: bool
+    reason: str
+    w: np.ndarray | None
+    params: AxisParams | None
+    solve_s: float
+    cost: float = float("nan")  # ½ Σ E² at the solution
+    cond: float = float("nan")
+    iterations: int = 0
+
+
+def constraint_matrix(g: Grids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(G, x_l) for the unscaled variables: G w ≥ h (S⁻¹ partial sums), w ≥ x_l (plays, creep)."""
+    n = g.n_params
+    b = g.blocks()
+    rows = []
+    i0 = g.i0
+    s0 = b["sup"].start
+    ns = g.n_s
+    # centre, then outward partial sums on each side
+    for i in range(ns):
+        row = np.zeros(n)
+        lo, hi = (i0, i) if i >= i0 else (i, i0)
+        row[s0 + lo : s0 + hi + 1] = 1.0
+        rows.append(row)
+    G = np.array(rows)
+    x_l = np.full(n, -np.inf)
+    x_l[b["play"]] = 0.0
+    x_l[b["creep"]] = 0.0
+    return G, x_l, np.full(n, np.inf)
+
+
+def params_from_weights(g: Grids, w: np.ndarray, *, delay: int = 0) -> AxisParams:
+    """Forward mPI parameters from identified weights (S from S⁻¹ by the involution)."""
+    b = g.blocks()
+    w_h = np.concatenate(([1.0], w[b["play"]]))
+    r_s, w_s = superposition_inverse(g.r_s_inv, w[b["sup"]])
+    w_k = w[b["creep"]].reshape(g.r_k.size, g.lam.size) if g.n_c else np.zeros((g.r_k.size, g.lam.size))
+    return AxisParams(
+        r_h=g.r_h, w_h=w_h, r_s=r_s, w_s=w_s, r_k=g.r_k, lam=g.lam, w_k=np.maximum(w_k, 0.0),
+        ts=g.ts, offset=float(w[b["offset"]][0]), x0=g.x0, delay=delay,
+    )
+
+
+class IdentQP:
+    """Warm-started PIQP for one grid (one axis)."""
+
+    def __init__(self, g: Grids, settings: QPSettings | None = None, eps_scale: float = 1.0):
+        self.g = g
+        self.settings = settings or QPSettings()
+        G, x_l, x_u = constraint_matrix(g)
+        self._G = G
+        self._h = np.full(G.shape[0], self.settings.eps_sup * eps_scale)
+        self._x_l = x_l
+        self._x_u = x_u
+        self._solver: piqp.DenseSolver | None = None
+        self._d: np.ndarray | None = None
+        self.runs = 0
+
+    def _setup(self, P: np.ndarray, c: np.ndarray, d: np.ndarray) -> None:
+        s = piqp.DenseSolver()
+        st = self.settings
+        s.settings.eps_abs = st.eps_abs
+        s.settings.eps_rel = st.eps_rel
+        s.settings.max_iter = st.max_iter
+        s.settings.verbose = False
+        Gs = np.asfortranarray(self._G * d)
+        s.setup(np.asfortranarray(P), c, None, None, Gs, self._h, np.full(self._h.size, np.inf),
+                self._x_l / d, self._x_u / d)
+        self._solver = s
+        self._d = d
+
+    def _polish(self, P: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Refine the interior-point answer on its active set with one direct KKT solve (as OSQP's
+        polish does): exact to rounding when the active set is right; kept only if feasible and no worse."""
+        d = self._d
+        lb = self._x_l / d
+        Gs = self._G * d
+        tol = 1e-7 * max(1.0, float(np.abs(x).max()))
+        at_bound = np.isfinite(lb) & (x - lb <= tol)
+        act = (Gs @ x - self._h) <= tol
+        free = ~at_bound
+        xb = np.where(at_bound, lb, x)
+        Pf = P[np.ix_(free, free)]
+        rhs = -(c[free] + P[np.ix_(free, at_bound)] @ xb[at_bound])
+        Ga = Gs[act][:, free]
+        ha = self._h[act] - Gs[act][:, at_bound] @ xb[at_bound]
+        k = Ga.shape[0]
+        kkt = np.block([[Pf, Ga.T], [Ga, np.zeros((k, k))]])
+        try:
+            sol = np.linalg.solve(kkt, np.concatenate((rhs, ha)))
+        except np.linalg.LinAlgError:
+            return x
+        xp = xb.copy()
+        xp[free] = sol[: free.sum()]
+        feasible = (xp - lb >= -tol).all() and (Gs @ xp - self._h >= -tol).all()
+        if k and (sol[free.sum():] > tol).any():  # a multiplier of the wrong sign: wrong active set
+            feasible = False
+        if not feasible or not np.isfinite(xp).all():
+            return x
+        def cost(v: np.ndarray) -> float:
+            return float(0.5 * v @ P @ v + c @ v)
+        return xp if cost(xp) <= cost(x) + 1e-12 * (1 + abs(cost(x))) else x
+
+    def solve(self, db: Database, *, delay: int = 0, validate: bool = True) -> SolveResult:
+        t0 = time.perf_counter()
+        A, bvec = db.A, db.b
+        if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
+            return SolveResult(False, "non-finite database (bad samples)", None, None, time.perf_counter() - t0)
+        diag = np.diag(A).copy()
+        diag[diag <= 0] = 1.0
+        d = 1.0 / np.sqrt(diag)
+        P = A * d[:, None] * d[None, :]
+        P[np.diag_indices_from(P)] += self.settings.ridge
+        c = bvec * d
+        cond = float(np.linalg.cond(P))
+        if not np.isfinite(cond) or cond > self.settings.max_cond:
+            return SolveResult(False, f"ill-conditioned (cond {cond:.3g} > {self.settings.max_cond:.3g})",
+                               None, None, time.perf_counter() - t0, cond=cond)
+        if self._solver is None:
+            self._setup(P, c, d)
+        else:  # warm: same solver object and sparsity, new data (the scaling moves G and the bounds)
+            self._solver.update(P=np.asfortranarray(P), c=c, G=np.asfortranarray(self._G * d),
+                                x_l=self._x_l / d, x_u=self._x_u / d)
+            self._d = d
+        status = self._solver.solve()
+        self.runs += 1
+        res = self._solver.result
+        if status != piqp.PIQP_SOLVED:
+            return SolveResult(False, f"PIQP status {status}", None, None, time.perf_counter() - t0, cond=cond)
+        ws = self._polish(P, c, res.x)
+        w = ws * self._d
+        if not np.isfinite(w).all():
+            return SolveResult(False, "non-finite solution", None, None, time.perf_counter() - t0, cond=cond)
+        cost = float(0.5 * w @ A @ w + bvec @ w + 0.5 * db.c)
+        params = None
+        try:
+            params = params_from_weights(self.g, w, delay=delay)
+            if validate:
+                params.validate()
+        except ModelError as exc:
+            return SolveResult(False, f"invalid weights: {exc}", w, None, time.perf_counter() - t0, cost, cond)
+        return SolveResult(True, "ok", w, params, time.perf_counter() - t0, cost, cond,
+                           int(getattr(res.info, "iter", 0)))

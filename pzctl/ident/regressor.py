@@ -1,0 +1,57 @@
+"""The identification regressor Φ(k) = [H̃[x](k); −S_{r'}[y](k); K[x](k); 1] (paper §3.2).
+
+With the first play weight fixed to 1 (it is the identity, H_0[x] = x), Kuhnen's error model is
+
+    E(k) = x(k) + wᵀ Φ(k),   w = [w̃_h; w'_s; w_k; offset]
+
+E = 0 means S⁻¹[y] = H[x] + K[x] + offset, i.e. y = S[H[x] + K[x] + offset]: linear in w, so
+½ Σ E² is a QP (mpi-notes §4). Operator states run continuously across windows and are returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pzctl.ident.grids import Grids
+from pzctl.mpi.operators import creep_bank, play_bank, superposition_elements
+
+
+@dataclass(frozen=True, eq=False)
+class RegressorState:
+    z_h: np.ndarray  # (n_h,)
+    z_k: np.ndarray  # (n_k, m)
+
+    @classmethod
+    def zeros(cls, g: Grids) -> RegressorState:
+        return cls(np.zeros(g.n_h), np.zeros((g.r_k.size, g.lam.size)))
+
+
+def _creep_next(g: Grids, x_last: float, z: np.ndarray) -> np.ndarray:
+    e = x_last - z
+    d = e - np.clip(e, -g.r_k[:, None], g.r_k[:, None])
+    return z + -np.expm1(-g.lam[None, :] * g.ts) * d
+
+
+def regressor(
+    x: np.ndarray, y: np.ndarray, g: Grids, state: RegressorState | None = None
+) -> tuple[np.ndarray, RegressorState]:
+    """Φ (N, n_params) for centred inputs x (N,) [V] and outputs y (N,) [µm], and the state after."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    st = state or RegressorState.zeros(g)
+    n = x.size
+    phi = np.empty((n, g.n_params))
+    b = g.blocks()
+    zh = play_bank(x, g.r_h, st.z_h)
+    phi[:, b["play"]] = zh[:, 1:]
+    phi[:, b["sup"]] = -superposition_elements(y, g.r_s_inv)
+    if g.n_c:
+        zk = creep_bank(x, g.r_k, g.lam, g.ts, st.z_k)
+        phi[:, b["creep"]] = zk.reshape(n, -1)
+        z_k_next = _creep_next(g, x[-1], zk[-1]) if n else st.z_k
+    else:
+        z_k_next = st.z_k
+    phi[:, b["offset"]] = 1.0
+    return phi, RegressorState(zh[-1].copy() if n else st.z_h, z_k_next)

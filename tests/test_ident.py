@@ -1,0 +1,148 @@
+"""Identification: regressor, recursive databases, PIQP QP, online identifier."""
+
+import numpy as np
+import pytest
+
+from pzctl.ident import (
+    Database,
+    IdentQP,
+    OnlineIdentifier,
+    grids_from_stroke,
+    params_from_weights,
+    regressor,
+)
+from pzctl.mpi import Compensator, ModelSet, forward_axis
+
+TS = 1e-3
+
+
+def true_model(seed: int, creep: bool = True):
+    g = grids_from_stroke(5.0, -100.0, 100.0, TS, x0=5.0, creep_r_frac=(0.0, 1 / 3) if creep else ())
+    rng = np.random.default_rng(seed)
+    b = g.blocks()
+    w = np.zeros(g.n_params)
+    w[b["play"]] = rng.uniform(0.02, 0.3, g.n_h - 1)
+    ws = rng.uniform(-0.005, 0.005, g.n_s)
+    ws[g.i0] = 0.05
+    w[b["sup"]] = ws
+    w[b["creep"]] = rng.uniform(0.0, 0.05, g.n_c)
+    w[b["offset"]] = rng.normal(0, 0.2)
+    return g, w, params_from_weights(g, w)
+
+
+def excitation(n: int, seed: int = 0) -> np.ndarray:
+    t = np.arange(n) * TS
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.5, 0.9)
+    return 5 + 4.5 * np.sin(2 * np.pi * f * t) * np.sin(2 * np.pi * 0.05 * t + 0.3) + 0.3 * np.sin(
+        2 * np.pi * 3.1 * t)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_qp_recovers_known_weights_from_noise_free_data(seed):
+    g, w, p = true_model(seed)
+    u = excitation(20000, seed)
+    y, _ = forward_axis(p, u)
+    phi, _ = regressor(u - g.x0, y, g)
+    res = IdentQP(g).solve(Database.from_regressor(phi, u - g.x0))
+    assert res.ok, res.reason
+    assert np.max(np.abs(res.w - w)) / np.max(np.abs(w)) <= 1e-4
+    # and the identified forward model reproduces the data
+    y_hat, _ = forward_axis(res.params, u)
+    assert np.max(np.abs(y_hat - y)) < 1e-3
+
+
+def test_recursive_databases_equal_batch_qp():
+    g, w, p = true_model(4)
+    u = excitation(24000, 4)
+    rng = np.random.default_rng(0)
+    y = forward_axis(p, u)[0] + rng.normal(0, 0.05, u.size)  # noisy, so the optimum is not trivially w
+    phi, _ = regressor(u - g.x0, y, g)
+    batch = IdentQP(g).solve(Database.from_regressor(phi[-12000:], u[-12000:] - g.x0))
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    oi = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0)
+    ups = oi.push(u[:, None], y[:, None])
+    assert len(ups) == 12
+    last = ups[-1].per_axis["x"]
+    assert last.ok and batch.ok
+    np.testing.assert_allclose(last.w, batch.w, rtol=1e-6, atol=1e-8 * np.abs(batch.w).max())
+    # chunking does not matter: push sample blocks of odd sizes
+    oi2 = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0)
+    ups2 = []
+    for a, b in zip(range(0, u.size, 777), range(777, u.size + 777, 777), strict=True):
+        ups2 += oi2.push(u[a:b, None], y[a:b, None])
+    np.testing.assert_allclose(ups2[-1].per_axis["x"].w, last.w, rtol=1e-9, atol=1e-12)
+
+
+def test_delay_alignment_pairs_x_k_minus_d_with_y_k():
+    g, w, p = true_model(5, creep=False)
+    d = 3
+    u = excitation(16000, 5)
+    y, _ = forward_axis(p.with_weights(delay=d), u)
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    errs = {}
+    for delay in (0, d):
+        oi = OnlineIdentifier([g], model0, n_k=4000, n_t=4, delay=delay, min_excitation=0.0)
+        ups = oi.push(u[:, None], y[:, None])
+        errs[delay] = ups[-1].per_axis["x"].cost
+    assert errs[d] < 1e-6 * errs[0]
+    assert ups[-1].model["x"].delay == d
+
+
+def test_stationary_window_is_rejected_and_previous_weights_kept():
+    g, w, p = true_model(6)
+    u = np.concatenate((excitation(8000, 6), np.full(4000, 5.2)))
+    y, _ = forward_axis(p, u)
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    oi = OnlineIdentifier([g], model0, n_k=2000, n_t=3, min_excitation=0.05)
+    ups = oi.push(u[:, None], y[:, None])
+    assert oi.counters["rejected_excitation"] == 2
+    assert "rejected: input moved" in ups[-1].per_axis["x"]
+    # the FIFO still holds the excited windows: later solves use them only
+    assert len(oi._axes[0].window) == 3
+
+
+def test_failed_solve_never_reaches_the_model():
+    g, w, p = true_model(7)
+    u = excitation(4000, 7)
+    y, _ = forward_axis(p, u)
+    y[1500] = np.nan  # a bad sensor sample
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    oi = OnlineIdentifier([g], model0, n_k=2000, n_t=3, min_excitation=0.0)
+    ups = oi.push(u[:, None], y[:, None])
+    assert ups[0].model is None and not ups[0].ok
+    assert oi.model is model0 and oi.counters["rejected_nonfinite"] == 1
+    g2 = grids_from_stroke(5.0, -100, 100, TS, x0=5.0)
+    n = g2.n_params
+    qp = IdentQP(g2)
+    # a database that is not positive semidefinite (corrupted sums): the solver must not report success
+    bad = qp.solve(Database(-np.eye(n), np.ones(n), 0.0, 10, 1.0))
+    assert not bad.ok and bad.params is None
+    # non-finite sums
+    A = np.eye(n)
+    A[0, 0] = np.inf
+    bad2 = qp.solve(Database(A, np.ones(n), 0.0, 10, 1.0))
+    assert not bad2.ok and "non-finite" in bad2.reason
+
+
+def test_online_identification_then_compensation_linearises_the_plant():
+    """Closed chain on a plant of the compensator's own structure: after identification the compensator
+    tracks a new reference to within the noise."""
+    g, w, p = true_model(8)
+    u = excitation(20000, 8)
+    rng = np.random.default_rng(1)
+    y = forward_axis(p, u)[0] + rng.normal(0, 0.01, u.size)
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    oi = OnlineIdentifier([g], model0, n_k=4000, n_t=5)
+    oi.push(u[:, None], y[:, None])
+    comp = Compensator(oi.model)
+    yd = 60 * np.sin(2 * np.pi * 0.3 * np.arange(6000) * TS)
+    x = np.empty(6000)
+    out = np.empty(1)
+    for k in range(6000):
+        comp.step(yd[k : k + 1], out)
+        comp.commit(out)
+        x[k] = out[0]
+    y_plant, _ = forward_axis(p, x)
+    nrmse = np.linalg.norm(y_plant - yd) / np.linalg.norm(yd)
+    assert nrmse < 2e-3
