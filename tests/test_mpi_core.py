@@ -25,7 +25,7 @@ def random_axis(seed: int, n_h: int = 8, n_neg: int = 3, n_pos: int = 3, creep: 
     lam = np.array([2.0, 20.0, 200.0]) if creep else np.zeros(0)
     w_k = rng.uniform(0, 0.1, (r_k.size, lam.size))
     return AxisParams(r_h, w_h, r_s, w_s, r_k, lam, w_k, ts=1e-3, offset=rng.normal(0, 0.2),
-                      x0=rng.uniform(0, 5))
+                      x0=rng.uniform(0, 5), y0=rng.normal(0, 0.5))
 
 
 def rich_input(seed: int, n: int = 1500, scale: float = 2.0) -> np.ndarray:

@@ -21,7 +21,7 @@ class Grids:
     r_h: play thresholds in centred input units [V] (r_h[0] = 0, the identity play whose weight is fixed to 1);
     r_s_inv: thresholds of the *inverse* superposition operator in output units [µm], containing 0;
     r_k × lam: creep thresholds [V] × eigenvalues [1/s] (empty r_k: no creep); ts: sample time [s];
-    x0: input centre [V].
+    x0, y0: the operating point the grids are centred on (input [V], output [µm]).
     """
 
     r_h: np.ndarray
@@ -30,6 +30,7 @@ class Grids:
     lam: np.ndarray
     ts: float
     x0: float = 0.0
+    y0: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("r_h", "r_s_inv", "r_k", "lam"):
@@ -71,7 +72,7 @@ class Grids:
     def same_as(self, other: Grids) -> bool:
         return all(
             np.array_equal(getattr(self, n), getattr(other, n)) for n in ("r_h", "r_s_inv", "r_k", "lam")
-        ) and self.ts == other.ts and self.x0 == other.x0
+        ) and (self.ts, self.x0, self.y0) == (other.ts, other.x0, other.y0)
 
 
 def grids_from_stroke(
@@ -81,6 +82,7 @@ def grids_from_stroke(
     ts: float,
     *,
     x0: float = 0.0,
+    y0: float = 0.0,
     n_play: int = 12,
     n_sup_pos: int = 3,
     n_sup_neg: int = 3,
@@ -88,7 +90,7 @@ def grids_from_stroke(
     creep_taus: Sequence[float] = (0.01, 0.1, 1.0, 10.0),
     path: str = "identification",
 ) -> Grids:
-    """Grids from the actuator's stroke.
+    """Grids from the actuator's stroke (y_min, y_max relative to the output centre y0).
 
     Plays: r_i = R·i/n for i = 0..n−1 with R the half range of the centred input (a play with 2r beyond
     the peak-to-peak range only ever acts on the initial loading). Inverse superposition: zero plus
@@ -111,4 +113,4 @@ def grids_from_stroke(
     lam = 1.0 / np.asarray(creep_taus, dtype=float) if len(r_k) else np.zeros(0)
     if len(r_k) == 0:
         lam = np.zeros(0)
-    return Grids(r_h, r_s, r_k, lam, ts, x0)
+    return Grids(r_h, r_s, r_k, lam, ts, x0, y0)

@@ -78,7 +78,7 @@ def params_from_weights(g: Grids, w: np.ndarray, *, delay: int = 0) -> AxisParam
     w_k = w[b["creep"]].reshape(g.r_k.size, g.lam.size) if g.n_c else np.zeros((g.r_k.size, g.lam.size))
     return AxisParams(
         r_h=g.r_h, w_h=w_h, r_s=r_s, w_s=w_s, r_k=g.r_k, lam=g.lam, w_k=np.maximum(w_k, 0.0),
-        ts=g.ts, offset=float(w[b["offset"]][0]), x0=g.x0, delay=delay,
+        ts=g.ts, offset=float(w[b["offset"]][0]), x0=g.x0, delay=delay, y0=g.y0,
     )
 
 

@@ -46,7 +46,7 @@ def regressor(
     b = g.blocks()
     zh = play_bank(x, g.r_h, st.z_h)
     phi[:, b["play"]] = zh[:, 1:]
-    phi[:, b["sup"]] = -superposition_elements(y, g.r_s_inv)
+    phi[:, b["sup"]] = -superposition_elements(y - g.y0, g.r_s_inv)
     if g.n_c:
         zk = creep_bank(x, g.r_k, g.lam, g.ts, st.z_k)
         phi[:, b["creep"]] = zk.reshape(n, -1)

@@ -91,7 +91,7 @@ class Compensator:
             self._mf[i] = play_state_matrix(p.w_h)
             self._mi[i] = play_state_matrix(inv.w_h)
             self._rh[i] = p.r_h
-            self._rsi[i] = inv.r_s
+            self._rsi[i] = inv.r_s + p.y0  # S⁻¹[y_d − y0]: the output centre folds into the thresholds
             lo, hi = deadzone_bounds(inv.r_s)
             self._slo[i], self._shi[i] = lo, hi
             self._wv[i, :ns] = inv.w_s

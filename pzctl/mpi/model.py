@@ -47,7 +47,7 @@ def forward_axis(
     zh = play_bank(x, p.r_h, st.z_h)
     zk = creep_bank(x, p.r_k, p.lam, p.ts, st.z_k)  # (N, n_k, m): states used at k
     v = zh @ p.w_h + np.einsum("nij,ij->n", zk, p.w_k) + p.offset
-    y = superposition(v, p.r_s, p.w_s)
+    y = p.y0 + superposition(v, p.r_s, p.w_s)
     z_k_next = _creep_update(p, x[-1], zk[-1]) if x.size else st.z_k
     return y, AxisState(zh[-1].copy() if x.size else st.z_h, z_k_next)
 
@@ -73,7 +73,7 @@ def inverse_axis(
     z_k = st.z_k.copy()
     alpha = -np.expm1(-p.lam[None, :] * p.ts)
     rk = p.r_k[:, None]
-    vs = superposition(y_d, inv.r_s, inv.w_s)
+    vs = superposition(y_d - p.y0, inv.r_s, inv.w_s)
     x = np.empty_like(y_d)
     for k in range(y_d.size):
         v = vs[k] - float(np.sum(p.w_k * z_k)) - p.offset

@@ -2,11 +2,12 @@
 
 One axis's model (paper eq. 4, with an input centre and an inner offset):
 
-    y = S[ H[x − x0] + K[x − x0] + offset ]
+    y = y0 + S[ H[x − x0] + K[x − x0] + offset ]
 
 H: plays with thresholds r_h (r_h[0] = 0) and weights w_h; S: one-sided dead zones with thresholds r_s
 (exactly one 0) and weights w_s; K: creep elements with thresholds r_k × eigenvalues lam and weights
-w_k (n_k, m). ``delay`` is an input latency in samples, used by forward simulation only (a feed-forward
+w_k (n_k, m). x0 and y0 are the fixed operating point (input centre [V], output centre [µm]) the grids
+were built around; offset is identified. ``delay`` is an input latency in samples, used by forward simulation only (a feed-forward
 compensator cannot undo it). All arrays are read-only; a new identification yields a new object.
 
 Inverse (mpi-notes §1.3, §2.3), written through slopes, which makes the involution evident:
@@ -113,6 +114,7 @@ class AxisParams:
     offset: float = 0.0
     x0: float = 0.0
     delay: int = 0
+    y0: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("r_h", "w_h", "r_s", "w_s", "r_k", "lam"):
@@ -127,6 +129,7 @@ class AxisParams:
         object.__setattr__(self, "offset", float(self.offset))
         object.__setattr__(self, "x0", float(self.x0))
         object.__setattr__(self, "delay", int(self.delay))
+        object.__setattr__(self, "y0", float(self.y0))
 
     # sizes
     @property
@@ -150,7 +153,7 @@ class AxisParams:
         for name in ("r_h", "w_h", "r_s", "w_s", "r_k", "lam"):
             if not np.isfinite(getattr(self, name)).all():
                 bad(f"{name} has non-finite values")
-        if not np.isfinite(self.w_k).all() or not np.isfinite([self.offset, self.x0, self.ts]).all():
+        if not np.isfinite(self.w_k).all() or not np.isfinite([self.offset, self.x0, self.y0, self.ts]).all():
             bad("w_k/offset/x0/ts has non-finite values")
         if self.ts <= 0:
             bad(f"ts must be > 0, got {self.ts}")
@@ -193,6 +196,7 @@ class AxisParams:
         return {
             "ts": self.ts,
             "x0": self.x0,
+            "y0": self.y0,
             "offset": self.offset,
             "delay": self.delay,
             "hysteresis": {"r": self.r_h.tolist(), "w": self.w_h.tolist()},
@@ -209,6 +213,7 @@ class AxisParams:
                 r_s=d["superposition"]["r"], w_s=d["superposition"]["w"],
                 r_k=cr["r"], lam=cr["lam"], w_k=cr["w"],
                 ts=d["ts"], offset=d.get("offset", 0.0), x0=d.get("x0", 0.0), delay=d.get("delay", 0),
+                y0=d.get("y0", 0.0),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelError(f"{where}: malformed axis parameters ({type(exc).__name__}: {exc})") from exc
@@ -216,7 +221,7 @@ class AxisParams:
     def vector(self) -> np.ndarray:
         return np.concatenate(
             [self.r_h, self.w_h, self.r_s, self.w_s, self.r_k, self.lam, self.w_k.ravel(),
-             [self.offset, self.x0, self.ts, self.delay]]
+             [self.offset, self.x0, self.ts, self.delay, self.y0]]
         )
 
 
@@ -274,9 +279,9 @@ class ModelSet:
             for s in sizes:
                 parts.append(vec[i : i + s])
                 i += s
-            offset, x0, ts, delay = vec[i : i + 4]
-            i += 4
-            ps.append(AxisParams(*parts[:6], w_k=parts[6], ts=ts, offset=offset, x0=x0, delay=int(delay)))
+            offset, x0, ts, delay, y0 = vec[i : i + 5]
+            i += 5
+            ps.append(AxisParams(*parts[:6], w_k=parts[6], ts=ts, offset=offset, x0=x0, delay=int(delay), y0=y0))
         if i != vec.size:
             raise ModelError(f"parameter vector has {vec.size} values, template needs {i}")
         return cls(template.axes, tuple(ps), version, template.meta)
@@ -336,5 +341,5 @@ class ModelSet:
             w_s = np.zeros(r_s.size)
             w_s[int(np.flatnonzero(r_s == 0)[0])] = g
             ps.append(AxisParams(gr.r_h, w_h, r_s, w_s, gr.r_k, gr.lam, np.zeros((gr.r_k.size, gr.lam.size)),
-                                 ts=gr.ts if ts is None else ts, x0=u0))
+                                 ts=gr.ts if ts is None else ts, x0=u0, y0=gr.y0))
         return cls(tuple(axes), tuple(ps), 0, {"kind": "linear"})
