@@ -1,0 +1,411 @@
+"""The daemon's YAML configuration: schema, validation with key paths and line numbers, defaults.
+
+Everything is checked before any hardware is touched (``pzctl config check FILE`` runs the same code).
+An error is a :class:`~pzctl.errors.ConfigError` naming the key path (``axes[1].v_max``), the bad value,
+what was expected and ``file:line`` (CLI exit status 2). Unknown keys are errors too: a typo never
+silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pzctl.errors import ConfigError
+
+MODES = ("open", "comp", "comp+dec")
+PACING = ("auto", "software", "hardware")
+
+
+# ---- YAML with line numbers -------------------------------------------------------------------------
+def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
+    """Parse YAML; return (data, {key path: 1-based line})."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{source}:{mark.line + 1}" if mark else source
+        raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
+    lines: dict[str, int] = {}
+    if node is None:
+        return {}, lines
+    loader = yaml.SafeLoader("")
+
+    def conv(n: yaml.Node, path: str) -> Any:
+        lines[path] = n.start_mark.line + 1
+        if isinstance(n, yaml.MappingNode):
+            out = {}
+            for k, v in n.value:
+                key = loader.construct_object(k, deep=True)
+                sub = f"{path}.{key}" if path else str(key)
+                lines[sub] = k.start_mark.line + 1
+                out[key] = conv(v, sub)
+                lines[sub] = k.start_mark.line + 1
+            return out
+        if isinstance(n, yaml.SequenceNode):
+            return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
+        return loader.construct_object(n, deep=True)
+
+    return conv(node, ""), lines
+
+
+# ---- the validated config ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AxisConfig:
+    name: str
+    v_min: float
+    v_max: float
+    u_center: float
+    gain_um_per_v: float
+    slew_v_per_s: float
+    safe_v: float
+    stroke_um: tuple[float, float]  # valid sensor range [µm, relative to the operating point]
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    source: str
+    base_dir: str
+    name: str
+    runtime_dir: str | None
+    axes: tuple[AxisConfig, ...]
+    rate_hz: float
+    pacing: str
+    spin_us: float
+    cpu: int | None
+    sched_fifo: bool
+    priority: int
+    max_consecutive_missed: int
+    max_driver_errors: int
+    transition_s: float
+    mode: str
+    decoupler: str | None
+    model_initial: str  # "linear" or a file path
+    model_options: dict[str, Any]
+    ident_enabled: bool
+    ident_options: dict[str, Any]
+    feed_period_s: float
+    approach_speed_um_s: float
+    driver_name: str
+    driver_options: dict[str, Any]
+    recorder_dir: str
+    recorder_chunk_s: float
+    watchdog_timeout_s: float
+    log_level: str
+    log_format: str
+    max_request_bytes: int
+    socket_mode: int
+    socket_group: str | None
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.axes)
+
+    @property
+    def n_axes(self) -> int:
+        return len(self.axes)
+
+    def resolve(self, p: str) -> str:
+        """A path from the config, relative to the config file's directory."""
+        return p if os.path.isabs(p) else os.path.normpath(os.path.join(self.base_dir, p))
+
+    def runtime_path(self) -> Path:
+        return Path(self.runtime_dir) if self.runtime_dir else default_runtime_dir()
+
+    def socket_path(self) -> Path:
+        return self.runtime_path() / f"{self.name}.sock"
+
+
+def default_runtime_dir() -> Path:
+    for var in ("PZCTL_RUNTIME_DIR", "RUNTIME_DIRECTORY"):
+        v = os.environ.get(var)
+        if v:
+            return Path(v.split(":")[0])
+    if os.geteuid() == 0:
+        return Path("/run/pzctl")
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg:
+        return Path(xdg) / "pzctl"
+    return Path(f"/tmp/pzctl-{os.getuid()}")
+
+
+class _V:
+    """Small validation helper carrying the file name and the line map."""
+
+    def __init__(self, source: str, lines: dict[str, int]):
+        self.source = source
+        self.lines = lines
+
+    def where(self, path: str) -> str:
+        p = path
+        while p and p not in self.lines:
+            p = p.rsplit(".", 1)[0] if "." in p else ""
+        line = self.lines.get(p)
+        return f"{self.source}:{line}" if line else self.source
+
+    def err(self, path: str, value: Any, expected: str) -> ConfigError:
+        return ConfigError(path, value, expected, self.where(path))
+
+    def section(self, d: Any, key: str, path: str, allowed: set[str], required: bool = False) -> dict:
+        sub = f"{path}.{key}" if path else key
+        if key not in d:
+            if required:
+                raise self.err(sub, None, "a mapping (section is required)")
+            return {}
+        v = d[key]
+        if v is None:
+            return {}
+        if not isinstance(v, dict):
+            raise self.err(sub, v, "a mapping")
+        self.no_unknown(v, sub, allowed)
+        return v
+
+    def no_unknown(self, d: dict, path: str, allowed: set[str]) -> None:
+        for k in d:
+            if k not in allowed:
+                sub = f"{path}.{k}" if path else str(k)
+                raise self.err(sub, d[k], "one of the known keys: " + ", ".join(sorted(allowed)))
+
+    def num(self, d: dict, key: str, path: str, default: Any = ..., lo: float | None = None,
+            hi: float | None = None, lo_open: bool = False, integer: bool = False,
+            allow_none: bool = False) -> Any:
+        sub = f"{path}.{key}" if path else key
+        if key not in d or (d[key] is None and not allow_none and default is not ...):
+            if default is ...:
+                raise self.err(sub, None, "a number (key is required)")
+            return default
+        v = d[key]
+        if v is None and allow_none:
+            return None
+        kind = "an integer" if integer else "a number"
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
+            raise self.err(sub, v, kind)
+        if not math.isfinite(v):
+            raise self.err(sub, v, f"a finite {kind[2:] if integer else 'number'}")
+        rng = ""
+        if lo is not None:
+            rng += f" {'>' if lo_open else '>='} {lo}"
+        if hi is not None:
+            rng += f"{' and' if rng else ''} <= {hi}"
+        if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+            raise self.err(sub, v, kind + rng)
+        return int(v) if integer else float(v)
+
+    def choice(self, d: dict, key: str, path: str, choices: tuple[str, ...], default: str) -> str:
+        sub = f"{path}.{key}" if path else key
+        v = d.get(key, default)
+        if v is None:
+            v = default
+        if v not in choices:
+            raise self.err(sub, v, "one of " + ", ".join(choices))
+        return v
+
+    def string(self, d: dict, key: str, path: str, default: Any = ..., allow_none: bool = False) -> Any:
+        sub = f"{path}.{key}" if path else key
+        if key not in d:
+            if default is ...:
+                raise self.err(sub, None, "a string (key is required)")
+            return default
+        v = d[key]
+        if v is None and allow_none:
+            return None
+        if not isinstance(v, str) or not v:
+            raise self.err(sub, v, "a non-empty string")
+        return v
+
+    def boolean(self, d: dict, key: str, path: str, default: bool) -> bool:
+        sub = f"{path}.{key}" if path else key
+        v = d.get(key, default)
+        if not isinstance(v, bool):
+            raise self.err(sub, v, "true or false")
+        return v
+
+
+TOP_KEYS = {"name", "runtime_dir", "loop", "axes", "control", "model", "ident", "reference", "driver",
+            "recorder", "supervisor", "log", "server"}
+AXIS_KEYS = {"name", "v_min", "v_max", "u_center", "gain_um_per_v", "slew_v_per_s", "safe_v", "stroke_um"}
+
+
+def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", base_dir: str = ".") -> DaemonConfig:
+    v = _V(source, lines)
+    if not isinstance(data, dict):
+        raise v.err("<top>", data, "a mapping with sections loop, axes, driver, ...")
+    v.no_unknown(data, "", TOP_KEYS)
+    name = v.string(data, "name", "", default="pzctl")
+    if not all(c.isalnum() or c in "-_." for c in name):
+        raise v.err("name", name, "letters, digits, '-', '_' or '.' (it names the socket file)")
+    runtime_dir = v.string(data, "runtime_dir", "", default=None, allow_none=True)
+
+    loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority",
+                                         "max_consecutive_missed", "max_driver_errors", "transition_s"})
+    rate = v.num(loop, "rate_hz", "loop", 5000.0, lo=1.0, hi=100_000.0)
+    pacing = v.choice(loop, "pacing", "loop", PACING, "auto")
+    spin_us = v.num(loop, "spin_us", "loop", 150.0, lo=0.0, hi=10_000.0)
+    ncpu = os.cpu_count() or 1
+    cpu = v.num(loop, "cpu", "loop", None, lo=0, hi=ncpu - 1, integer=True, allow_none=True)
+    sched_fifo = v.boolean(loop, "sched_fifo", "loop", False)
+    prio = v.num(loop, "priority", "loop", 50, lo=1, hi=99, integer=True)
+    max_missed = v.num(loop, "max_consecutive_missed", "loop", 50, lo=1, integer=True)
+    max_derr = v.num(loop, "max_driver_errors", "loop", 10, lo=1, integer=True)
+    transition_s = v.num(loop, "transition_s", "loop", 0.05, lo=0.0, hi=10.0)
+
+    if "axes" not in data or not isinstance(data["axes"], list) or not data["axes"]:
+        raise v.err("axes", data.get("axes"), "a non-empty list of axes (name, v_min, v_max, ...)")
+    if len(data["axes"]) > 3:
+        raise v.err("axes", len(data["axes"]), "at most 3 axes (x, y, z)")
+    axes = []
+    for i, a in enumerate(data["axes"]):
+        p = f"axes[{i}]"
+        if not isinstance(a, dict):
+            raise v.err(p, a, "a mapping with name, v_min, v_max, u_center, gain_um_per_v, ...")
+        v.no_unknown(a, p, AXIS_KEYS)
+        nm = v.string(a, "name", p)
+        if nm not in ("x", "y", "z") or nm in [b.name for b in axes]:
+            raise v.err(f"{p}.name", nm, "one of x, y, z, each at most once")
+        vmin = v.num(a, "v_min", p)
+        vmax = v.num(a, "v_max", p)
+        if vmax <= vmin:
+            raise v.err(f"{p}.v_max", vmax, f"a number > v_min ({vmin})")
+        uc = v.num(a, "u_center", p, (vmin + vmax) / 2, lo=vmin, hi=vmax)
+        gain = v.num(a, "gain_um_per_v", p, lo=0.0, lo_open=True)
+        slew = v.num(a, "slew_v_per_s", p, lo=0.0, lo_open=True)
+        safe = v.num(a, "safe_v", p, vmin if vmin <= 0 <= vmax else vmin, lo=vmin, hi=vmax)
+        if "stroke_um" in a:
+            s = a["stroke_um"]
+            if (not isinstance(s, list) or len(s) != 2
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in s)
+                    or not s[0] < s[1]):
+                raise v.err(f"{p}.stroke_um", s, "[low, high] in µm with low < high")
+            stroke = (float(s[0]), float(s[1]))
+        else:
+            span = gain * (vmax - vmin)
+            stroke = (gain * (vmin - uc) - 0.25 * span, gain * (vmax - uc) + 0.25 * span)
+        axes.append(AxisConfig(nm, vmin, vmax, uc, gain, slew, safe, stroke))
+
+    control = v.section(data, "control", "", {"mode", "decoupler"})
+    mode = v.choice(control, "mode", "control", MODES, "comp")
+    dec = v.string(control, "decoupler", "control", default=None, allow_none=True)
+    base = base_dir
+    if dec is not None and not os.path.isfile(dec if os.path.isabs(dec) else os.path.join(base, dec)):
+        raise v.err("control.decoupler", dec, "an existing decoupler YAML file (relative to the config)")
+    if mode == "comp+dec" and dec is None:
+        raise v.err("control.mode", mode, "open or comp, or set control.decoupler to a decoupler file "
+                    "(mode comp+dec needs one)")
+
+    model = v.section(data, "model", "", {"initial", "n_plays", "grid"})
+    initial = v.string(model, "initial", "model", default="linear")
+    if initial != "linear" and not os.path.isfile(initial if os.path.isabs(initial) else os.path.join(base, initial)):
+        raise v.err("model.initial", initial, "'linear' or an existing ModelSet YAML file")
+    model_opts = {k: val for k, val in model.items() if k != "initial"}
+    if "n_plays" in model_opts:
+        v.num(model, "n_plays", "model", lo=1, hi=100, integer=True)
+
+    ident = v.section(data, "ident", "", {"enabled", "n_k", "n_t", "delay", "feed_period_s", "options"})
+    ident_enabled = v.boolean(ident, "enabled", "ident", True)
+    ident_opts: dict[str, Any] = {}
+    for k in ("n_k", "n_t", "delay"):
+        if k in ident:
+            ident_opts[k] = v.num(ident, k, "ident", lo=0 if k == "delay" else 1, integer=True)
+    if "options" in ident:
+        if not isinstance(ident["options"], dict):
+            raise v.err("ident.options", ident["options"], "a mapping of extra OnlineIdentifier arguments")
+        ident_opts.update(ident["options"])
+    feed = v.num(ident, "feed_period_s", "ident", 0.01, lo=0.001, hi=10.0)
+
+    ref = v.section(data, "reference", "", {"approach_speed_um_s"})
+    approach = v.num(ref, "approach_speed_um_s", "reference", 200.0, lo=0.0, lo_open=True)
+
+    drv = v.section(data, "driver", "", {"name", "options"}, required=True)
+    dname = v.string(drv, "name", "driver")
+    dopts = drv.get("options") or {}
+    if not isinstance(dopts, dict):
+        raise v.err("driver.options", dopts, "a mapping of driver options")
+
+    rec = v.section(data, "recorder", "", {"dir", "chunk_s"})
+    rdir = v.string(rec, "dir", "recorder", default=".")
+    chunk = v.num(rec, "chunk_s", "recorder", 0.25, lo=0.01, hi=60.0)
+
+    sup = v.section(data, "supervisor", "", {"watchdog_timeout_s"})
+    wdt = v.num(sup, "watchdog_timeout_s", "supervisor", 2.0, lo=0.05, hi=600.0)
+
+    log = v.section(data, "log", "", {"level", "format"})
+    level = v.choice(log, "level", "log", ("debug", "info", "warning", "error"), "info")
+    fmt = v.choice(log, "format", "log", ("auto", "json", "console"), "auto")
+
+    srv = v.section(data, "server", "", {"max_request_bytes", "socket_mode", "group"})
+    maxreq = v.num(srv, "max_request_bytes", "server", 65536, lo=256, hi=16 * 2**20, integer=True)
+    smode = srv.get("socket_mode", 0o660)
+    if isinstance(smode, str):
+        try:
+            smode = int(smode, 8)
+        except ValueError:
+            raise v.err("server.socket_mode", smode, "an octal mode such as '0660'") from None
+    if isinstance(smode, bool) or not isinstance(smode, int) or not 0 <= smode <= 0o777:
+        raise v.err("server.socket_mode", smode, "an octal mode such as '0660'")
+    group = v.string(srv, "group", "server", default=None, allow_none=True)
+
+    return DaemonConfig(
+        source=source, base_dir=base, name=name, runtime_dir=runtime_dir, axes=tuple(axes), rate_hz=rate,
+        pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio,
+        max_consecutive_missed=max_missed, max_driver_errors=max_derr, transition_s=transition_s, mode=mode,
+        decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
+        ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
+        driver_options=dict(dopts), recorder_dir=rdir, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
+        log_level=level, log_format=fmt, max_request_bytes=maxreq, socket_mode=smode, socket_group=group,
+        raw=data,
+    )
+
+
+def load_config(path: str | os.PathLike, check_driver: bool = True) -> DaemonConfig:
+    """Read, parse and validate a daemon config; with ``check_driver`` also the driver's own options."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"a readable config file ({exc.strerror})") from None
+    data, lines = load_yaml_lines(text, str(path))
+    cfg = parse_config(data, lines, str(path), str(path.resolve().parent))
+    if check_driver:
+        check_driver_options(cfg, lines)
+    return cfg
+
+
+def find_driver_class(name: str):
+    """A driver class by entry-point name (group ``pzctl.drivers``) or, for drivers that are not
+    packaged (lab scripts, tests), by ``module:Class``."""
+    from pzctl.hw.base import Driver, load_driver
+
+    if ":" in name:
+        import importlib
+
+        mod, _, attr = name.partition(":")
+        try:
+            cls = getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError("driver.name", name, f"an importable module:Class ({exc})") from None
+        if not (isinstance(cls, type) and issubclass(cls, Driver)):
+            raise ConfigError("driver.name", name, "a pzctl.hw.Driver subclass")
+        return cls
+    return load_driver(name)
+
+
+def check_driver_options(cfg: DaemonConfig, lines: dict[str, int] | None = None) -> None:
+    v = _V(cfg.source, lines or {})
+    try:
+        cls = find_driver_class(cfg.driver_name)
+    except ConfigError as exc:
+        raise ConfigError(exc.path, exc.value, exc.expected, v.where("driver.name")) from None
+    except ImportError as exc:
+        raise v.err("driver.name", cfg.driver_name, f"an importable driver ({exc})") from None
+    try:
+        cls.check_options(cfg.driver_options, "driver.options", cfg.n_axes)
+    except ConfigError as exc:
+        if exc.where:
+            raise
+        raise ConfigError(exc.path, exc.value, exc.expected, v.where(exc.path)) from None

@@ -1,0 +1,715 @@
+"""The real-time loop: one process, one thread, one tick per sample.
+
+Per tick (:meth:`Loop.run`, the only real-time code in pzctl)::
+
+    pace (software: sleep to deadline − spin, spin; hardware: driver.read blocks)
+    read → check sensor (NaN / stroke) → reference → decoupler → compensator
+    → bumpless mode blend → safe-state override → limits (range, slew) → write
+    → compensator.commit(applied) → sample row into the shared ring → counters, heartbeat
+
+No logging, no locks, no array allocation in the tick (all buffers are preallocated; the sample row's
+r/u/y parts *are* the working arrays). Everything else happens in the tick's idle time ("housekeeping",
+one small task per tick, only when enough time is left before the next deadline): picking up new
+weights (a prepared swap, ~10 µs), publishing the status snapshot, polling the command pipe, checking
+the supervisor's heartbeat.
+
+Faults latch with a cause: sensor NaN/out of stroke, driver fault, too many driver errors or
+consecutive missed ticks, lost supervisor heartbeat, non-finite compensator output. On a fault the
+outputs ramp to the safe value at the slew limit; rows keep going into the ring, so the recorder keeps
+everything up to (and after) the fault.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+
+import numpy as np
+
+from pzctl.daemon import reference as refs
+from pzctl.daemon.pacer import freeze_gc, setup_realtime
+
+# ---- states, modes, faults (codes shared with the supervisor) -------------------------------------------
+ST_STARTING, ST_RUNNING, ST_FAULT, ST_STOPPING, ST_STOPPED = 0, 1, 2, 3, 4
+STATE_NAMES = {ST_STARTING: "starting", ST_RUNNING: "running", ST_FAULT: "fault", ST_STOPPING: "stopping",
+               ST_STOPPED: "stopped"}
+MODE_OPEN, MODE_COMP, MODE_COMPDEC = 0, 1, 2
+MODE_NAMES = {MODE_OPEN: "open", MODE_COMP: "comp", MODE_COMPDEC: "comp+dec"}
+MODE_CODES = {v: k for k, v in MODE_NAMES.items()}
+F_NONE, F_SENSOR_NAN, F_SENSOR_RANGE, F_DRIVER, F_DRIVER_ERRORS, F_MISSED, F_WATCHDOG, F_OUTPUT = range(8)
+FAULT_NAMES = {F_NONE: None, F_SENSOR_NAN: "sensor value is NaN", F_SENSOR_RANGE: "sensor value outside stroke",
+               F_DRIVER: "driver fault", F_DRIVER_ERRORS: "too many consecutive driver errors",
+               F_MISSED: "too many consecutive missed ticks", F_WATCHDOG: "watchdog lost (supervisor silent)",
+               F_OUTPUT: "non-finite controller output"}
+
+# ---- ring row layout: 6 fixed columns then r, u, y per axis ----------------------------------------------
+ROW_T, ROW_K, ROW_LATE, ROW_COMPUTE, ROW_STATE, ROW_FLAGS = range(6)
+ROW_FIXED = 6
+
+
+def row_width(n: int) -> int:
+    return ROW_FIXED + 3 * n
+
+
+# ---- status snapshot layout (loop → supervisor, SeqBuffer) ---------------------------------------------
+STATUS_SCALARS = (
+    "t_mono", "ticks", "missed", "miss_events", "driver_errors", "driver_errors_total", "state", "fault",
+    "fault_axis", "fault_value", "mode", "mode_target", "ref_kind", "weights_version", "swaps", "t_swap",
+    "swap_latency_s", "swap_solve_s", "swap_install_us", "hk_forced", "rate_hz", "paced", "k", "adapting",
+    "t_start", "safe_reached",
+)
+S = {name: i for i, name in enumerate(STATUS_SCALARS)}
+
+
+def status_size(n: int) -> int:
+    return len(STATUS_SCALARS) + 4 * n  # + y, r, u, e
+
+
+class Loop:
+    """The loop process's state; :meth:`run` is the tick."""
+
+    def __init__(self, cfg, driver, comp, decoupler, ring, status, weights, beats, conn,
+                 prepared=None, model_plumbing=None, clock=time.monotonic_ns):
+        self.cfg = cfg
+        self.driver = driver
+        self.comp = comp
+        self.dec = decoupler
+        self.ring = ring
+        self.status = status
+        self.weights = weights
+        self.beats = beats  # Counters: [0] supervisor heartbeat (monotonic ns), [1] loop heartbeat (tick)
+        self.conn = conn
+        self.prepared = prepared
+        self.plumb = model_plumbing
+        self.clock = clock
+        n = cfg.n_axes
+        self.n = n
+        self.period_ns = round(1e9 / cfg.rate_hz)
+        self.ts = self.period_ns * 1e-9
+        self.spin_ns = int(cfg.spin_us * 1000)
+        ax = cfg.axes
+        self.vmin = np.array([a.v_min for a in ax])
+        self.vmax = np.array([a.v_max for a in ax])
+        self.dv = np.array([a.slew_v_per_s for a in ax]) * self.ts
+        self.safe = np.array([a.safe_v for a in ax])
+        self.ucenter = np.array([a.u_center for a in ax])
+        self.inv_gain = 1.0 / np.array([a.gain_um_per_v for a in ax])
+        self.ylo = [a.stroke_um[0] for a in ax]
+        self.yhi = [a.stroke_um[1] for a in ax]
+        # the sample row: r, u, y are views into it (so pushing the row is one copy)
+        self.row = np.zeros(row_width(n))
+        self.r = self.row[ROW_FIXED : ROW_FIXED + n]
+        self.u = self.row[ROW_FIXED + n : ROW_FIXED + 2 * n]
+        self.y = self.row[ROW_FIXED + 2 * n : ROW_FIXED + 3 * n]
+        # work buffers
+        self.e = np.zeros(n)
+        self.vd = np.zeros(n)
+        self.yd = np.zeros(n)
+        self.uc = np.zeros(n)
+        self.ul = np.zeros(n)
+        self.uprev = self.safe.copy()
+        self.slo = np.zeros(n)
+        self.shi = np.zeros(n)
+        self.stat = np.zeros(status_size(n))
+        self.wbuf = np.zeros(weights.n) if weights is not None else None
+        # reference
+        self.src = refs.Hold(np.zeros(n))
+        self.src_t0 = 0.0
+        # mode: weights of the compensated path (vs. linear open loop) and of the decoupler correction
+        self.mode = MODE_CODES[cfg.mode]
+        self.w_comp = 0.0 if self.mode == MODE_OPEN else 1.0
+        self.w_dec = 1.0 if self.mode == MODE_COMPDEC else 0.0
+        self.dw = 1.0 / max(1.0, cfg.transition_s / self.ts)
+        # counters
+        self.state = ST_STARTING
+        self.fault = F_NONE
+        self.fault_axis = -1
+        self.fault_value = 0.0
+        self.fault_detail = ""
+        self.ticks = 0
+        self.k = 0
+        self.missed = 0
+        self.miss_events = 0
+        self.consec_missed = 0
+        self.derr = 0
+        self.derr_total = 0
+        self.driver_dead = False
+        self.weights_version = 0
+        self.swaps = 0
+        self.t_swap = 0.0
+        self.swap_latency = math.nan
+        self.swap_solve = math.nan
+        self.swap_install_us = math.nan
+        self.pending_swap = False
+        self.pending_t_db = 0.0
+        self.hk_forced = 0
+        self.adapting = 1.0 if cfg.ident_enabled else 0.0
+        self.stop_requested = False
+        self.exit_when_safe = False
+        self.safe_reached = False
+        self.t_start = 0.0
+        self.sup_beat_last = -1
+        self.sup_beat_t = 0
+        self.wd_ns = int(cfg.watchdog_timeout_s * 1e9)
+        self.hk_margin_ns = min(self.period_ns // 2, 40_000)
+        self.hk_every_ns = 100_000_000  # force housekeeping at least this often
+        self.events: list[dict] = []
+
+    # ---- faults (called from the tick: only sets fields; the report goes out in housekeeping) --------
+    def _latch(self, code: int, axis: int = -1, value: float = 0.0) -> None:
+        if self.fault == F_NONE:
+            self.fault = code
+            self.fault_axis = axis
+            self.fault_value = value
+            self.state = ST_FAULT
+            self.safe_reached = False
+
+    # ---- the tick -------------------------------------------------------------------------------------
+    def run(self) -> int:
+        from pzctl.hw.base import DriverError, DriverFault
+
+        drv = self.driver
+        read, write = drv.read, drv.write
+        paced = bool(getattr(drv, "paced", False)) and self.cfg.pacing != "software"
+        comp = self.comp
+        dec = self.dec
+        ring_push = self.ring.push
+        row = self.row
+        r, u, y, e, vd, yd, uc, ul = self.r, self.u, self.y, self.e, self.vd, self.yd, self.uc, self.ul
+        uprev, slo, shi = self.uprev, self.slo, self.shi
+        vmin, vmax, dv, safe, ucenter, inv_gain = self.vmin, self.vmax, self.dv, self.safe, self.ucenter, \
+            self.inv_gain
+        ylo, yhi = self.ylo, self.yhi
+        axes_range = range(self.n)
+        clock = self.clock
+        period = self.period_ns
+        spin = self.spin_ns
+        sleep = time.sleep
+        ts = self.ts
+        max_missed = self.cfg.max_consecutive_missed
+        max_derr = self.cfg.max_driver_errors
+        beats = self.beats.cells
+        np_subtract, np_add, np_multiply, np_fmax, np_fmin, np_copyto = (
+            np.subtract, np.add, np.multiply, np.fmax, np.fmin, np.copyto)
+        hk_margin = self.hk_margin_ns
+        hk_every = self.hk_every_ns
+        housekeeping = self.housekeeping
+
+        t0 = clock()
+        self.t_start = t0 * 1e-9
+        self.sup_beat_t = t0
+        deadline = t0 + period
+        k = 0
+        last_hk = t0
+        self.state = ST_RUNNING
+        np_copyto(u, uprev)
+
+        while True:
+            # ---- pace ----
+            if not paced:
+                now = clock()
+                early = deadline - spin - now
+                if early > 0:
+                    sleep(early * 1e-9)
+                    now = clock()
+                while now < deadline:
+                    now = clock()
+            ok_read = True
+            if not self.driver_dead:
+                try:
+                    read(y)
+                except DriverFault:
+                    ok_read = False
+                    self._latch(F_DRIVER)
+                    self.driver_dead = True
+                except DriverError:
+                    ok_read = False
+                    self.derr += 1
+                    self.derr_total += 1
+                    if self.derr >= max_derr:
+                        self._latch(F_DRIVER_ERRORS)
+                else:
+                    self.derr = 0
+            else:
+                ok_read = False
+            if paced:
+                now = clock()
+            late = now - deadline
+            if late >= period:
+                skip = late // period
+                self.missed += skip
+                self.miss_events += 1
+                k += skip
+                deadline += skip * period
+                late -= skip * period
+                self.consec_missed += skip
+                if self.consec_missed >= max_missed:
+                    self._latch(F_MISSED, -1, float(self.consec_missed))
+            else:
+                self.consec_missed = 0
+
+            # ---- sensor check ----
+            if ok_read:
+                for i in axes_range:
+                    v = y[i]
+                    if not (ylo[i] <= v <= yhi[i]):
+                        self._latch(F_SENSOR_NAN if v != v else F_SENSOR_RANGE, i, float(v))
+                        break
+            elif self.driver_dead:
+                y.fill(math.nan)
+
+            # ---- reference, decoupler, compensator ----
+            t = k * ts
+            self.src.value(t - self.src_t0, r)
+            wd = self.w_dec
+            if dec is not None and wd > 0.0 and ok_read:
+                np_subtract(r, y, out=e)
+                dec.step(e, vd)
+                np_multiply(vd, wd, out=vd)
+                np_add(r, vd, out=yd)
+            else:
+                np_copyto(yd, r)
+            comp.step(yd, uc)
+            wc = self.w_comp
+            if wc < 1.0:
+                np_multiply(r, inv_gain, out=ul)
+                np_add(ul, ucenter, out=ul)
+                np_multiply(ul, 1.0 - wc, out=ul)
+                np_multiply(uc, wc, out=u)
+                np_add(u, ul, out=u)
+            else:
+                np_copyto(u, uc)
+            if self.state != ST_RUNNING:
+                np_copyto(u, safe)  # fault or stop: head for the safe value (at the slew limit below)
+            # ---- limits: range, then slew (fmax/fmin map NaN to the bound, so NaN never reaches the amp)
+            np_fmax(u, vmin, out=u)
+            np_fmin(u, vmax, out=u)
+            np_subtract(uprev, dv, out=slo)
+            np_add(uprev, dv, out=shi)
+            np_fmax(u, slo, out=u)
+            np_fmin(u, shi, out=u)
+            # ---- write ----
+            if not self.driver_dead:
+                try:
+                    write(u)
+                except DriverFault:
+                    self._latch(F_DRIVER)
+                    self.driver_dead = True
+                except DriverError:
+                    self.derr += 1
+                    self.derr_total += 1
+                    if self.derr >= max_derr:
+                        self._latch(F_DRIVER_ERRORS)
+            comp.commit(u)
+            np_copyto(uprev, u)
+            # ---- sample to the ring (recorder + identification), counters ----
+            t_done = clock()
+            row[0] = t
+            row[1] = k
+            row[2] = late * 1e-3
+            row[3] = (t_done - now) * 1e-3
+            row[4] = self.state
+            row[5] = self.mode + (8.0 if self.fault else 0.0)
+            ring_push(row)
+            self.ticks += 1
+            beats[1] = k
+            # ---- mode blend ramps (bumpless mode switches) ----
+            if self.mode == MODE_OPEN:
+                if wc > 0.0:
+                    self.w_comp = max(0.0, wc - self.dw)
+            elif wc < 1.0:
+                self.w_comp = min(1.0, wc + self.dw)
+            if self.mode == MODE_COMPDEC:
+                if wd < 1.0:
+                    if wd == 0.0 and dec is not None:
+                        dec.reset()
+                    self.w_dec = min(1.0, wd + self.dw)
+            elif wd > 0.0:
+                self.w_dec = max(0.0, wd - self.dw)
+            k += 1
+            deadline += period
+            # ---- idle time: one housekeeping task if there is room before the next deadline ----
+            if deadline - t_done > hk_margin or t_done - last_hk > hk_every:
+                if deadline - t_done <= hk_margin:
+                    self.hk_forced += 1
+                self.k = k
+                if housekeeping(t_done, deadline):
+                    return 0
+                last_hk = t_done
+                if self.pending_swap:
+                    # installed now (between ticks); in use from the next tick on
+                    self.pending_swap = False
+                    self.swap_latency = max(deadline, clock()) * 1e-9 - self.pending_t_db
+
+    # ---- idle-time work (not real time, but short: one task per call) ---------------------------------
+    _hk_i = 0
+
+    def housekeeping(self, now_ns: int, deadline_ns: int) -> bool:
+        """One task per call, round robin. Returns True when the loop must exit."""
+        self._hk_i = (self._hk_i + 1) & 3
+        i = self._hk_i
+        if i == 0:
+            self._hk_weights(now_ns)
+        elif i == 1:
+            self._hk_status(now_ns)
+        elif i == 2:
+            self._hk_commands()
+        else:
+            self._hk_watchdog(now_ns)
+        if self.state in (ST_FAULT, ST_STOPPING) and not self.safe_reached:
+            if self.driver_dead or bool(np.all(np.abs(self.uprev - self.safe) <= 1e-12)):
+                self.safe_reached = True
+                if self.state == ST_FAULT:
+                    self._on_fault_safe()
+        if self.state == ST_FAULT and self.fault and not getattr(self, "_fault_reported", False):
+            self._fault_reported = True
+            self._event({"event": "fault", "cause": self.fault_text(), "code": self.fault})
+        if self.state == ST_STOPPING and self.safe_reached:
+            return True
+        if self.exit_when_safe and self.safe_reached:
+            return True
+        if self.stop_requested and self.state != ST_STOPPING:
+            self.state = ST_STOPPING
+            self.safe_reached = False
+        return False
+
+    def fault_text(self) -> str | None:
+        if not self.fault:
+            return None
+        txt = FAULT_NAMES[self.fault]
+        if self.fault in (F_SENSOR_NAN, F_SENSOR_RANGE) and self.fault_axis >= 0:
+            a = self.cfg.axes[self.fault_axis]
+            txt += f" on axis {a.name}: {self.fault_value:g} µm (stroke {a.stroke_um[0]:g}..{a.stroke_um[1]:g})"
+        elif self.fault == F_MISSED:
+            txt += f" ({int(self.fault_value)} in a row, limit {self.cfg.max_consecutive_missed})"
+        elif self.fault == F_DRIVER and getattr(self.driver, "fault_reason", None):
+            txt += f": {self.driver.fault_reason}"
+        if self.fault_detail:
+            txt += f": {self.fault_detail}"
+        return txt
+
+    def _on_fault_safe(self) -> None:
+        if self.driver_dead:
+            try:
+                from pzctl.hw.base import DriverState
+
+                if self.driver.state is not DriverState.FAULT:
+                    self.driver.fault(self.fault_text() or "fault")
+            except Exception:
+                pass
+
+    def _hk_weights(self, now_ns: int) -> None:
+        wb = self.weights
+        if wb is None or not wb.changed():
+            return
+        buf = self.wbuf
+        if not wb.try_read(buf):
+            return
+        t_a = self.clock()
+        version = int(buf[0])
+        try:
+            if self.prepared is not None:
+                self.prepared.install()
+            else:  # slow path: build the model here (may cost a tick)
+                from pzctl.daemon.model import unpack_model
+
+                self.comp.swap(unpack_model(self.plumb, buf))
+        except Exception as exc:
+            self._event({"event": "swap_failed", "version": version, "error": f"{type(exc).__name__}: {exc}"})
+            return
+        self.swap_install_us = (self.clock() - t_a) * 1e-3
+        self.weights_version = version
+        self.swaps += 1
+        self.t_swap = t_a * 1e-9
+        self.swap_solve = float(buf[2])
+        self.pending_swap = True
+        self.pending_t_db = float(buf[1])
+
+    def _hk_status(self, now_ns: int) -> None:
+        s = self.stat
+        s[0] = now_ns * 1e-9
+        s[1] = self.ticks
+        s[2] = self.missed
+        s[3] = self.miss_events
+        s[4] = self.derr
+        s[5] = self.derr_total
+        s[6] = self.state
+        s[7] = self.fault
+        s[8] = self.fault_axis
+        s[9] = self.fault_value
+        s[10] = self.mode
+        s[11] = self.w_comp + self.w_dec
+        s[12] = getattr(self.src, "kind", 0)
+        s[13] = self.weights_version
+        s[14] = self.swaps
+        s[15] = self.t_swap
+        s[16] = self.swap_latency
+        s[17] = self.swap_solve
+        s[18] = self.swap_install_us
+        s[19] = self.hk_forced
+        s[20] = self.cfg.rate_hz
+        s[21] = 1.0 if getattr(self.driver, "paced", False) else 0.0
+        s[22] = self.k
+        s[23] = self.adapting
+        s[24] = self.t_start
+        s[25] = 1.0 if self.safe_reached else 0.0
+        n = self.n
+        b = len(STATUS_SCALARS)
+        s[b : b + n] = self.y
+        s[b + n : b + 2 * n] = self.r
+        s[b + 2 * n : b + 3 * n] = self.u
+        np.subtract(self.r, self.y, out=s[b + 3 * n : b + 4 * n])
+        self.status.publish(s)
+
+    def _hk_watchdog(self, now_ns: int) -> None:
+        beat = int(self.beats.cells[0])
+        if beat != self.sup_beat_last:
+            self.sup_beat_last = beat
+            self.sup_beat_t = now_ns
+        elif now_ns - self.sup_beat_t > self.wd_ns and self.state == ST_RUNNING:
+            self._latch(F_WATCHDOG)
+        if self.fault == F_WATCHDOG and self.safe_reached and os.getppid() != self._ppid:
+            self.exit_when_safe = True  # orphaned: the supervisor is gone for good
+
+    _ppid = os.getppid()
+
+    def _event(self, msg: dict) -> None:
+        try:
+            self.conn.send(msg)
+        except (OSError, ValueError, BrokenPipeError):
+            pass
+
+    # ---- commands (from the supervisor, over a pipe, handled in idle time) ----------------------------
+    def _hk_commands(self) -> None:
+        conn = self.conn
+        try:
+            if not conn.poll():
+                return
+            msg = conn.recv()
+        except (EOFError, OSError):
+            self.stop_requested = True
+            return
+        try:
+            reply = self.command(msg)
+        except Exception as exc:
+            reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        reply["id"] = msg.get("id") if isinstance(msg, dict) else None
+        self._event(reply)
+
+    def command(self, msg: dict) -> dict:
+        op = msg.get("op")
+        now_t = self.k * self.ts
+        if op == "ping":
+            return {"ok": True}
+        if op == "stop":
+            self.stop_requested = True
+            return {"ok": True, "state": "stopping"}
+        if op == "mode":
+            m = msg.get("mode")
+            if m not in MODE_CODES:
+                return {"ok": False, "error": f"unknown mode {m!r}; expected open, comp or comp+dec"}
+            if m == "comp+dec" and self.dec is None:
+                return {"ok": False, "error": "mode comp+dec needs a decoupler: set control.decoupler in the config"}
+            self.mode = MODE_CODES[m]
+            return {"ok": True, "mode": m}
+        if op == "adapt":
+            self.adapting = 1.0 if msg.get("on") else 0.0
+            return {"ok": True}
+        if op in ("hold", "move", "track"):
+            if self.state != ST_RUNNING:
+                return {"ok": False, "error": f"loop is {STATE_NAMES[self.state]}"
+                        + (f" ({self.fault_text()}); run pzctl reset" if self.fault else "")}
+            cur = self.r.copy()
+            if op == "hold":
+                src = refs.Hold(cur)
+            elif op == "move":
+                tgt = np.asarray(msg["target"], dtype=float)
+                if tgt.shape != (self.n,) or not np.isfinite(tgt).all():
+                    return {"ok": False, "error": f"move needs {self.n} finite coordinates"}
+                for i, a in enumerate(self.cfg.axes):
+                    lo = a.gain_um_per_v * (a.v_min - a.u_center)
+                    hi = a.gain_um_per_v * (a.v_max - a.u_center)
+                    if not lo <= tgt[i] <= hi:
+                        return {"ok": False, "error": f"axis {a.name}: {tgt[i]:g} µm outside {lo:g}..{hi:g}"}
+                src = refs.Ramp(cur, tgt, float(msg.get("speed") or self.cfg.approach_speed_um_s))
+            else:
+                src = refs.approach(cur, msg["source"], self.cfg.approach_speed_um_s)
+            self.src = src
+            self.src_t0 = now_t + self.ts  # starts at the next tick
+            return {"ok": True, "reference": src.name, "duration_s": src.duration}
+        if op == "reset":
+            return self._reset()
+        return {"ok": False, "error": f"unknown loop command {op!r}"}
+
+    def _reset(self) -> dict:
+        if self.state != ST_FAULT:
+            return {"ok": True, "note": "no fault to clear"}
+        if not self.safe_reached:
+            return {"ok": False, "error": "still ramping to the safe value; try again"}
+        from pzctl.hw.base import DriverState
+
+        drv = self.driver
+        if self.driver_dead or drv.state is DriverState.FAULT:
+            drv.reset()
+            drv.configure(self._spec)
+            drv.activate()
+            self.driver_dead = False
+        # the cause must be gone: read once and check
+        drv.read(self.y)
+        for i, a in enumerate(self.cfg.axes):
+            v = float(self.y[i])
+            if not (a.stroke_um[0] <= v <= a.stroke_um[1]):
+                return {"ok": False, "error": f"axis {a.name}: sensor still reads {v:g} µm"}
+        self.fault = F_NONE
+        self.fault_detail = ""
+        self._fault_reported = False
+        self.consec_missed = 0
+        self.derr = 0
+        self.sup_beat_t = self.clock()
+        self.src = refs.Hold(np.clip(self.y, [a.gain_um_per_v * (a.v_min - a.u_center) for a in self.cfg.axes],
+                                     [a.gain_um_per_v * (a.v_max - a.u_center) for a in self.cfg.axes]))
+        self.src_t0 = 0.0
+        self.state = ST_RUNNING
+        self.safe_reached = False
+        return {"ok": True, "state": "running"}
+
+    _spec = None
+
+
+# ---- the loop process's entry point -----------------------------------------------------------------------
+def driver_spec(cfg):
+    from pzctl.hw.base import DriverSpec
+
+    return DriverSpec(
+        axes=cfg.axis_names, rate_hz=cfg.rate_hz, v_min=tuple(a.v_min for a in cfg.axes),
+        v_max=tuple(a.v_max for a in cfg.axes), safe_volts=tuple(a.safe_v for a in cfg.axes),
+        options=resolve_driver_options(cfg), config_path="driver.options",
+    )
+
+
+def resolve_driver_options(cfg) -> dict:
+    """Driver options with relative file paths made relative to the config file's directory."""
+    out = {}
+    for key, v in cfg.driver_options.items():
+        if isinstance(v, str) and (v.endswith((".yaml", ".yml", ".csv", ".json"))) and not os.path.isabs(v):
+            cand = cfg.resolve(v)
+            out[key] = cand if os.path.exists(cand) else v
+        else:
+            out[key] = v
+    return out
+
+
+def load_decoupler(cfg):
+    if cfg.decoupler is None:
+        return None
+    import pzctl.control as control
+
+    path = cfg.resolve(cfg.decoupler)
+    for name in ("load_decoupler", "load", "from_yaml"):
+        fn = getattr(control, name, None)
+        if fn is not None:
+            try:
+                return fn(path, axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
+            except TypeError:
+                return fn(path)
+    raise RuntimeError("pzctl.control has no decoupler loader (load_decoupler(path)) yet")
+
+
+def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
+    """Entry point of the loop process (spawned by the supervisor)."""
+    from pzctl.daemon.logs import configure_logging, get_logger
+    from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides; Ctrl-C reaches it too
+    configure_logging(cfg.log_level, cfg.log_format)
+    log = get_logger("pzctl.loop")
+    n = cfg.n_axes
+    ring = SampleRing(shm_names["ring_capacity"], row_width(n), name=shm_names["ring"])
+    status = SeqBuffer(status_size(n), name=shm_names["status"])
+    beats = Counters(4, name=shm_names["beats"])
+    weights = SeqBuffer(shm_names["weights_n"], name=shm_names["weights"]) if shm_names.get("weights") else None
+    drv = None
+    try:
+        from pzctl.daemon.model import build_initial
+        from pzctl.daemon.swap import PreparedSwap
+        from pzctl.mpi.compensator import Compensator
+
+        plumb = build_initial(cfg)
+        comp = Compensator(plumb.model)
+        dec = load_decoupler(cfg)
+        if driver_factory is not None:
+            drv = driver_factory()
+        else:
+            from pzctl.daemon.config import find_driver_class
+
+            drv = find_driver_class(cfg.driver_name)()
+        spec = driver_spec(cfg)
+        drv.configure(spec)
+        info = drv.activate()
+        loop = Loop(cfg, drv, comp, dec, ring, status, weights, beats, conn, model_plumbing=plumb)
+        if weights is not None and plumb.n_prepared:
+            from pzctl.daemon.model import W_HDR
+
+            loop.prepared = PreparedSwap(comp, loop.wbuf[W_HDR + plumb.n_model :])
+        loop._spec = spec
+    except Exception as exc:
+        log.error("loop start failed", error=f"{type(exc).__name__}: {exc}")
+        with _suppress():
+            conn.send({"event": "start_failed", "error": f"{type(exc).__name__}: {exc}"})
+        if drv is not None:
+            with _suppress():
+                drv.shutdown()
+        return 1
+
+    stop = {"flag": False}
+
+    def on_term(signum, frame):  # SIGTERM straight to the loop (systemd's KillMode=control-group)
+        loop.stop_requested = True
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    rt = setup_realtime(cfg.cpu, cfg.sched_fifo, cfg.priority)
+    log.info("loop ready", driver=cfg.driver_name, identity=getattr(info, "identity", "?"),
+             paced=bool(getattr(drv, "paced", False)), rate_hz=cfg.rate_hz, realtime=rt)
+    conn.send({"event": "ready", "identity": getattr(info, "identity", "?"), "paced": bool(drv.paced),
+               "realtime": rt, "pid": os.getpid()})
+    loop._hk_status(time.monotonic_ns())
+    freeze_gc()
+    try:
+        rc = loop.run()
+    except Exception as exc:
+        import gc
+
+        gc.enable()
+        with _suppress():
+            drv.fault(f"loop crashed: {type(exc).__name__}: {exc}")
+        with _suppress():
+            conn.send({"event": "crashed", "error": f"{type(exc).__name__}: {exc}"})
+        log.error("loop crashed", error=f"{type(exc).__name__}: {exc}")
+        rc = 1
+    import gc
+
+    gc.enable()
+    loop.state = ST_STOPPED
+    loop._hk_status(time.monotonic_ns())
+    with _suppress():
+        drv.deactivate()
+    with _suppress():
+        drv.shutdown()
+    with _suppress():
+        conn.send({"event": "stopped", "fault": loop.fault_text()})
+    log.info("loop stopped", ticks=loop.ticks, missed=loop.missed)
+    for b in (ring, status, beats, weights):
+        if b is not None:
+            b.close()
+    return rc
+
+
+class _suppress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return True

@@ -1,0 +1,128 @@
+"""The recorder: every loop sample (time, reference, commanded voltage, measured position per axis) to a
+file, in chunks.
+
+File format (``.csv``, the shared format of ``pzctl.data``)::
+
+    # pzctl recording v1
+    # started: 2026-12-13T08:00:00Z  rate_hz: 5000  axes: x,y,z  config: /etc/pzctl/pzctl.yaml
+    t,r_x,r_y,r_z,u_x,u_y,u_z,y_x,y_y,y_z,k,late_us,state,flags
+    0,...
+
+t [s] is the nominal sample time since the recording started (tick index × period, so skipped ticks show
+as gaps in t and in k); r [µm] reference, u [V] commanded amplifier input after limits, y [µm] measured;
+k the loop's tick index, late_us the tick's lateness, state the loop state (1 running, 2 fault,
+3 stopping), flags = mode (0 open, 1 comp, 2 comp+dec) + 8 when a fault is latched. ``pzctl.data.read_csv``
+reads it (extra columns are ignored; use ``resample=True`` if ticks were skipped).
+
+Rows are written in chunks (``recorder.chunk_s``), each chunk with one ``write(2)`` of whole lines on an
+unbuffered file, so a daemon killed with SIGKILL leaves a file that is readable up to the last chunk.
+A ``.npy``-free binary alternative is ``.f64``: the same header lines (as ``#`` comments, terminated by a
+line ``# end``), then little-endian float64 rows of the same columns, also chunked.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import os
+import time
+
+import numpy as np
+
+from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
+
+
+class Recorder:
+    def __init__(self, path: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
+                 config_source: str = ""):
+        self.path = str(path)
+        self.axes = axes
+        n = len(axes)
+        self.n = n
+        self.binary = self.path.endswith(".f64")
+        self.chunk_rows = max(1, int(chunk_s * rate_hz))
+        self.columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
+                        + ["k", "late_us", "state", "flags"])
+        # ring row -> file column order
+        self.src_cols = ([ROW_T] + list(range(ROW_FIXED, ROW_FIXED + 3 * n)) + [ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS])
+        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+        self.rows = 0
+        self.t0: float | None = None
+        self.pending: list[np.ndarray] = []
+        self.pending_rows = 0
+        self.chunks = 0
+        now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        head = [
+            "# pzctl recording v1",
+            f"# started: {now}  rate_hz: {rate_hz:g}  axes: {','.join(axes)}  config: {config_source}",
+            "# t s since start (nominal tick time); r um reference; u V commanded; y um measured",
+        ]
+        if self.binary:
+            head.append("# columns: " + ",".join(self.columns))
+            head.append("# end")
+        else:
+            head.append(",".join(self.columns))
+        os.write(self.fd, ("\n".join(head) + "\n").encode())
+        self.t_open = time.monotonic()
+
+    def add(self, rows: np.ndarray) -> None:
+        if rows.shape[0] == 0:
+            return
+        sel = rows[:, self.src_cols]
+        if self.t0 is None:
+            self.t0 = float(sel[0, 0])
+        sel[:, 0] -= self.t0
+        self.pending.append(sel)
+        self.pending_rows += sel.shape[0]
+        if self.pending_rows >= self.chunk_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        block = np.concatenate(self.pending) if len(self.pending) > 1 else self.pending[0]
+        self.pending = []
+        self.pending_rows = 0
+        if self.binary:
+            data = np.ascontiguousarray(block, dtype="<f8").tobytes()
+        else:
+            buf = io.StringIO()
+            n = self.n
+            fmt = ["%.7f"] + ["%.6g"] * (3 * n) + ["%d", "%.2f", "%d", "%d"]
+            np.savetxt(buf, block, delimiter=",", fmt=fmt)
+            data = buf.getvalue().encode()
+        view = memoryview(data)
+        while view:  # one write(2) normally; loop only on a short write
+            k = os.write(self.fd, view)
+            view = view[k:]
+        self.rows += block.shape[0]
+        self.chunks += 1
+
+    def close(self) -> None:
+        if self.fd < 0:
+            return
+        try:
+            self.flush()
+            os.fsync(self.fd)
+        finally:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def read_f64(path: str) -> tuple[list[str], np.ndarray]:
+    """Read a binary ``.f64`` recording: (column names, (N, n_columns) array)."""
+    with open(path, "rb") as fh:
+        cols: list[str] = []
+        while True:
+            line = fh.readline()
+            if not line:
+                raise ValueError(f"{path}: no '# end' header line")
+            s = line.decode().strip()
+            if s.startswith("# columns:"):
+                cols = s.split(":", 1)[1].strip().split(",")
+            if s == "# end":
+                break
+        raw = fh.read()
+    w = len(cols)
+    n = len(raw) // (8 * w)
+    return cols, np.frombuffer(raw[: n * 8 * w], dtype="<f8").reshape(n, w)

@@ -1,0 +1,181 @@
+"""Shared memory between the daemon's processes: a seqlock double buffer, a sample ring, a counter block.
+
+Everything here is lock-free and never blocks the real-time side:
+
+- :class:`SeqBuffer` ("latest value wins"): one writer fills the idle one of two slots, then bumps a
+  sequence number; a reader checks the number (about 0.2 µs), and when it changed copies the active slot
+  and re-checks the number. A reader that loses the race simply tries again on its next tick; it never
+  waits. Used for weight vectors (solver → loop) and the loop's status snapshot (loop → supervisor).
+- :class:`SampleRing`: single-producer single-consumer ring of fixed-width float64 rows. The loop writes
+  one row per tick and then bumps the write count; the supervisor copies what is new. If the reader falls
+  more than a ring behind it loses the oldest rows, and counts them (the loop never waits).
+- :class:`Counters`: a few int64 cells written by exactly one process each (heartbeats).
+
+Ordering relies on x86-64 total store order (stores become visible in program order) and on CPython
+not reordering across bytecodes; the supported platforms are x86-64 Linux. Each block is a
+``multiprocessing.shared_memory.SharedMemory`` whose name is passed to the child processes; only the
+creating process unlinks it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+_HDR = 8  # int64 header cells per block
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    shm = shared_memory.SharedMemory(name=name, create=False)
+    # Attaching processes must not unlink the block when they exit (Python < 3.13 registers every
+    # attach with the resource tracker, which then unlinks at exit and warns).
+    with contextlib.suppress(Exception):
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    return shm
+
+
+class _Block:
+    def __init__(self, nbytes: int, name: str | None, create: bool):
+        if create:
+            self.shm = shared_memory.SharedMemory(name=name, create=True, size=max(nbytes, 8))
+            self.shm.buf[:nbytes] = bytes(nbytes)
+        else:
+            assert name is not None
+            self.shm = _attach(name)
+        self.owner = create
+        self.name = self.shm.name
+
+    def close(self) -> None:
+        # numpy views must be dropped before the mmap can close
+        for k in [k for k, v in vars(self).items() if isinstance(v, np.ndarray)]:
+            setattr(self, k, None)
+        with contextlib.suppress(Exception):
+            self.shm.close()
+        if self.owner:
+            with contextlib.suppress(FileNotFoundError):
+                self.shm.unlink()
+
+
+class SeqBuffer(_Block):
+    """Seqlock double buffer of ``n`` float64 values.
+
+    Layout: int64 header [seq, ...] then two slots of ``n`` float64. Slot ``seq % 2`` is the active one.
+    """
+
+    def __init__(self, n: int, name: str | None = None, create: bool = False):
+        super().__init__(_HDR * 8 + 2 * n * 8, name, create)
+        self.n = n
+        self.hdr = np.ndarray((_HDR,), dtype=np.int64, buffer=self.shm.buf, offset=0)
+        self.slots = np.ndarray((2, n), dtype=np.float64, buffer=self.shm.buf, offset=_HDR * 8)
+        self.last_seq = 0  # reader side: last sequence number copied
+
+    # ---- writer (exactly one process) ----
+    def publish(self, values: np.ndarray) -> int:
+        seq = int(self.hdr[0])
+        nxt = seq + 1
+        self.slots[nxt & 1, :] = values  # the idle slot: readers are on slot seq & 1
+        self.hdr[0] = nxt
+        return nxt
+
+    # ---- reader (any number, each with its own SeqBuffer object) ----
+    def changed(self) -> bool:
+        return int(self.hdr[0]) != self.last_seq
+
+    def try_read(self, out: np.ndarray) -> bool:
+        """Copy the latest values into ``out`` if they changed since the last successful read.
+
+        Returns True on a consistent new copy, False if nothing changed or the writer raced us (then the
+        caller tries again later). Never waits, never allocates.
+        """
+        hdr = self.hdr
+        seq = int(hdr[0])
+        if seq == self.last_seq or seq == 0:
+            return False
+        np.copyto(out, self.slots[seq & 1])
+        if int(hdr[0]) != seq:
+            # the writer published while we copied and may be filling the slot we read: try next tick
+            return False
+        self.last_seq = seq
+        return True
+
+    def read_latest(self, retries: int = 1000) -> np.ndarray | None:
+        """Non-real-time convenience: a consistent copy of the current values (None if never written)."""
+        out = np.empty(self.n)
+        for _ in range(retries):
+            seq = int(self.hdr[0])
+            if seq == 0:
+                return None
+            np.copyto(out, self.slots[seq & 1])
+            if int(self.hdr[0]) == seq:
+                return out
+        return None
+
+    @property
+    def seq(self) -> int:
+        return int(self.hdr[0])
+
+
+class SampleRing(_Block):
+    """SPSC ring of ``capacity`` rows of ``width`` float64 values.
+
+    Layout: int64 header [write_count, ...] then the rows. Row ``k`` lives at ``k % capacity``.
+    """
+
+    def __init__(self, capacity: int, width: int, name: str | None = None, create: bool = False):
+        super().__init__(_HDR * 8 + capacity * width * 8, name, create)
+        self.capacity = capacity
+        self.width = width
+        self.hdr = np.ndarray((_HDR,), dtype=np.int64, buffer=self.shm.buf, offset=0)
+        self.rows = np.ndarray((capacity, width), dtype=np.float64, buffer=self.shm.buf, offset=_HDR * 8)
+        self.read_count = 0  # consumer side
+        self.lost = 0  # rows overwritten before the consumer copied them
+
+    # ---- producer ----
+    def push(self, row: np.ndarray) -> None:
+        k = int(self.hdr[0])
+        self.rows[k % self.capacity] = row
+        self.hdr[0] = k + 1
+
+    @property
+    def write_count(self) -> int:
+        return int(self.hdr[0])
+
+    # ---- consumer ----
+    def drain(self, max_rows: int | None = None) -> np.ndarray:
+        """Copy the rows written since the last drain (oldest first). Non-real-time, allocates."""
+        cap = self.capacity
+        end = int(self.hdr[0])
+        start = self.read_count
+        if end - start > cap:
+            self.lost += end - start - cap
+            start = end - cap
+        if max_rows is not None and end - start > max_rows:
+            end = start + max_rows
+        n = end - start
+        if n <= 0:
+            return np.empty((0, self.width))
+        i0, i1 = start % cap, end % cap
+        if i0 < i1 or i1 == 0:
+            out = self.rows[i0 : (i1 or cap)].copy()
+        else:
+            out = np.concatenate([self.rows[i0:], self.rows[:i1]])
+        # rows the producer overwrote while we copied are not trustworthy: drop them
+        now = int(self.hdr[0])
+        overwritten = now - cap - start
+        if overwritten > 0:
+            drop = min(overwritten, n)
+            self.lost += drop
+            out = out[drop:]
+        self.read_count = end
+        return out
+
+
+class Counters(_Block):
+    """``n`` int64 cells, each written by one process only (heartbeats, flags)."""
+
+    def __init__(self, n: int, name: str | None = None, create: bool = False):
+        super().__init__(n * 8, name, create)
+        self.n = n
+        self.cells = np.ndarray((n,), dtype=np.int64, buffer=self.shm.buf, offset=0)

@@ -1,0 +1,126 @@
+"""The solver process: online re-identification (PIQP QPs) away from the loop's process and GIL.
+
+Fed by the supervisor's drain thread through a ``multiprocessing`` queue with chunks of (applied
+volts, measured µm) rows; every completed database re-solves the QP (``OnlineIdentifier.push``). An
+accepted model is turned into the weight-buffer content here (model vector plus the *prepared*
+compensator buffers, see :mod:`pzctl.daemon.swap`) and published through the seqlock double buffer
+the loop polls in its idle time. Results and failures go back to the supervisor on a second queue
+(for status and throttled logs).
+
+Messages in: ``("data", U, Y, t_first_mono, ts)``, ``("load", ModelSet)``, ``("stop",)``.
+Messages out: dicts with ``kind`` = ``ready`` | ``update`` | ``loaded`` | ``error``.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import time
+
+
+def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | None = None) -> int:
+    from pzctl.daemon.logs import configure_logging, get_logger
+    from pzctl.daemon.model import build_initial, pack_weights
+    from pzctl.daemon.shm import SeqBuffer
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the supervisor stops us with ("stop",)
+    configure_logging(cfg.log_level, cfg.log_format)
+    log = get_logger("pzctl.solver")
+    if cpu is not None:
+        try:
+            others = set(range(os.cpu_count() or 1)) - {cpu}
+            if others:
+                os.sched_setaffinity(0, others)
+        except OSError:
+            pass
+    with _quiet():
+        os.nice(5)
+    weights = SeqBuffer(weights_n, name=weights_name)
+    try:
+        from pzctl.ident.online import OnlineIdentifier
+
+        plumb = build_initial(cfg)
+        opts = dict(cfg.ident_options)
+        n_k = int(opts.pop("n_k", 500))
+        n_t = int(opts.pop("n_t", 10))
+        ident = OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts)
+    except Exception as exc:
+        outq.put({"kind": "error", "error": f"solver start failed: {type(exc).__name__}: {exc}"})
+        weights.close()
+        return 1
+    outq.put({"kind": "ready", "pid": os.getpid(), "n_k": n_k, "n_t": n_t})
+    version = int(plumb.model.version)
+    runs = failures = 0
+    samples = 0
+    while True:
+        try:
+            msg = inq.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() == 1:
+                break  # orphaned
+            continue
+        except (EOFError, OSError):
+            break
+        kind = msg[0]
+        if kind == "stop":
+            break
+        if kind == "load":
+            model = msg[1]
+            try:
+                ident.model = model
+                version = max(version + 1, int(model.version))
+                t = time.monotonic()
+                weights.publish(pack_weights(plumb, model, version, t, 0.0))
+                outq.put({"kind": "loaded", "version": version})
+            except Exception as exc:
+                outq.put({"kind": "error", "error": f"load failed: {type(exc).__name__}: {exc}"})
+            continue
+        if kind != "data":
+            continue
+        _, U, Y, t_first, ts = msg
+        base = samples
+        samples += U.shape[0]
+        t_in = time.monotonic()  # every sample of these databases is here: they are complete
+        try:
+            ups = ident.push(U, Y)
+        except Exception as exc:
+            failures += 1
+            outq.put({"kind": "update", "ok": False, "reason": f"{type(exc).__name__}: {exc}", "runs": runs,
+                      "failures": failures})
+            continue
+        for up in ups:
+            runs += 1
+            c = ident.counters
+            if up.model is None or not up.ok:
+                outq.put({"kind": "update", "ok": up.ok, "reason": up.reason, "solve_s": up.solve_s,
+                          "runs": runs, "failures": failures + c["solve_failures"], "solves": c["solves"],
+                          "published": False})
+                continue
+            try:
+                version += 1
+                buf = pack_weights(plumb, up.model, version, t_in, up.solve_s)
+            except Exception as exc:
+                failures += 1
+                outq.put({"kind": "update", "ok": False, "reason": f"model rejected: {exc}", "runs": runs,
+                          "failures": failures, "published": False})
+                continue
+            t_pub = time.monotonic()
+            weights.publish(buf)
+            t_sample = t_first + (up.sample_index - base) * ts
+            outq.put({"kind": "update", "ok": True, "reason": up.reason, "solve_s": up.solve_s,
+                      "wall_s": t_pub - t_in, "runs": runs, "failures": failures + c["solve_failures"],
+                      "solves": c["solves"], "published": True,
+                      "version": version, "t_db": t_in, "t_sample": t_sample, "t_pub": t_pub})
+    log.info("solver stopped", runs=runs, failures=failures, counters=dict(ident.counters))
+    weights.close()
+    return 0
+
+
+class _quiet:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return True

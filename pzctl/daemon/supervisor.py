@@ -1,0 +1,687 @@
+"""The supervisor: the daemon's main process. Owns everything that is not the tick.
+
+Processes::
+
+    supervisor (this)                      loop process (pzctl.daemon.loop)      solver process
+    ├─ control socket server threads  ──pipe──▶ commands, in the tick's idle time
+    ├─ drain thread: ring → recorder,  ◀─shm ring── one row per tick
+    │   stats, solver feed  ───────────queue──────────────────────────────▶ OnlineIdentifier.push
+    ├─ beat thread: heartbeat, sd_notify ◀─shm status/heartbeat─            (PIQP, holds its own GIL)
+    │   WATCHDOG only while the loop's heartbeat advances
+    └─ events thread (loop replies, faults)    ◀─shm weights (seqlock)─── prepared weights
+
+Nothing here can hold the loop's GIL: the loop is a separate process (spawned), and so is the solver.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import fcntl
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pzctl.daemon import loop as L
+from pzctl.daemon.config import DaemonConfig
+from pzctl.daemon.logs import Throttle, get_logger
+from pzctl.daemon.notify import Notifier
+from pzctl.errors import PzctlError
+
+
+class StartError(PzctlError):
+    exit_code = 1
+
+
+class AlreadyRunning(StartError):
+    exit_code = 1
+
+
+class InstanceLock:
+    """An exclusive ``flock`` on a file in the runtime directory (released when the process dies)."""
+
+    def __init__(self, path: Path, what: str):
+        self.path = path
+        self.what = what
+        self.fd = -1
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                other = os.read(fd, 64).decode().strip() or "?"
+            finally:
+                os.close(fd)
+            raise AlreadyRunning(f"another pzctl daemon (pid {other}) is already running on {self.what} "
+                                 f"(lock {self.path}); stop it first with 'pzctl stop'") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd >= 0:  # the file stays: unlinking a lock file races with a starting daemon
+            os.close(self.fd)
+            self.fd = -1
+
+
+class LatencyStats:
+    """Lateness/compute-time histograms over the whole run (0.25 µs bins) and a 10 s window."""
+
+    BIN = 0.25
+    NBINS = 80_000  # up to 20 ms
+
+    def __init__(self, window_rows: int):
+        self.h_late = np.zeros(self.NBINS, dtype=np.int64)
+        self.h_comp = np.zeros(self.NBINS, dtype=np.int64)
+        self.max_late = 0.0
+        self.max_comp = 0.0
+        self.rows = 0
+        self.win: collections.deque = collections.deque()
+        self.win_rows = 0
+        self.window_rows = window_rows
+        self.lock = threading.Lock()
+
+    def add(self, rows: np.ndarray) -> None:
+        late = rows[:, L.ROW_LATE]
+        comp = rows[:, L.ROW_COMPUTE]
+        with self.lock:
+            for h, v in ((self.h_late, late), (self.h_comp, comp)):
+                idx = np.clip((v / self.BIN).astype(np.int64), 0, self.NBINS - 1)
+                h += np.bincount(idx, minlength=self.NBINS)
+            self.max_late = max(self.max_late, float(late.max()))
+            self.max_comp = max(self.max_comp, float(comp.max()))
+            self.rows += rows.shape[0]
+            self.win.append(rows[:, [L.ROW_LATE, L.ROW_COMPUTE]].copy())
+            self.win_rows += rows.shape[0]
+            while self.win and self.win_rows - self.win[0].shape[0] >= self.window_rows:
+                self.win_rows -= self.win.popleft().shape[0]
+
+    @classmethod
+    def _pct(cls, h: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+        tot = int(h.sum())
+        if tot == 0:
+            return [math.nan] * len(qs)
+        c = np.cumsum(h)
+        return [float((np.searchsorted(c, q / 100 * tot) + 0.5) * cls.BIN) for q in qs]
+
+    def summary(self) -> dict:
+        with self.lock:
+            pl = self._pct(self.h_late, (50, 99, 99.9))
+            pc = self._pct(self.h_comp, (50, 99, 99.9))
+            return {"rows": self.rows,
+                    "lateness_us": {"p50": pl[0], "p99": pl[1], "p99.9": pl[2], "max": self.max_late},
+                    "compute_us": {"p50": pc[0], "p99": pc[1], "p99.9": pc[2], "max": self.max_comp}}
+
+    def window(self) -> dict:
+        with self.lock:
+            if not self.win:
+                return {}
+            w = np.concatenate(list(self.win))
+        q = np.percentile(w, [50, 99], axis=0)
+        return {"lateness_us": {"p50": float(q[0, 0]), "p99": float(q[1, 0]), "max": float(w[:, 0].max())},
+                "compute_us": {"p50": float(q[0, 1]), "p99": float(q[1, 1]), "max": float(w[:, 1].max())},
+                "window_s": None}
+
+
+class Supervisor:
+    def __init__(self, cfg: DaemonConfig, notifier: Notifier | None = None, log=None):
+        self.cfg = cfg
+        self.notifier = notifier or Notifier()
+        self.log = log or get_logger("pzctl.daemon")
+        self.n = cfg.n_axes
+        self.stop_event = threading.Event()
+        self.exit_code = 0
+        self.locks: list[InstanceLock] = []
+        self.blocks: list = []
+        self.loop_proc = None
+        self.solver_proc = None
+        self.server = None
+        self.recorder = None
+        self.rec_lock = threading.Lock()
+        self.threads: list[threading.Thread] = []
+        self.pending: dict[int, tuple[threading.Event, list]] = {}
+        self.next_id = 1
+        self.send_lock = threading.Lock()
+        self.adapting = cfg.ident_enabled
+        self.solver = {"enabled": cfg.ident_enabled, "runs": 0, "solves": 0, "failures": 0, "published": 0,
+                       "last_reason": None, "last_solve_ms": None, "last_wall_ms": None, "dropped_chunks": 0,
+                       "fed_samples": 0}
+        self.swap_log: collections.deque = collections.deque(maxlen=1000)
+        self.loop_info: dict = {}
+        self.fault_text: str | None = None
+        self.loop_stopped = threading.Event()
+        self.loop_exited_cleanly = False
+        self.t_started = time.monotonic()
+        self.rate_est = math.nan
+        self.throttle = Throttle(1.0)
+
+    # ---- start ---------------------------------------------------------------------------------------
+    def start(self, timeout: float = 120.0) -> None:
+        cfg = self.cfg
+        rt = cfg.runtime_path()
+        rt.mkdir(parents=True, exist_ok=True)
+        inst = InstanceLock(rt / f"{cfg.name}.lock", f"socket {cfg.socket_path()}")
+        inst.acquire()
+        self.locks.append(inst)
+        key = json.dumps([cfg.driver_name, cfg.driver_options], sort_keys=True, default=str)
+        stage = InstanceLock(rt / f"stage-{hashlib.sha1(key.encode()).hexdigest()[:12]}.lock",
+                             f"the same stage (driver {cfg.driver_name} with the same options)")
+        stage.acquire()
+        self.locks.append(stage)
+
+        from pzctl.daemon.model import build_initial
+        from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
+
+        self.plumb = build_initial(cfg)  # validates the model before anything touches hardware
+        n = self.n
+        cap = int(max(16384, cfg.rate_hz * 4))
+        self.ring = SampleRing(cap, L.row_width(n), create=True)
+        self.status_buf = SeqBuffer(L.status_size(n), create=True)
+        self.beats = Counters(4, create=True)
+        self.weights = SeqBuffer(self.plumb.buffer_size, create=True)
+        self.blocks = [self.ring, self.status_buf, self.beats, self.weights]
+        self.beats.cells[0] = time.monotonic_ns()
+        names = {"ring": self.ring.name, "ring_capacity": cap, "status": self.status_buf.name,
+                 "beats": self.beats.name, "weights": self.weights.name, "weights_n": self.weights.n}
+        self.stats = LatencyStats(window_rows=int(cfg.rate_hz * 10))
+        ctx = mp.get_context("spawn")
+        if cfg.ident_enabled:
+            from pzctl.daemon.solver import solver_main
+
+            self.solver_in = ctx.Queue(maxsize=256)
+            self.solver_out = ctx.Queue()
+            self.solver_proc = ctx.Process(target=solver_main, name="pzctl-solver",
+                                           args=(cfg, self.weights.name, self.weights.n, self.solver_in,
+                                                 self.solver_out, cfg.cpu))
+            self.solver_proc.start()
+            msg = self._get(self.solver_out, timeout, self.solver_proc)
+            if msg.get("kind") != "ready":
+                raise StartError(msg.get("error", "solver process failed to start"))
+            self.solver["pid"] = msg["pid"]
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.loop_proc = ctx.Process(target=L.loop_main, name="pzctl-loop", args=(cfg, names, child))
+        self.loop_proc.start()
+        child.close()
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.conn.poll(0.1):
+                try:
+                    msg = self.conn.recv()
+                except EOFError:
+                    msg = {"event": "start_failed", "error": "loop process exited during start"}
+                if msg.get("event") == "ready":
+                    self.loop_info = msg
+                    break
+                if msg.get("event") == "start_failed":
+                    raise StartError(f"loop failed to start: {msg.get('error')}")
+            elif not self.loop_proc.is_alive():
+                raise StartError(f"loop process exited during start (exit code {self.loop_proc.exitcode})")
+            if time.monotonic() > deadline:
+                raise StartError("loop did not become ready in time")
+        for target, name in ((self._events, "events"), (self._drain, "drain"), (self._beat, "beat")):
+            t = threading.Thread(target=target, name=f"pzctl-{name}", daemon=True)
+            t.start()
+            self.threads.append(t)
+        if self.solver_proc is not None:
+            t = threading.Thread(target=self._solver_results, name="pzctl-solver-results", daemon=True)
+            t.start()
+            self.threads.append(t)
+        from pzctl.daemon.server import ControlServer
+
+        self.server = ControlServer(str(cfg.socket_path()), self.handle, cfg.max_request_bytes, cfg.socket_mode,
+                                    cfg.socket_group, self.log)
+        self.server.start()
+        self.log.info("daemon ready", socket=str(cfg.socket_path()), driver=cfg.driver_name,
+                      identity=self.loop_info.get("identity"), rate_hz=cfg.rate_hz, loop_pid=self.loop_proc.pid,
+                      solver_pid=self.solver_proc.pid if self.solver_proc else None,
+                      realtime=self.loop_info.get("realtime"))
+        self.notifier.ready(f"running at {cfg.rate_hz:g} Hz on {cfg.driver_name}")
+
+    @staticmethod
+    def _get(q, timeout, proc) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                return q.get(timeout=0.2)
+            except queue.Empty:
+                if not proc.is_alive():
+                    return {"kind": "error", "error": f"process exited with code {proc.exitcode}"}
+        return {"kind": "error", "error": "timed out"}
+
+    # ---- background threads ------------------------------------------------------------------------------
+    def _events(self) -> None:
+        while not self.loop_stopped.is_set():
+            try:
+                if not self.conn.poll(0.2):
+                    if self.loop_proc is not None and not self.loop_proc.is_alive():
+                        break
+                    continue
+                msg = self.conn.recv()
+            except (EOFError, OSError):
+                break
+            ev = msg.get("event")
+            if ev is None:
+                slot = self.pending.pop(msg.get("id"), None)
+                if slot is not None:
+                    slot[1].append(msg)
+                    slot[0].set()
+            elif ev == "fault":
+                self.fault_text = msg.get("cause")
+                self.log.error("fault latched: outputs ramping to the safe value", cause=self.fault_text)
+                self.notifier.status(f"FAULT: {self.fault_text}")
+            elif ev == "swap_failed":
+                self.log.warning("weight swap refused by the loop", **{k: v for k, v in msg.items() if k != "event"})
+            elif ev == "stopped":
+                self.loop_exited_cleanly = True
+                break
+            elif ev == "crashed":
+                self.log.error("loop crashed (outputs sent to the safe value)", error=msg.get("error"))
+                self.exit_code = 1
+        self.loop_stopped.set()
+
+    def _drain(self) -> None:
+        cfg = self.cfg
+        n = self.n
+        ucols = slice(L.ROW_FIXED + n, L.ROW_FIXED + 2 * n)
+        ycols = slice(L.ROW_FIXED + 2 * n, L.ROW_FIXED + 3 * n)
+        ts = 1.0 / cfg.rate_hz
+        period = cfg.feed_period_s
+        while True:
+            stopping = self.loop_stopped.is_set()
+            rows = self.ring.drain()
+            if rows.shape[0]:
+                self.stats.add(rows)
+                with self.rec_lock:
+                    if self.recorder is not None:
+                        try:
+                            self.recorder.add(rows)
+                        except OSError as exc:
+                            self.log.error("recording failed; stopped", file=self.recorder.path, error=str(exc))
+                            self._close_recorder()
+                if self.adapting and self.solver_proc is not None:
+                    ok = (rows[:, L.ROW_STATE] == L.ST_RUNNING) & np.isfinite(rows[:, ycols]).all(axis=1)
+                    if ok.all():
+                        t_start = float(self.status_buf.read_latest()[L.S["t_start"]])
+                        try:
+                            self.solver_in.put_nowait(("data", np.ascontiguousarray(rows[:, ucols]),
+                                                       np.ascontiguousarray(rows[:, ycols]),
+                                                       t_start + float(rows[0, L.ROW_T]), ts))
+                            self.solver["fed_samples"] += rows.shape[0]
+                        except queue.Full:
+                            self.solver["dropped_chunks"] += 1
+            if stopping:
+                break
+            time.sleep(period)
+
+    def _solver_results(self) -> None:
+        while not self.stop_event.is_set() or (self.solver_proc and self.solver_proc.is_alive()):
+            try:
+                msg = self.solver_out.get(timeout=0.5)
+            except queue.Empty:
+                if self.solver_proc is None or not self.solver_proc.is_alive():
+                    break
+                continue
+            except (EOFError, OSError):
+                break
+            kind = msg.get("kind")
+            if kind == "update":
+                s = self.solver
+                prev_fail = s["failures"]
+                s["runs"] = msg.get("runs", s["runs"])
+                s["solves"] = msg.get("solves", s["solves"])
+                s["failures"] = msg.get("failures", s["failures"])
+                s["last_reason"] = msg.get("reason")
+                if msg.get("solve_s") is not None:
+                    s["last_solve_ms"] = msg["solve_s"] * 1e3
+                if msg.get("published"):
+                    s["published"] += 1
+                    s["last_wall_ms"] = msg["wall_s"] * 1e3
+                    self.swap_log.append(msg)
+                if s["failures"] > prev_fail and self.throttle.ready("solver"):
+                    self.log.warning("solver failures", total=s["failures"], reason=msg.get("reason"))
+            elif kind == "error":
+                self.log.error("solver", error=msg.get("error"))
+            elif kind == "loaded":
+                self.solver["published"] += 1
+
+    def _beat(self) -> None:
+        last_hb = int(self.beats.cells[1])
+        last_wd = time.monotonic()
+        wd = self.notifier.watchdog_s
+        prev = None
+        last_missed = 0
+        last_status = 0.0
+        while not self.loop_stopped.is_set():
+            now = time.monotonic()
+            self.beats.cells[0] = time.monotonic_ns()
+            hb = int(self.beats.cells[1])
+            if wd and hb != last_hb and now - last_wd >= wd / 2:
+                self.notifier.watchdog()  # only while the loop's heartbeat advances
+                last_wd = now
+                last_hb = hb
+            elif not wd:
+                last_hb = hb
+            if now - last_status >= 1.0:
+                last_status = now
+                st = self.status_buf.read_latest()
+                if st is not None:
+                    if prev is not None and st[0] > prev[0]:
+                        self.rate_est = (st[L.S["ticks"]] - prev[L.S["ticks"]]) / (st[0] - prev[0])
+                    prev = st
+                    missed = int(st[L.S["missed"]])
+                    if missed > last_missed:
+                        self.log.warning("overruns", missed_ticks=missed - last_missed, total=missed)
+                        last_missed = missed
+                    self.notifier.status(self.status_line(st))
+            if self.loop_proc is not None and not self.loop_proc.is_alive() and not self.stop_event.is_set():
+                self.log.error("loop process died", exit_code=self.loop_proc.exitcode)
+                self.exit_code = 1
+                self.stop_event.set()
+            time.sleep(0.05)
+
+    def status_line(self, st) -> str:
+        state = L.STATE_NAMES.get(int(st[L.S["state"]]), "?")
+        if self.fault_text:
+            return f"FAULT: {self.fault_text}"
+        return (f"{state} {L.MODE_NAMES.get(int(st[L.S['mode']]), '?')} at {self.rate_est:.0f} Hz, "
+                f"missed {int(st[L.S['missed']])}, weights v{int(st[L.S['weights_version']])}")
+
+    # ---- loop commands -------------------------------------------------------------------------------------
+    def loop_call(self, msg: dict, timeout: float = 10.0) -> dict:
+        if self.loop_stopped.is_set():
+            return {"ok": False, "error": "the loop has stopped"}
+        ev = threading.Event()
+        box: list = []
+        with self.send_lock:
+            mid = self.next_id
+            self.next_id += 1
+            self.pending[mid] = (ev, box)
+            try:
+                self.conn.send({**msg, "id": mid})
+            except (OSError, ValueError) as exc:
+                self.pending.pop(mid, None)
+                return {"ok": False, "error": f"loop unreachable: {exc}"}
+        if not ev.wait(timeout):
+            self.pending.pop(mid, None)
+            return {"ok": False, "error": "the loop did not answer in time"}
+        rep = dict(box[0])
+        rep.pop("id", None)
+        return rep
+
+    # ---- requests from the control socket ------------------------------------------------------------------
+    def handle(self, req: dict) -> dict:
+        cmd = req["cmd"]
+        fn = getattr(self, "cmd_" + cmd.replace("-", "_"), None) if cmd.isidentifier() or "-" in cmd else None
+        if fn is None:
+            return {"ok": False, "error": f"unknown command {cmd!r}; known: " + ", ".join(sorted(
+                n[4:] for n in dir(self) if n.startswith("cmd_")))}
+        return fn(req)
+
+    def cmd_ping(self, req):
+        return {"ok": True, "pid": os.getpid(), "name": self.cfg.name}
+
+    def cmd_status(self, req):
+        return {"ok": True, **self.status()}
+
+    def cmd_stats(self, req):
+        return {"ok": True, **self.stats.summary(), "status": self.status(), "swaps": list(self.swap_log)}
+
+    def cmd_stop(self, req):
+        self.stop_event.set()
+        return {"ok": True, "state": "stopping"}
+
+    def cmd_hold(self, req):
+        return self.loop_call({"op": "hold"})
+
+    def cmd_move(self, req):
+        tgt = req.get("target")
+        if not isinstance(tgt, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in tgt):
+            return {"ok": False, "error": "move: target must be a list of numbers [µm]"}
+        if len(tgt) < self.n:
+            tgt = tgt + [0.0] * (self.n - len(tgt)) if len(tgt) >= 2 else tgt
+        if len(tgt) != self.n:
+            return {"ok": False, "error": f"move: need {self.n} coordinates ({', '.join(self.cfg.axis_names)})"}
+        speed = req.get("speed")
+        if speed is not None and (not isinstance(speed, (int, float)) or not speed > 0):
+            return {"ok": False, "error": "move: speed must be a positive number [µm/s]"}
+        return self.loop_call({"op": "move", "target": [float(v) for v in tgt], "speed": speed})
+
+    def cmd_track(self, req):
+        from pzctl.daemon.sources import build_source
+
+        try:
+            src = build_source(req, self.cfg)
+        except PzctlError as exc:
+            return {"ok": False, "error": str(exc)}
+        return self.loop_call({"op": "track", "source": src})
+
+    def cmd_mode(self, req):
+        return self.loop_call({"op": "mode", "mode": req.get("mode")})
+
+    def cmd_reset(self, req):
+        rep = self.loop_call({"op": "reset"}, timeout=30.0)
+        if rep.get("ok"):
+            self.fault_text = None
+        return rep
+
+    def cmd_adapt(self, req):
+        on = req.get("on")
+        if not isinstance(on, bool):
+            return {"ok": False, "error": "adapt: 'on' must be true or false"}
+        if on and self.solver_proc is None:
+            return {"ok": False, "error": "identification is disabled in the config (ident.enabled: false)"}
+        self.adapting = on
+        self.loop_call({"op": "adapt", "on": on})
+        return {"ok": True, "adapting": on}
+
+    def cmd_weights_save(self, req):
+        from pzctl.daemon.model import unpack_model
+
+        path = req.get("path")
+        if not isinstance(path, str) or not path:
+            return {"ok": False, "error": "weights_save: path required"}
+        buf = self.weights.read_latest()
+        model = self.plumb.model if buf is None else unpack_model(self.plumb, buf)
+        model.to_yaml(path)
+        return {"ok": True, "path": path, "version": int(model.version)}
+
+    def cmd_weights_load(self, req):
+        from pzctl.daemon.model import pack_weights
+        from pzctl.mpi.params import ModelSet
+
+        path = req.get("path")
+        if not isinstance(path, str) or not path:
+            return {"ok": False, "error": "weights_load: path required"}
+        try:
+            model = ModelSet.from_yaml(path)
+        except PzctlError as exc:
+            return {"ok": False, "error": str(exc)}
+        if model.axes != self.plumb.model.axes or model.to_vector().size != self.plumb.n_model:
+            return {"ok": False, "error": f"{path}: axes/grid sizes do not match the running model"}
+        if self.solver_proc is not None:
+            self.solver_in.put(("load", model))
+        else:
+            cur = self.weights.read_latest()
+            version = max(int(model.version), (int(cur[0]) if cur is not None else 0) + 1)
+            self.weights.publish(pack_weights(self.plumb, model, version, time.monotonic(), 0.0))
+        return {"ok": True, "path": path}
+
+    def cmd_record_start(self, req):
+        from pzctl.daemon.recorder import Recorder
+
+        path = req.get("path")
+        if not isinstance(path, str) or not path:
+            return {"ok": False, "error": "record_start: path required"}
+        with self.rec_lock:
+            if self.recorder is not None:
+                return {"ok": False, "error": f"already recording to {self.recorder.path}"}
+            try:
+                self.recorder = Recorder(path, self.cfg.axis_names, self.cfg.rate_hz, self.cfg.recorder_chunk_s,
+                                         self.cfg.source)
+            except OSError as exc:
+                return {"ok": False, "error": f"cannot record to {path}: {exc.strerror}"}
+        self.log.info("recording", file=path)
+        return {"ok": True, "path": path}
+
+    def cmd_record_stop(self, req):
+        with self.rec_lock:
+            if self.recorder is None:
+                return {"ok": False, "error": "not recording"}
+            # rows still in the ring belong to the recording
+            rows = self.ring.drain()
+            if rows.shape[0]:
+                self.stats.add(rows)
+                self.recorder.add(rows)
+            path, n = self._close_recorder()
+        return {"ok": True, "path": path, "rows": n}
+
+    def _close_recorder(self):
+        rec = self.recorder
+        self.recorder = None
+        if rec is None:
+            return None, 0
+        rec.close()
+        self.log.info("recording stopped", file=rec.path, rows=rec.rows)
+        return rec.path, rec.rows
+
+    # ---- status ----------------------------------------------------------------------------------------------
+    def status(self) -> dict:
+        st = self.status_buf.read_latest()
+        cfg = self.cfg
+        out: dict = {"name": cfg.name, "pid": os.getpid(), "uptime_s": time.monotonic() - self.t_started,
+                     "driver": {"name": cfg.driver_name, "identity": self.loop_info.get("identity"),
+                                "paced": self.loop_info.get("paced"), "realtime": self.loop_info.get("realtime")}}
+        if st is None:
+            out["state"] = "starting"
+            return out
+        g = {k: st[i] for k, i in L.S.items()}
+        n = self.n
+        b = len(L.STATUS_SCALARS)
+        ax = cfg.axis_names
+        vec = {name: dict(zip(ax, st[b + j * n : b + (j + 1) * n].tolist(), strict=True))
+               for j, name in enumerate(("position_um", "reference_um", "volts", "error_um"))}
+        from pzctl.daemon import reference as refs
+
+        out.update({
+            "state": L.STATE_NAMES.get(int(g["state"]), "?"),
+            "fault": self.fault_text if int(g["fault"]) else None,
+            "mode": L.MODE_NAMES.get(int(g["mode"]), "?"),
+            "reference": refs.KIND_NAMES.get(int(g["ref_kind"]), "?"),
+            "rate_hz": cfg.rate_hz,
+            "rate_achieved_hz": self.rate_est,
+            "ticks": int(g["ticks"]),
+            "missed": int(g["missed"]),
+            "miss_events": int(g["miss_events"]),
+            "driver_errors": int(g["driver_errors_total"]),
+            "housekeeping_forced": int(g["hk_forced"]),
+            "timing": self.stats.window(),
+            "solver": {**self.solver, "adapting": self.adapting},
+            "weights": {"version": int(g["weights_version"]), "swaps": int(g["swaps"]),
+                        "age_s": (time.monotonic() - g["t_swap"]) if g["swaps"] else None,
+                        "last_swap_latency_ms": g["swap_latency_s"] * 1e3 if g["swaps"] else None,
+                        "last_install_us": g["swap_install_us"] if g["swaps"] else None,
+                        "prepared": bool(self.plumb.n_prepared)},
+            "recording": ({"file": self.recorder.path, "rows": self.recorder.rows + self.recorder.pending_rows}
+                          if self.recorder else None),
+            "ring_lost_rows": self.ring.lost,
+            "status_age_s": time.monotonic() - g["t_mono"],
+            **vec,
+        })
+        return out
+
+    # ---- shutdown ----------------------------------------------------------------------------------------------
+    def wait(self) -> None:
+        while not self.stop_event.wait(0.2):
+            if self.loop_stopped.is_set() and not self.stop_event.is_set():
+                self.log.error("loop stopped on its own", fault=self.fault_text)
+                self.exit_code = self.exit_code or 1
+                self.stop_event.set()
+
+    def shutdown(self) -> None:
+        self.notifier.stopping()
+        cfg = self.cfg
+        if self.loop_proc is not None and self.loop_proc.is_alive() and not self.loop_stopped.is_set():
+            st = self.status_buf.read_latest()
+            ramp = 0.0
+            if st is not None:
+                b = len(L.STATUS_SCALARS) + 2 * self.n
+                ramp = max(abs(float(st[b + i]) - a.safe_v) / a.slew_v_per_s for i, a in enumerate(cfg.axes))
+            self.log.info("stopping: ramping outputs to the safe value", ramp_s=round(ramp, 3))
+            rep = self.loop_call({"op": "stop"}, timeout=5.0)
+            if rep.get("ok"):
+                self.loop_stopped.wait(ramp + 10.0)
+        if self.loop_proc is not None:
+            self.loop_proc.join(10.0)
+            if self.loop_proc.is_alive():
+                self.log.error("loop did not exit; terminating it")
+                self.loop_proc.terminate()
+                self.loop_proc.join(3.0)
+                if self.loop_proc.is_alive():
+                    self.loop_proc.kill()
+                    self.loop_proc.join(3.0)
+                self.exit_code = self.exit_code or 1
+            elif self.loop_proc.exitcode not in (0, None):
+                self.exit_code = self.exit_code or 1
+        self.loop_stopped.set()
+        if self.solver_proc is not None:
+            with contextlib.suppress(Exception):
+                self.solver_in.put(("stop",), timeout=1.0)
+            self.solver_proc.join(10.0)
+            if self.solver_proc.is_alive():
+                self.solver_proc.kill()
+                self.solver_proc.join(3.0)
+        for t in self.threads:
+            t.join(5.0)
+        with self.rec_lock:
+            if self.recorder is not None:
+                rows = self.ring.drain()
+                if rows.shape[0]:
+                    self.recorder.add(rows)
+                self._close_recorder()
+        if self.server is not None:
+            self.server.close()
+        if self.solver_proc is not None:
+            for q in (self.solver_in, self.solver_out):
+                q.cancel_join_thread()
+                q.close()
+        for b in self.blocks:
+            b.close()
+        self.blocks = []
+        for lk in self.locks:
+            lk.release()
+        self.locks = []
+        self.notifier.close()
+        self.log.info("daemon stopped", exit_code=self.exit_code, fault=self.fault_text)
+
+
+def run_daemon(cfg: DaemonConfig, log=None) -> int:
+    """``pzctl daemon``: run in the foreground until SIGTERM/SIGINT or ``pzctl stop``."""
+    sup = Supervisor(cfg, log=log)
+
+    def on_signal(signum, frame):
+        sup.stop_event.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        try:
+            sup.start()
+        except StartError as exc:
+            sup.log.error("daemon failed to start", error=str(exc))
+            sup.exit_code = exc.exit_code
+            raise
+        sup.wait()
+    finally:
+        sup.shutdown()
+    return sup.exit_code

@@ -1,0 +1,82 @@
+"""Test helpers for the daemon tests: a minimal in-process driver and config builders (not product code)."""
+
+from __future__ import annotations
+
+import math
+import textwrap
+
+import numpy as np
+from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault
+
+
+class LinearDriver(Driver):
+    """A first-order linear 'stage' y = gain·(u − u_center) with scripted faults for the tests."""
+
+    paced = False
+
+    def __init__(self, gain=(2.0, 2.0, 2.0), u_center=(5.0, 5.0, 5.0)):
+        super().__init__()
+        self.gain = np.array(gain, dtype=float)
+        self.uc = np.array(u_center, dtype=float)
+        self.u = None
+        self.writes = 0
+        self.reads = 0
+        self.nan_after = None  # read index from which the sensor returns NaN on axis 0
+        self.fault_after = None
+        self.error_every = None
+        self.written: list[np.ndarray] = []
+        self.keep_writes = False
+
+    def on_configure(self, spec):
+        n = spec.n_axes
+        self.gain = self.gain[:n]
+        self.uc = self.uc[:n]
+        self.u = np.array(spec.safe_volts, dtype=float)
+
+    def on_activate(self):
+        return DeviceInfo(identity="linear-test", axes=self.spec.axes, paced=False)
+
+    def on_deactivate(self):
+        self.u = np.array(self.spec.safe_volts, dtype=float)
+
+    def read(self, out):
+        self.reads += 1
+        if self.fault_after is not None and self.reads > self.fault_after:
+            raise DriverFault("scripted fault")
+        if self.error_every and self.reads % self.error_every == 0:
+            raise DriverError("scripted error")
+        np.subtract(self.u, self.uc, out=out)
+        out *= self.gain
+        if self.nan_after is not None and self.reads > self.nan_after:
+            out[0] = math.nan
+
+    def write(self, volts):
+        self.writes += 1
+        self.u[:] = volts
+        if self.keep_writes:
+            self.written.append(volts.copy())
+
+
+def config_text(rate=2000, driver="sim", options=None, extra="", axes=("x", "y", "z"), runtime_dir=None,
+                mode="comp", ident=True):
+    opts = options if options is not None else {}
+    ax = "\n".join(
+        f"  - {{name: {a}, v_min: -2.0, v_max: 12.0, u_center: 5.0, gain_um_per_v: 2.0, "
+        f"slew_v_per_s: 2000.0, safe_v: 0.0, stroke_um: [-30.0, 30.0]}}" for a in axes)
+    import json
+
+    return textwrap.dedent(f"""\
+        name: test
+        runtime_dir: {json.dumps(str(runtime_dir)) if runtime_dir else 'null'}
+        loop:
+          rate_hz: {rate}
+          max_consecutive_missed: 1000000
+        axes:
+        """) + ax + "\n" + textwrap.dedent(f"""\
+        control: {{mode: {mode}}}
+        ident: {{enabled: {str(ident).lower()}, n_k: 200, n_t: 5}}
+        driver:
+          name: {driver}
+          options: {json.dumps(opts)}
+        supervisor: {{watchdog_timeout_s: 5.0}}
+        """) + extra
