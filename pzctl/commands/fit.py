@@ -1,0 +1,78 @@
+"""``pzctl fit DATA.csv``: identify the mPI model offline and report how well it predicts unseen data."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from pzctl.data import read_csv, write_csv
+from pzctl.fit import fit_record, predict_holdout
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "fit", help="identify the model offline from a recording",
+        description="Identify per-axis mPI models from a CSV recording (header t,u_<axis>...,y_<axis>...). "
+        "Delay and model size are chosen by validation inside the training part; the hold-out "
+        "(the rest after --train-until, or --holdout FILE) is only used for the reported figures.",
+    )
+    p.add_argument("data", help="CSV recording: t,u_<axis>...,y_<axis>...")
+    p.add_argument("--train-from", type=float, default=None, metavar="T0",
+                   help="start of the training part [s]; earlier samples only drive the operator states")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--train-until", type=float, default=None, metavar="T",
+                   help="end of the training part [s]; the rest is the hold-out")
+    g.add_argument("--holdout", default=None, metavar="OTHER.csv", help="another recording to predict")
+    p.add_argument("--max-delay", type=int, default=50, help="largest I/O delay searched [samples]")
+    p.add_argument("--predict", default=None, metavar="OUT.csv", help="write the hold-out prediction t,y_<axis>")
+    p.add_argument("--save", default=None, metavar="PARAMS.yaml", help="write the parameter set (daemon format)")
+    p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
+    p.add_argument("--drop-nan", action="store_true", help="drop rows with empty/NaN cells (then resample)")
+    p.add_argument("--json", action="store_true", help="print figures as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    rec = read_csv(args.data, resample=args.resample or args.drop_nan,
+                   nan_policy="drop" if args.drop_nan else "error")
+    hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
+
+    def progress(msg: str) -> None:
+        if not args.quiet:
+            print(f"  {msg}", file=sys.stderr)
+
+    model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
+                             max_delay=args.max_delay, progress=progress)
+    if args.save:
+        model.to_yaml(args.save)
+    if args.predict and (hold is not None or args.train_until is not None):
+        t, yhat = predict_holdout(model, rec, args.train_until, hold)
+        write_csv(args.predict, t, {f"y_{a}": v for a, v in yhat.items()},
+                  comments=[f"pzctl fit prediction of the hold-out of {rec.source}"])
+    out = {
+        "axes": {
+            a: {
+                "model": f.structure.kind,
+                "structure": f.structure.label(),
+                "nrmse_train": f.nrmse_train,
+                "nrmse_holdout": f.nrmse_holdout,
+                "rmse_holdout_um": f.rmse_holdout_um,
+                "delay_samples": f.structure.delay,
+                "kinds": f.per_kind,
+            }
+            for a, f in fits.items()
+        }
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{'axis':4s} {'model':10s} {'structure':44s} {'NRMSE train':>11s} {'NRMSE hold-out':>14s}")
+        for a, f in fits.items():
+            for k, e in f.per_kind.items():
+                mark = "*" if k == f.structure.kind else " "
+                ho = e.get("nrmse_holdout")
+                print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {e['nrmse_train']:11.5f} "
+                      f"{ho if ho is None else format(ho, '14.5f')}")
+        print("* chosen by validation inside the training part")
+    return 0
