@@ -21,6 +21,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.fit",
     "pzctl.commands.bench",
     "pzctl.commands.sim",
+    "pzctl.commands.daemon",
+    "pzctl.commands.control",
+    "pzctl.commands.config",
 )
 
 

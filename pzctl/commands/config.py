@@ -1,0 +1,24 @@
+"""``pzctl config check FILE``: validate a daemon config exactly as the daemon does, without hardware."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("config", help="daemon configuration tools")
+    csub = p.add_subparsers(dest="config_command", metavar="check")
+    csub.required = True
+    q = csub.add_parser("check", help="validate a daemon config (exit 2 naming key, value, file:line)")
+    q.add_argument("file")
+    q.set_defaults(func=cmd_check)
+
+
+def cmd_check(args) -> int:
+    from pzctl.daemon.config import load_config
+
+    cfg = load_config(args.file)
+    from pzctl.daemon.model import build_initial
+
+    build_initial(cfg)  # grids and the initial model must be buildable too
+    print(f"{args.file}: ok ({cfg.n_axes} axes {','.join(cfg.axis_names)}, {cfg.rate_hz:g} Hz, driver "
+          f"{cfg.driver_name}, mode {cfg.mode}, socket {cfg.socket_path()})")
+    return 0

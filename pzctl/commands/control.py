@@ -1,0 +1,94 @@
+"""``pzctl track | move | hold | mode | adapt | weights | record | reset``: drive a running daemon."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from pzctl.commands.daemon import add_target, client_for
+from pzctl.errors import ConfigError
+
+
+def _kv(items) -> dict:
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise ConfigError("--set", it, "key=value (value as JSON or a plain string)")
+        k, v = it.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def register(sub) -> None:
+    p = sub.add_parser("track", help="track a trajectory (circle, rectangle, ..., or a CSV file t,r_x,r_y[,r_z])")
+    add_target(p)
+    p.add_argument("trajectory", help="sinusoid_x, sinusoid_y, circle, rectangle, lissajous1, lissajous2, "
+                   "or a CSV file")
+    p.add_argument("--repeat", action="store_true", help="repeat a finite trajectory (CSV) forever")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="trajectory parameter, e.g. amp_v=1.5")
+    p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("move", help="move to a point [µm rel. operating point] at the approach speed")
+    add_target(p)
+    p.add_argument("coords", nargs="+", type=float, metavar="X Y [Z]")
+    p.add_argument("--speed", type=float, help="µm/s (default reference.approach_speed_um_s)")
+    p.set_defaults(func=lambda a: _do(a, "move", target=a.coords, speed=a.speed))
+
+    p = sub.add_parser("hold", help="hold the current reference")
+    add_target(p)
+    p.set_defaults(func=lambda a: _do(a, "hold"))
+
+    p = sub.add_parser("mode", help="switch compensation/decoupling at run time (bumpless)")
+    add_target(p)
+    p.add_argument("mode", choices=("open", "comp", "comp+dec"))
+    p.set_defaults(func=lambda a: _do(a, "mode", mode=a.mode))
+
+    p = sub.add_parser("adapt", help="resume (on) or freeze (off) online re-identification")
+    add_target(p)
+    p.add_argument("state", choices=("on", "off"))
+    p.set_defaults(func=lambda a: _do(a, "adapt", on=a.state == "on"))
+
+    p = sub.add_parser("weights", help="save or load the compensator's parameter set (YAML)")
+    wsub = p.add_subparsers(dest="weights_command", metavar="save|load")
+    wsub.required = True
+    for name in ("save", "load"):
+        q = wsub.add_parser(name, help=f"{name} the parameter set")
+        add_target(q)
+        q.add_argument("file")
+        q.set_defaults(func=lambda a, n=name: _do(a, f"weights_{n}", path=os.path.abspath(a.file)))
+
+    p = sub.add_parser("record", help="record every sample (t, r, u, y per axis) to a file (.csv or .f64)")
+    rsub = p.add_subparsers(dest="record_command", metavar="start|stop")
+    rsub.required = True
+    q = rsub.add_parser("start", help="start recording")
+    add_target(q)
+    q.add_argument("file")
+    q.set_defaults(func=lambda a: _do(a, "record_start", path=os.path.abspath(a.file)))
+    q = rsub.add_parser("stop", help="stop recording (flushes)")
+    add_target(q)
+    q.set_defaults(func=lambda a: _do(a, "record_stop"))
+
+    p = sub.add_parser("reset", help="clear a latched fault (once its cause is gone)")
+    add_target(p)
+    p.set_defaults(func=lambda a: _do(a, "reset"))
+
+
+def _do(args, cmd: str, **kw) -> int:
+    with client_for(args) as c:
+        rep = c.call(cmd, **kw)
+    rep.pop("ok", None)
+    print(json.dumps(rep) if rep else "ok")
+    return 0
+
+
+def cmd_track(args) -> int:
+    kw = {"repeat": args.repeat}
+    if args.trajectory.endswith(".csv") or os.path.isfile(args.trajectory):
+        kw["csv"] = os.path.abspath(args.trajectory)
+    else:
+        kw["name"] = args.trajectory
+        kw["options"] = _kv(args.set)
+    return _do(args, "track", **kw)

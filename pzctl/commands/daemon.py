@@ -1,0 +1,231 @@
+"""``pzctl daemon | start | stop | status``: run and supervise the real-time controller daemon."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pzctl.errors import PzctlError
+
+
+def add_target(p) -> None:
+    """Where the daemon is: its config (socket from name + runtime dir) or the socket path."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-c", "--config", help="the daemon's config file (finds its socket)")
+    g.add_argument("--socket", help="control socket path (default: $PZCTL_SOCKET or <runtime dir>/pzctl.sock)")
+
+
+def client_for(args, timeout: float = 30.0):
+    from pzctl.daemon.client import Client
+
+    if getattr(args, "config", None):
+        return Client.for_config(args.config, timeout)
+    return Client(getattr(args, "socket", None), timeout)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("daemon", help="run the real-time controller daemon in the foreground (systemd runs this)",
+                       description="Run the controller daemon in the foreground until SIGTERM, Ctrl-C or "
+                       "'pzctl stop'. Validates the config before touching hardware (exit 2 on a bad config).")
+    p.add_argument("-c", "--config", required=True, help="daemon config (YAML), e.g. config/pzctl-sim.yaml")
+    p.set_defaults(func=cmd_daemon)
+
+    p = sub.add_parser("start", help="start the daemon detached; returns once it is ready",
+                       description="Start 'pzctl daemon' in the background and wait until it reports ready "
+                       "(or print why it failed).")
+    p.add_argument("-c", "--config", required=True, help="daemon config (YAML)")
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for ready (default 120)")
+    p.add_argument("--log", help="log file (default <runtime dir>/<name>.log)")
+    p.set_defaults(func=cmd_start)
+
+    p = sub.add_parser("stop", help="stop the daemon: ramp outputs to the safe value, flush, exit")
+    add_target(p)
+    p.add_argument("--timeout", type=float, default=120.0)
+    p.set_defaults(func=cmd_stop)
+
+    p = sub.add_parser("status", help="daemon state, timing, solver, weights, position, faults")
+    add_target(p)
+    p.add_argument("--json", action="store_true", help="machine-readable JSON")
+    p.add_argument("--watch", nargs="?", type=float, const=0.5, metavar="SEC",
+                   help="refresh every SEC seconds (default 0.5) until Ctrl-C")
+    p.set_defaults(func=cmd_status)
+
+
+def cmd_daemon(args) -> int:
+    from pzctl.daemon.config import load_config
+    from pzctl.daemon.logs import configure_logging, get_logger
+    from pzctl.daemon.supervisor import run_daemon
+
+    cfg = load_config(args.config)  # ConfigError -> exit 2, before anything touches hardware
+    configure_logging(cfg.log_level, cfg.log_format)
+    return run_daemon(cfg, log=get_logger("pzctl.daemon"))
+
+
+def cmd_start(args) -> int:
+    from pzctl.daemon.client import Client, DaemonError
+    from pzctl.daemon.config import load_config
+
+    cfg = load_config(args.config)
+    rt = cfg.runtime_path()
+    rt.mkdir(parents=True, exist_ok=True)
+    sock_path = cfg.socket_path()
+    with contextlib.suppress(DaemonError), Client(sock_path, timeout=2.0) as c:
+        pid = c.ping().get("pid")
+        raise PzctlError(f"a daemon is already running on {sock_path} (pid {pid})")
+    log_path = Path(args.log) if args.log else rt / f"{cfg.name}.log"
+    tmp = tempfile.mkdtemp(prefix="pzctl-start-")
+    nsock = os.path.join(tmp, "notify")
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(nsock)
+    ns.settimeout(0.2)
+    env = dict(os.environ, NOTIFY_SOCKET=nsock)
+    env.pop("WATCHDOG_USEC", None)
+    env.pop("WATCHDOG_PID", None)
+    with open(log_path, "ab") as logf:
+        proc = subprocess.Popen([sys.executable, "-m", "pzctl", "daemon", "-c", str(Path(args.config).resolve())],
+                                stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True, close_fds=True)
+    deadline = time.monotonic() + args.timeout
+    ready = False
+    try:
+        while time.monotonic() < deadline:
+            try:
+                msg = ns.recv(4096).decode()
+                if "READY=1" in msg.split("\n"):
+                    ready = True
+                    break
+            except TimeoutError:
+                pass
+            if proc.poll() is not None:
+                break
+    finally:
+        ns.close()
+        with contextlib.suppress(OSError):
+            os.unlink(nsock)
+            os.rmdir(tmp)
+    if not ready:
+        if proc.poll() is None:
+            proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(30)
+        tail = _tail(log_path, 15)
+        print(f"pzctl start: the daemon did not become ready (exit code {proc.returncode}); log {log_path}:",
+              file=sys.stderr)
+        print(tail, file=sys.stderr)
+        return proc.returncode if proc.returncode and proc.returncode > 0 else 1
+    print(f"pzctl: daemon ready (pid {proc.pid}, socket {sock_path}, log {log_path})")
+    return 0
+
+
+def _tail(path: Path, n: int) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(lines[-n:])
+
+
+def cmd_stop(args) -> int:
+    from pzctl.daemon.client import DaemonError
+
+    c = client_for(args)
+    with c:
+        pid = c.ping().get("pid")
+        c.stop()
+    deadline = time.monotonic() + args.timeout
+    while time.monotonic() < deadline:
+        if not _alive(pid) or not Path(c.path).exists():
+            # the socket goes away last-but-one; wait for the process itself
+            while _alive(pid) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            if not _alive(pid):
+                print(f"pzctl: daemon stopped (pid {pid})")
+                return 0
+        time.sleep(0.1)
+    raise DaemonError(f"daemon (pid {pid}) still running after {args.timeout:g} s")
+
+
+def _alive(pid) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # a zombie child of ours (tests) counts as gone
+    try:
+        with open(f"/proc/{int(pid)}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _f(v, fmt="{:.1f}") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return fmt.format(v)
+
+
+def format_status(s: dict) -> str:
+    ax = list((s.get("position_um") or {}).keys())
+    tm = s.get("timing") or {}
+    late = tm.get("lateness_us") or {}
+    comp = tm.get("compute_us") or {}
+    w = s.get("weights") or {}
+    so = s.get("solver") or {}
+    d = s.get("driver") or {}
+    lines = [
+        f"state      {s.get('state')}" + (f"   FAULT: {s['fault']}" if s.get("fault") else ""),
+        f"driver     {d.get('name')} ({d.get('identity')}){' hardware-paced' if d.get('paced') else ''}",
+        f"mode       {s.get('mode')}   reference {s.get('reference')}",
+        f"rate       {_f(s.get('rate_achieved_hz'))} Hz of {_f(s.get('rate_hz'), '{:g}')} Hz; ticks {s.get('ticks')}, "
+        f"missed {s.get('missed')} ({s.get('miss_events')} events), driver errors {s.get('driver_errors')}",
+        f"lateness   p50 {_f(late.get('p50'))}  p99 {_f(late.get('p99'))}  max {_f(late.get('max'))} µs "
+        f"(last 10 s); tick compute p50 {_f(comp.get('p50'))} p99 {_f(comp.get('p99'))} µs",
+        f"solver     {'on' if so.get('adapting') else 'off'}: {so.get('runs', 0)} databases, "
+        f"{so.get('solves', 0)} solves, {so.get('failures', 0)} failures, last QP {_f(so.get('last_solve_ms'), '{:.2f}')} ms"
+        + (f" ({so.get('last_reason')})" if so.get("last_reason") not in (None, "ok") else ""),
+        f"weights    v{w.get('version')}  swaps {w.get('swaps')}  age {_f(w.get('age_s'))} s  "
+        f"last swap latency {_f(w.get('last_swap_latency_ms'), '{:.2f}')} ms",
+    ]
+    if ax:
+        pos = s["position_um"]
+        ref = s["reference_um"]
+        err = s["error_um"]
+        v = s["volts"]
+        lines.append("axis       " + "".join(f"{a:>10}" for a in ax))
+        lines.append("position   " + "".join(f"{pos[a]:10.3f}" for a in ax) + "  µm")
+        lines.append("reference  " + "".join(f"{ref[a]:10.3f}" for a in ax) + "  µm")
+        lines.append("error      " + "".join(f"{err[a]:10.3f}" for a in ax) + "  µm")
+        lines.append("volts      " + "".join(f"{v[a]:10.3f}" for a in ax) + "  V")
+    rec = s.get("recording")
+    if rec:
+        lines.append(f"recording  {rec['file']} ({rec['rows']} rows)")
+    return "\n".join(lines)
+
+
+def cmd_status(args) -> int:
+    c = client_for(args)
+    with c:
+        while True:
+            s = c.status()
+            s.pop("ok", None)
+            if args.json:
+                print(json.dumps(s), flush=True)
+            else:
+                if args.watch:
+                    print("\033[H\033[2J", end="")
+                print(format_status(s), flush=True)
+            if not args.watch:
+                return 0
+            time.sleep(args.watch)
