@@ -325,16 +325,19 @@ class SerialDriver(Driver):
         except OSError as exc:
             self._gone(exc)
             return
-        if not got:
+        if got <= 0:
             self._awaiting = False
-            self.timeouts += 1
-            self._tick_error(f"no SAMPLE within {self.timeout_s:g} s")
+            if got == 0:
+                self.timeouts += 1
+                self._tick_error(f"no SAMPLE within {self.timeout_s:g} s")
+            self._tick_error("SAMPLE lost (CRC error)")
         self.consecutive_errors = 0
 
-    def _receive(self, out: np.ndarray) -> bool:
+    def _receive(self, out: np.ndarray) -> int:
+        """1: a sample is in ``out``; 0: timed out; -1: the answer arrived damaged."""
         p = self._parser
         deadline = 0.0
-        found = False
+        found = 0
         crc0 = p.crc_errors
         while True:
             while (t := p.next_frame()) >= 0:
@@ -342,24 +345,25 @@ class SerialDriver(Driver):
                     if not self.paced and p.seq != self._tx_seq:
                         continue  # a late answer to an earlier setpoint
                     self._take_sample(out)
-                    found = True
+                    found += 1
                 elif t == sp.T_ERROR:
                     self.device_errors += 1
             if found:
                 if self.paced:  # anything else complete already? keep the newest
                     if self._fill(0):
                         continue
+                    self.missed_samples += found - 1  # samples the loop was too late to use
                 else:
                     self._awaiting = False
-                return True
+                return 1
             if not self.paced and p.crc_errors != crc0 and p.pending() < sp.OVERHEAD:
                 self.lost_samples += 1
-                return False  # the answer was damaged: nothing more is coming for this setpoint
+                return -1  # the answer was damaged: nothing more is coming for this setpoint
             now = time.monotonic()
             if deadline == 0.0:
                 deadline = now + self.timeout_s
             elif now >= deadline:
-                return False
+                return 0
             self._fill(deadline - now)
 
     def _take_sample(self, out: np.ndarray) -> None:

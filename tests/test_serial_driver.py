@@ -1,0 +1,252 @@
+"""SerialDriver over a real pty pair: the emulated front-end serves the master side, the driver opens the
+slave's device path (/dev/pts/N, or a stable symlink to it) exactly as it would open /dev/ttyACM0."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial")
+
+from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
+from pzctl.hw.serial_driver import SerialDriver
+from pzctl.sim.serial_device import SerialDeviceEmulator
+
+from pzctl.errors import ConfigError
+
+AXES = ("x", "y", "z")
+SAFE = (0.0, 0.0, 5.0)
+
+
+def plant(u):
+    return 10.0 * u + np.array([0.0, 1.0, 2.0])
+
+
+def make_emu(n=3, v_min=(-1.0,) * 3, v_max=(11.0,) * 3, **kw):
+    return SerialDeviceEmulator(plant, n, v_min=v_min[:n], v_max=v_max[:n], v_safe=(0.0,) * n, **kw).start()
+
+
+@pytest.fixture
+def emu():
+    e = make_emu()
+    yield e
+    e.stop()
+
+
+def make_driver(path, rate=500.0, **opts):
+    d = SerialDriver()
+    options = {"port": path, "timeout_s": 0.5, "handshake_timeout_s": 2.0, **opts}
+    d.configure(DriverSpec(axes=AXES, rate_hz=rate, v_min=(0.0,) * 3, v_max=(10.0,) * 3, safe_volts=SAFE,
+                           options=options))
+    return d
+
+
+def run_ticks(d, n, u=None):
+    """n ticks of read then write; returns (good reads, errors)."""
+    out = np.zeros(3)
+    ok = err = 0
+    for k in range(n):
+        try:
+            d.read(out)
+            ok += 1
+        except DriverFault:
+            raise
+        except DriverError:
+            err += 1
+        d.write(np.array([1.0, 2.0, 3.0 + 0.001 * k]) if u is None else u)
+    return ok, err, out
+
+
+def test_host_clock_tracks_the_plant_and_stops_safe(emu):
+    assert os.path.exists(emu.path) and emu.path.startswith("/dev/")
+    d = make_driver(emu.path)
+    info = d.activate()
+    assert info.identity == "pzctl-sim-frontend v1" and not info.paced and not d.paced
+    out = np.zeros(3)
+    d.read(out)  # the answer to the safe setpoint sent at activation
+    np.testing.assert_allclose(out, plant(np.array(SAFE)), rtol=1e-6)
+    for k in range(50):
+        u = np.array([1.0, 2.0, 0.1 * k])
+        d.write(u)
+        d.read(out)
+        np.testing.assert_allclose(out, plant(u.astype(np.float32)), rtol=1e-6)
+    st = d.stats()
+    assert st["reads"] == 51 and st["crc_errors"] == 0 and st["timeouts"] == 0
+    d.shutdown()
+    assert d.state is DriverState.FINALIZED
+    deadline = time.monotonic() + 10
+    while emu.stops == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert emu.stops == 1 and not emu.streaming
+    np.testing.assert_array_equal(emu.u, SAFE)  # the START safe value: STOP leaves outputs there
+
+
+def test_device_clock_paces_and_counts_missed_samples(emu):
+    d = make_driver(emu.path, rate=200.0, clock="device", watchdog_ms=5000)
+    info = d.activate()
+    assert d.paced and info.paced
+    out = np.zeros(3)
+    for _ in range(5):
+        d.read(out)
+        d.write(np.array([1.0, 1.0, 1.0]))
+    time.sleep(0.3)  # the host is late: ~60 samples pile up
+    d.read(out)  # takes the newest, counts the skipped ones
+    assert d.stats()["missed_samples"] > 0
+    d.read(out)
+    np.testing.assert_allclose(out, plant(np.ones(3)), rtol=1e-6)
+    d.shutdown()
+
+
+def test_identity_checks_refuse_a_wrong_device():
+    e = make_emu(n=2)
+    try:
+        d = make_driver(e.path)
+        with pytest.raises(DriverFault, match="2 axes"):
+            d.activate()
+        assert d.state is DriverState.FAULT
+        d.reset()
+    finally:
+        e.stop()
+    e = make_emu(v_max=(11.0, 8.0, 11.0))
+    try:
+        d = make_driver(e.path)
+        with pytest.raises(DriverFault, match=r"axis y.*narrower"):
+            d.activate()
+        d.reset()
+    finally:
+        e.stop()
+
+
+def test_no_device_on_the_port(tmp_path):
+    d = make_driver(str(tmp_path / "ttyNOPE"))
+    with pytest.raises(DriverFault, match="cannot open"):
+        d.activate()
+
+
+def test_crc_errors_truncation_and_garbage_are_counted_and_survived(emu):
+    d = make_driver(emu.path, timeout_s=0.2)
+    d.activate()
+    run_ticks(d, 5)
+    emu.inject("corrupt_crc", 3)
+    ok, err, _ = run_ticks(d, 6)
+    assert (ok, err) == (3, 3)
+    assert d.stats()["crc_errors"] == 3 and d.stats()["lost_samples"] == 3
+    emu.inject("truncate", 1)
+    ok, err, _ = run_ticks(d, 4)
+    assert err == 1 and ok == 3
+    emu.inject("garbage", 2)
+    ok, err, out = run_ticks(d, 4)
+    assert (ok, err) == (4, 0)  # junk before a frame is skipped, the frame is fine
+    assert d.stats()["discarded_bytes"] > 0
+    np.testing.assert_allclose(out, plant(np.array([1.0, 2.0, 3.002], dtype=np.float32)), rtol=1e-6)
+    st = d.stats()
+    assert st["reads"] == 5 + 6 + 4 + 4  # every tick is accounted for: good or counted error
+    assert st["timeouts"] + st["lost_samples"] == 4
+    assert d.state is DriverState.ACTIVE
+    d.shutdown()
+
+
+def test_device_that_stops_answering_faults_and_goes_safe(emu):
+    d = make_driver(emu.path, timeout_s=0.05, max_consecutive_errors=3)
+    d.activate()
+    run_ticks(d, 3)
+    emu.inject("silent")
+    out = np.zeros(3)
+    errors = 0
+    with pytest.raises(DriverFault, match="3 ticks in a row"):
+        for _ in range(10):
+            try:
+                d.read(out)
+            except DriverFault:
+                raise
+            except DriverError:
+                errors += 1
+            d.write(np.array([9.0, 9.0, 9.0]))
+    assert errors == 2
+    d.fault("no answer")  # what the loop does on a DriverFault
+    assert d.state is DriverState.FAULT
+    deadline = time.monotonic() + 10
+    while emu.stops == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert emu.stops == 1  # the device still listens: STOP reached it
+    np.testing.assert_array_equal(emu.u, SAFE)
+    d.reset()
+    assert d.state is DriverState.UNCONFIGURED
+
+
+def test_device_watchdog_goes_safe_when_the_host_stops_writing(emu):
+    d = make_driver(emu.path, watchdog_ms=50)
+    d.activate()
+    run_ticks(d, 3, u=np.array([7.0, 7.0, 7.0]))
+    np.testing.assert_array_equal(emu.u, [7.0, 7.0, 7.0])
+    deadline = time.monotonic() + 10
+    while not emu.watchdog_tripped and time.monotonic() < deadline:
+        time.sleep(0.01)  # the host process "hangs": no setpoints
+    assert emu.watchdog_tripped
+    np.testing.assert_array_equal(emu.u, SAFE)
+    out = np.zeros(3)
+    d.read(out)
+    assert d.stats()["watchdog_flags"] == 0  # the sample answering the last setpoint predates the trip
+    d.write(np.array([1.0, 1.0, 1.0]))
+    d.read(out)
+    assert not emu.watchdog_tripped
+    d.shutdown()
+
+
+def test_device_disappears_without_reconnect_is_a_clear_fault(emu):
+    d = make_driver(emu.path)
+    d.activate()
+    run_ticks(d, 3)
+    emu.inject("close")
+    deadline = time.monotonic() + 10
+    with pytest.raises(DriverFault, match=r"disappeared.*reconnect disabled"):
+        while time.monotonic() < deadline:
+            run_ticks(d, 1)
+    assert d.stats()["disconnects"] == 1
+    d.fault("gone")
+    d.reset()
+
+
+def test_device_disappears_and_comes_back_with_reconnect(tmp_path):
+    link = str(tmp_path / "serial-by-id-frontend")
+    e = make_emu(link_path=link)
+    try:
+        assert os.path.islink(link)
+        d = make_driver(link, reconnect={"attempts": 50, "interval_s": 0.05}, timeout_s=0.2)
+        d.activate()
+        run_ticks(d, 3)
+        e.inject("close")
+        deadline = time.monotonic() + 20
+        while d.stats()["disconnects"] == 0 and time.monotonic() < deadline:
+            run_ticks(d, 1)
+        assert d.stats()["disconnects"] == 1
+        e.reappear()  # a new pty behind the same link, like a USB adapter plugged back in
+        while d.stats()["reconnects"] == 0 and time.monotonic() < deadline:
+            run_ticks(d, 1)
+            time.sleep(0.01)
+        assert d.stats()["reconnects"] == 1
+        ok, _err, out = run_ticks(d, 5)
+        assert ok >= 4
+        np.testing.assert_allclose(out, plant(np.array([1.0, 2.0, 3.003], dtype=np.float32)), rtol=1e-6)
+        assert e.streaming
+        d.shutdown()
+    finally:
+        e.stop()
+
+
+@pytest.mark.parametrize(("opts", "path"), [
+    ({}, "driver.options.port"),
+    ({"port": "/dev/x", "clock": "fpga"}, "driver.options.clock"),
+    ({"port": "/dev/x", "timeout_s": 0}, "driver.options.timeout_s"),
+    ({"port": "/dev/x", "max_consecutive_errors": 0.5}, "driver.options.max_consecutive_errors"),
+    ({"port": "/dev/x", "reconnect": {"attempts": -1}}, "driver.options.reconnect.attempts"),
+    ({"port": "/dev/x", "reconnect": {"tries": 1}}, "driver.options.reconnect.tries"),
+    ({"port": "/dev/x", "baud": 9600}, "driver.options.baud"),
+])
+def test_bad_options_name_their_key(opts, path):
+    with pytest.raises(ConfigError) as ei:
+        SerialDriver.check_options(opts, "driver.options", 3)
+    assert ei.value.path == path
