@@ -1,0 +1,185 @@
+"""AsciiSerialDriver over real pty pairs: against the ASCII emulator, and PyMeasure-style against a scripted
+list of (command, response) pairs that must all be consumed, in order, with nothing else sent."""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import threading
+import time
+import tty
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial")
+
+from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
+from pzctl.hw.serial_ascii import AsciiSerialDriver
+from pzctl.sim.serial_device import SerialDeviceEmulator
+
+from pzctl.errors import ConfigError
+
+AXES = ("x", "y", "z")
+SAFE = (0.0, 0.0, 0.0)
+
+
+def plant(u):
+    return 10.0 * u
+
+
+def spec(port, **opts):
+    return DriverSpec(axes=AXES, rate_hz=100.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3, safe_volts=SAFE,
+                      options={"port": port, "timeout_s": 1.0, **opts})
+
+
+class ScriptedDevice:
+    """The master side of a pty, answering exactly a scripted list of (command, response) pairs."""
+
+    def __init__(self, pairs: list[tuple[str, str | None]], terminator: bytes = b"\n"):
+        self.pairs = list(pairs)
+        self.term = terminator
+        self.unexpected: list[str] = []
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.slave)
+        tty.setraw(self.master)
+        self.path = os.ttyname(self.slave)
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        buf = b""
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.05)
+            if not r:
+                continue
+            try:
+                buf += os.read(self.master, 4096)
+            except OSError:
+                continue
+            while self.term in buf:
+                line, buf = buf.split(self.term, 1)
+                cmd = line.decode()
+                if self.pairs and self.pairs[0][0] == cmd:
+                    _, resp = self.pairs.pop(0)
+                    if resp is not None:
+                        os.write(self.master, resp.encode() + self.term)
+                else:
+                    self.unexpected.append(cmd)
+
+    def wait_consumed(self, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while self.pairs and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(5)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def test_scripted_pairs_are_all_consumed_in_order():
+    opts = {"axis_ids": ["A", "B", "C"], "terminator": "\n",
+            "commands": {"write": "MOV {axis} {volts:.3f}", "read": "POS? {axis}", "identify": "*IDN?",
+                         "error_query": "ERR?", "stop": "HLT"}}
+    pairs = [("*IDN?", "ACME PZ-3 fw 2.1"), ("ERR?", "0"),
+             ("MOV A 0.000", None), ("MOV B 0.000", None), ("MOV C 0.000", None),
+             ("POS? A", "1.500"), ("POS? B", "-2.25"), ("POS? C", "POS C = 7e1"),
+             ("MOV A 1.000", None), ("MOV B 2.500", None), ("MOV C 9.999", None),
+             ("MOV A 0.000", None), ("MOV B 0.000", None), ("MOV C 0.000", None), ("HLT", None)]
+    dev = ScriptedDevice(pairs)
+    try:
+        d = AsciiSerialDriver()
+        d.configure(spec(dev.path, **opts))
+        info = d.activate()
+        assert info.identity == "ACME PZ-3 fw 2.1"
+        out = np.zeros(3)
+        d.read(out)
+        np.testing.assert_allclose(out, [1.5, -2.25, 70.0])
+        d.write(np.array([1.0, 2.5, 9.999]))
+        d.shutdown()
+        dev.wait_consumed()
+        assert dev.pairs == [], f"not consumed: {dev.pairs}"
+        assert dev.unexpected == []
+    finally:
+        dev.close()
+
+
+def test_a_device_that_does_not_answer_is_counted_then_faults():
+    dev = ScriptedDevice([("POS", "1 2 3")])
+    try:
+        d = AsciiSerialDriver()
+        d.configure(spec(dev.path, timeout_s=0.05, max_consecutive_errors=2,
+                         commands={"identify": None, "error_query": None, "read": None, "read_all": "POS",
+                                   "write": None, "write_all": "SET {v0} {v1} {v2}"}))
+        d.activate()
+        out = np.zeros(3)
+        d.read(out)
+        np.testing.assert_allclose(out, [1, 2, 3])
+        with pytest.raises(DriverError) as ei:
+            d.read(out)
+        assert not isinstance(ei.value, DriverFault)
+        with pytest.raises(DriverFault, match="2 failed ticks in a row"):
+            d.read(out)
+        assert d.stats()["timeouts"] == 2
+        d.fault("no answer")
+        assert d.state is DriverState.FAULT
+        d.reset()
+        assert dev.unexpected[:1] == ["SET 0.0 0.0 0.0"]
+    finally:
+        dev.close()
+
+
+def test_against_the_ascii_emulator_tracks_the_plant():
+    emu = SerialDeviceEmulator(plant, 3, v_min=[0] * 3, v_max=[10] * 3, v_safe=SAFE, dialect="ascii",
+                               axis_ids=["1", "2", "3"], name="pzctl ascii sim").start()
+    try:
+        d = AsciiSerialDriver()
+        d.configure(spec(emu.path, axis_ids=["1", "2", "3"]))
+        assert d.activate().identity == "pzctl ascii sim"
+        out = np.zeros(3)
+        for k in range(20):
+            u = np.array([1.0, 2.0, 0.25 * k])
+            d.write(u)
+            d.read(out)
+            np.testing.assert_allclose(out, plant(u), atol=1e-5)
+        d.shutdown()
+        assert emu.stops == 1
+        np.testing.assert_array_equal(emu.u, SAFE)
+        assert "POS? 1" in emu.commands and "SVA 3 4.750000" in emu.commands
+    finally:
+        emu.stop()
+
+
+def test_ascii_emulator_with_read_all_and_write_all():
+    emu = SerialDeviceEmulator(plant, 3, v_min=[0] * 3, v_max=[10] * 3, v_safe=SAFE, dialect="ascii").start()
+    try:
+        d = AsciiSerialDriver()
+        d.configure(spec(emu.path, axis_ids=["1", "2", "3"],
+                         commands={"read": None, "read_all": "POS?", "write": None,
+                                   "write_all": "SVA {v0:.4f} {v1:.4f} {v2:.4f}"}))
+        d.activate()
+        out = np.zeros(3)
+        d.write(np.array([3.0, 2.0, 1.0]))
+        d.read(out)
+        np.testing.assert_allclose(out, [30.0, 20.0, 10.0], atol=1e-4)
+        d.shutdown()
+    finally:
+        emu.stop()
+
+
+@pytest.mark.parametrize(("commands", "path"), [
+    ({"write": "SVA {axis} {volt}"}, "driver.options.commands.write"),
+    ({"read": "POS? {axis} {volts}"}, "driver.options.commands.read"),
+    ({"write": None, "write_all": "SVA {v0} {v3}"}, "driver.options.commands.write_all"),
+    ({"write": None}, "driver.options.commands.write"),
+    ({"pos": "POS?"}, "driver.options.commands.pos"),
+    ({"identify": 5}, "driver.options.commands.identify"),
+])
+def test_bad_templates_are_config_errors(commands, path):
+    with pytest.raises(ConfigError) as ei:
+        AsciiSerialDriver.check_options({"port": "/dev/x", "commands": commands}, "driver.options", 3)
+    assert ei.value.path == path
