@@ -1,0 +1,196 @@
+"""Hysteresis building blocks of the simulated stage.
+
+- :func:`clamp_scan`: the play recursion z(k) = clip(z(k−1), lo(k), hi(k)) over a whole signal for many
+  operators at once, with O(√N) Python iterations. Clamps compose into clamps
+  (clip(clip(z, a, b), c, d) = clip(z, clip(a, c, d), clip(b, c, d))), so each block of B samples is
+  reduced to one clamp, the block start states are chained, and the blocks are then replayed side by
+  side. Every value is produced by the same min/max selections as the sample-by-sample loop, so the
+  result is bit-identical to it.
+- :class:`PreisachBank`: the rich hysteresis (a discrete Preisach model written as plays with
+  per-play quadratic output functions, i.e. a density depending on the loop centre; see
+  ``HysteresisConfig``), vectorised over axes × plays.
+- :class:`TwinAxis`: the identified mPI model of one axis (``pzctl.mpi``) for the digital-twin mode.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def clamp_scan(lo: np.ndarray, hi: np.ndarray, z0: np.ndarray, block: int | None = None) -> np.ndarray:
+    """Z[k] = clip(Z[k−1], lo[k], hi[k]) with Z[−1] = z0; lo, hi: (N, m) with lo <= hi. Returns (N, m)."""
+    n, m = lo.shape
+    if n == 0:
+        return np.empty((0, m))
+    b = block or max(1, int(math.sqrt(n / 2.0)))
+    nb = -(-n // b)
+    pad = nb * b - n
+    if pad:
+        lo = np.concatenate((lo, np.full((pad, m), -np.inf)))
+        hi = np.concatenate((hi, np.full((pad, m), np.inf)))
+    lo3 = lo.reshape(nb, b, m)
+    hi3 = hi.reshape(nb, b, m)
+    # 1) each block as one clamp [cl, ch]
+    cl = np.full((nb, m), -np.inf)
+    ch = np.full((nb, m), np.inf)
+    for j in range(b):
+        np.clip(cl, lo3[:, j], hi3[:, j], out=cl)
+        np.clip(ch, lo3[:, j], hi3[:, j], out=ch)
+    # 2) chain the block start states
+    starts = np.empty((nb, m))
+    z = np.array(z0, dtype=float).reshape(m)
+    for i in range(nb):
+        starts[i] = z
+        z = np.clip(z, cl[i], ch[i])
+    # 3) replay all blocks side by side
+    out = np.empty((nb, b, m))
+    z = starts
+    for j in range(b):
+        np.clip(z, lo3[:, j], hi3[:, j], out=z)
+        out[:, j] = z
+    return out.reshape(nb * b, m)[:n]
+
+
+class PreisachBank:
+    """Plays with per-play quadratic outputs for a group of axes; state ``z`` (n_axes, P)."""
+
+    def __init__(self, hyst_cfgs) -> None:
+        n = len(hyst_cfgs)
+        p = max(h.n_plays for h in hyst_cfgs)
+        self.R = np.zeros((n, p))
+        self.W1 = np.zeros((n, p))
+        self.W2 = np.zeros((n, p))
+        for i, h in enumerate(hyst_cfgs):
+            r, w = preisach_weights(h)
+            self.R[i, : r.size] = r
+            self.W1[i, : r.size] = w
+            self.W2[i, : r.size] = w * h.asymmetry / (2.0 * h.r_max_v)
+        self.n, self.p = n, p
+        self.z = np.zeros((n, p))
+        self._lo = np.empty((n, p))
+        self._hi = np.empty((n, p))
+        self._t = np.empty((n, p))
+        self._rs = np.empty((n, p))
+
+    def reset(self) -> None:
+        self.z[:] = 0.0
+
+    def step(self, x: np.ndarray, scale: np.ndarray | None, out: np.ndarray) -> None:
+        """x (n,) centred amplifier output [V]; scale (n,) threshold multipliers or None; h → out (n,)."""
+        xc = x[:, None]
+        if scale is None:
+            r = self.R
+        else:
+            r = np.multiply(self.R, scale[:, None], out=self._rs)
+        np.subtract(xc, r, out=self._lo)
+        np.add(xc, r, out=self._hi)
+        np.maximum(self.z, self._lo, out=self.z)  # = clip(z, lo, hi), bit for bit, but cheaper
+        np.minimum(self.z, self._hi, out=self.z)
+        t = np.multiply(self.W2, self.z, out=self._t)
+        t += self.W1
+        t *= self.z
+        np.sum(t, axis=1, out=out)
+
+    def batch(self, X: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
+        """X (N, n) → H (N, n); advances the state.
+
+        The two-level clamp scan of :func:`clamp_scan`, fused with the play-output sum so that no
+        (N, n, P) array is ever built: blocks of b samples are reduced to one clamp each, chained,
+        then replayed side by side. The chunk is padded by repeating its last sample, which leaves
+        every play unchanged (a play already inside [x − r, x + r] stays put)."""
+        n_s = X.shape[0]
+        if n_s == 0:
+            return np.empty((0, self.n))
+        b = max(1, int(math.sqrt(n_s / 2.0)))
+        nb = -(-n_s // b)
+        pad = nb * b - n_s
+        if pad:
+            X = np.concatenate((X, np.repeat(X[-1:], pad, axis=0)))
+            if scale is not None:
+                scale = np.concatenate((scale, np.repeat(scale[-1:], pad, axis=0)))
+        X3 = X.reshape(nb, b, self.n)[:, :, :, None]
+        S3 = None if scale is None else scale.reshape(nb, b, self.n)[:, :, :, None]
+        R = self.R
+        lo = np.empty((nb, self.n, self.p))
+        hi = np.empty_like(lo)
+        rr = np.empty_like(lo)
+        cl = np.full_like(lo, -np.inf)
+        ch = np.full_like(lo, np.inf)
+        mx, mn = np.maximum, np.minimum
+
+        def bounds(j: int) -> None:
+            r = R if S3 is None else np.multiply(R, S3[:, j], out=rr)
+            np.subtract(X3[:, j], r, out=lo)
+            np.add(X3[:, j], r, out=hi)
+
+        for j in range(b):
+            bounds(j)
+            mn(mx(cl, lo, out=cl), hi, out=cl)
+            mn(mx(ch, lo, out=ch), hi, out=ch)
+        z = np.empty_like(lo)
+        cur = self.z.copy()
+        for i in range(nb):
+            z[i] = cur
+            cur = mn(mx(cur, cl[i]), ch[i])
+        H = np.empty((nb, b, self.n))
+        t = np.empty_like(lo)
+        for j in range(b):
+            bounds(j)
+            mn(mx(z, lo, out=z), hi, out=z)
+            np.multiply(self.W2, z, out=t)
+            t += self.W1
+            t *= z
+            t.sum(axis=2, out=H[:, j])
+        self.z[:] = z[-1]
+        return H.reshape(nb * b, self.n)[:n_s]
+
+
+def preisach_weights(h) -> tuple[np.ndarray, np.ndarray]:
+    """Thresholds [V] and weights [µm/V] of the play bank described by a HysteresisConfig."""
+    r = np.linspace(0.0, h.r_max_v, h.n_plays)
+    dens = np.exp(-r[1:] / h.decay_v)
+    w = np.empty(h.n_plays)
+    w[0] = (1.0 - h.width) * h.scale_um_per_v
+    w[1:] = h.width * h.scale_um_per_v * dens / dens.sum()
+    return r, w
+
+
+class TwinAxis:
+    """One axis's identified mPI model y = S[H[x − x0] + K[x − x0] + offset] (pzctl.mpi conventions: the
+    creep elements use the previous sample's input). Input x: amplifier-input volts."""
+
+    def __init__(self, params) -> None:
+        from pzctl.mpi.operators import creep_alpha
+
+        self.p = params
+        self.alpha = creep_alpha(params.lam, params.ts)[None, :]
+        self.rk = params.r_k[:, None]
+        self.reset()
+
+    def reset(self) -> None:
+        self.z_h = np.zeros(self.p.n_h)
+        self.z_k = np.zeros((self.p.r_k.size, self.p.lam.size))
+
+    def step(self, u: float) -> float:
+        from pzctl.mpi.operators import superposition
+
+        p = self.p
+        x = u - p.x0
+        np.minimum(np.maximum(self.z_h, x - p.r_h, out=self.z_h), x + p.r_h, out=self.z_h)
+        v = float(self.z_h @ p.w_h) + float(np.sum(p.w_k * self.z_k)) + p.offset
+        y = float(superposition(np.array([v]), p.r_s, p.w_s)[0])
+        e = x - self.z_k
+        d = e - np.clip(e, -self.rk, self.rk)
+        self.z_k = self.z_k + self.alpha * d
+        return y
+
+    def batch(self, u: np.ndarray) -> np.ndarray:
+        from pzctl.mpi.model import AxisState, forward_axis
+
+        y, st = forward_axis(self.p, u, AxisState(self.z_h, self.z_k), apply_delay=False)
+        if u.size:
+            self.z_h = np.array(st.z_h, dtype=float)
+            self.z_k = np.array(st.z_k, dtype=float)
+        return y

@@ -1,0 +1,474 @@
+"""The simulated multi-axis piezo stage (``pzctl.sim.stage``).
+
+Signal chain per sample k (per axis unless stated; t = k·ts, k = samples since reset)::
+
+    u [V] ─(input delay)─► amplifier: v = clip(g·u + v_off, rails), slew-limited  [V]
+      ─► x = v − v_center ─► hysteresis h(x)  [µm]     (Preisach bank, or the mPI twin on u)
+      ─► creep q = h + γ Σ_decades lag_τ[h]               (log(t)-type; twin: inside the mPI model)
+      ─► coupling e_i = q_i + Σ_j g_ij F(s) q_j          (antagonistic x–y: g_xy, g_yx < 0)
+      ─► structural mode ω²/(s²+2ζωs+ω²) (─► extra resonance)     = p  [µm]
+      ─► + nonlinear cross-coupling c_ij p_j² + thermal drift
+      ─► sensor: nonlinearity, + offset + white noise (+ mains hum), quantised ─(output delay)─► y [µm]
+
+The per-sample path (:meth:`Stage.step`) and the batch path (:meth:`Stage.simulate`) share one state
+and give the same result (the play recursions bit for bit; the linear part to rounding). See
+``docs/sim-stage.md`` and ``config/xyz200m-sim.yaml``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pzctl.errors import ConfigError
+from pzctl.sim.hysteresis import PreisachBank, TwinAxis
+from pzctl.sim.linear import LinearPart
+from pzctl.sim.stage_config import StageConfig, load_config
+
+__all__ = ["Stage", "StageConfig", "load_stage"]
+
+_NOISE_BLOCK = 4096
+_CHUNK = 8192
+
+
+class _Noise:
+    """White sensor noise drawn in fixed blocks, so step-by-step and batch draw identical numbers."""
+
+    def __init__(self, sigma: np.ndarray, seed: int) -> None:
+        self.sigma = sigma
+        self.on = bool((sigma > 0).any())
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.pos = _NOISE_BLOCK
+        self.buf = np.zeros((_NOISE_BLOCK, self.sigma.size))
+
+    def _refill(self) -> None:
+        self.buf = self.rng.standard_normal((_NOISE_BLOCK, self.sigma.size)) * self.sigma
+        self.pos = 0
+
+    def row(self) -> np.ndarray:
+        if self.pos >= _NOISE_BLOCK:
+            self._refill()
+        r = self.buf[self.pos]
+        self.pos += 1
+        return r
+
+    def take(self, n: int) -> np.ndarray:
+        out = np.empty((n, self.sigma.size))
+        i = 0
+        while i < n:
+            if self.pos >= _NOISE_BLOCK:
+                self._refill()
+            m = min(n - i, _NOISE_BLOCK - self.pos)
+            out[i : i + m] = self.buf[self.pos : self.pos + m]
+            self.pos += m
+            i += m
+        return out
+
+
+class _Delay:
+    """Per-axis integer delays with one ring buffer of length max(d)+1 (works for step and batch)."""
+
+    def __init__(self, d: np.ndarray, fill: np.ndarray) -> None:
+        self.d = d.astype(int)
+        self.L = int(self.d.max()) + 1
+        self.fill = fill
+        self.on = self.L > 1
+        self.cols = np.arange(d.size)
+        self.reset()
+
+    def reset(self) -> None:
+        self.ring = np.tile(self.fill, (self.L, 1))
+
+    def step(self, v: np.ndarray, k: int) -> np.ndarray:
+        self.ring[k % self.L] = v
+        return self.ring[(k - self.d) % self.L, self.cols]
+
+    def batch(self, V: np.ndarray, k0: int) -> np.ndarray:
+        L, n = self.L, V.shape[0]
+        hist = self.ring[(k0 - (L - 1) + np.arange(L - 1)) % L]  # samples k0−L+1 .. k0−1
+        ext = np.vstack([hist, V])
+        out = np.empty_like(V)
+        for i, d in enumerate(self.d):
+            out[:, i] = ext[L - 1 - d : L - 1 - d + n, i]
+        last = ext[-L:]  # samples k0+n−L .. k0+n−1
+        idx = (k0 + n - L + np.arange(L)) % L
+        self.ring[idx] = last
+        return out
+
+
+class Stage:
+    """A multi-axis piezo stage simulated at sample time ``ts``. Build it with :func:`load_stage`."""
+
+    def __init__(self, config: StageConfig, seed: int = 0, ts: float | None = None) -> None:
+        self.config = config
+        self.axes = config.axis_names
+        n = self.n = len(self.axes)
+        self.ts = float(ts) if ts is not None else 1.0 / config.sample_rate_hz
+        if not (self.ts > 0 and math.isfinite(self.ts)):
+            raise ConfigError("ts", ts, "a sample time > 0 s")
+        self.seed = int(seed)
+        ax = config.axes
+        eff = config.effects
+        amp = [a.amplifier for a in ax]
+        self.v_min = np.array([a.v_in_min for a in amp])
+        self.v_max = np.array([a.v_in_max for a in amp])
+        self.u_center = np.array([a.u_center_v for a in amp])
+        self.gain_um_per_v = np.array([a.sensitivity_um_per_v for a in ax])
+        self.axis_index = {a: i for i, a in enumerate(self.axes)}
+
+        def mask(names) -> np.ndarray:
+            return np.array([a in names for a in self.axes])
+
+        # amplifier (+ saturation effect)
+        self._g = np.array([a.gain_v_per_v for a in amp])
+        self._off = np.array([a.offset_v for a in amp])
+        lo = np.array([a.v_out_min for a in amp])
+        hi = np.array([a.v_out_max for a in amp])
+        slew = np.array([a.slew_v_per_s for a in amp])
+        if eff.saturation.enabled:
+            m = mask(eff.saturation.axes)
+            lo = np.where(m, np.maximum(lo, eff.saturation.v_out_min), lo)
+            hi = np.where(m, np.minimum(hi, eff.saturation.v_out_max), hi)
+            slew = np.where(m, np.minimum(slew, eff.saturation.slew_v_per_s), slew)
+            if (hi <= lo).any():
+                raise ConfigError("effects.saturation", eff.saturation.to_dict(), "rails overlapping the amplifier's")
+        self._rail_lo, self._rail_hi = lo, hi
+        self._rs = slew * self.ts
+        self._vc = np.clip(self._g * self.u_center + self._off, lo, hi)
+
+        # delays
+        d_in = np.zeros(n, dtype=int)
+        d_out = np.zeros(n, dtype=int)
+        if eff.delay.enabled:
+            m = mask(eff.delay.axes)
+            d_in[m] = eff.delay.samples
+            d_out[m] = eff.delay.output_samples
+        self._din = _Delay(d_in, self.u_center)
+        self._dout = _Delay(d_out, np.zeros(n))
+
+        # rate dependence
+        self._rate_on = eff.rate_dependence.enabled
+        if self._rate_on:
+            rd = eff.rate_dependence
+            self._rate_a = math.exp(-self.ts / rd.tau_s)
+            self._rate_b = -math.expm1(-self.ts / rd.tau_s)
+            self._rate_k = np.where(mask(rd.axes), rd.coeff / rd.rate_ref_v_per_s, 0.0)
+
+        # hysteresis
+        kinds = [a.hysteresis.kind for a in ax]
+        self._rich_idx = np.array([i for i, k in enumerate(kinds) if k == "preisach"], dtype=int)
+        self._twin_idx = [i for i, k in enumerate(kinds) if k == "twin"]
+        self._all_rich = len(self._rich_idx) == n
+        self._bank = PreisachBank([ax[i].hysteresis for i in self._rich_idx]) if self._rich_idx.size else None
+        self._twins = [
+            TwinAxis(ax[i].hysteresis.mpi.axis_params(self.ts, float(self.u_center[i]))) for i in self._twin_idx
+        ]
+
+        # linear part
+        idx = self.axis_index
+        couplings = [(idx[k[0]], idx[k[1]], g) for k, g in config.coupling.gains]
+        res: dict[int, tuple[float, float]] = {}
+        if eff.resonance.enabled:
+            r = eff.resonance
+            if r.freq_hz >= 0.5 / self.ts:
+                raise ConfigError("effects.resonance.freq_hz", r.freq_hz, f"< Nyquist ({0.5 / self.ts:g} Hz)")
+            res = {idx[a]: (r.freq_hz, r.damping) for a in r.axes}
+        creep_gain = np.array([a.creep.per_decade if a.hysteresis.kind == "preisach" else 0.0 for a in ax])
+        self._lin = LinearPart(
+            n, self.ts, [a.creep.taus for a in ax], creep_gain, couplings,
+            config.coupling.zero_hz, config.coupling.pole_hz,
+            [(a.dynamics.freq_hz, a.dynamics.damping) for a in ax], res,
+        )
+        self._M = self._lin.step_matrix()
+        self._ns = ns = self._lin.ns
+        if self._all_rich:
+            # fast path: w = [linear state | play states z (n·P) | z²]; h = W1·z + W2·z² is folded into
+            # one matrix, so a sample costs one matrix-vector product after the play update
+            bank = self._bank
+            nP = n * bank.p
+            self._w = np.zeros(ns + 2 * nP)
+            bank.z = self._w[ns : ns + nP].reshape(n, bank.p)
+            self._z2 = self._w[ns + nP :].reshape(n, bank.p)
+            Wh = np.zeros((n, 2 * nP))
+            for i in range(n):
+                Wh[i, i * bank.p : (i + 1) * bank.p] = bank.W1[i]
+                Wh[i, nP + i * bank.p : nP + (i + 1) * bank.p] = bank.W2[i]
+            L = self._lin
+            self._Mf = np.block([[L.C, L.D @ Wh], [L.A, L.B @ Wh]])
+            self._lo = np.empty((n, bank.p))
+            self._hi = np.empty((n, bank.p))
+            self._rsc = np.empty((n, bank.p))
+        else:
+            self._w = np.zeros(ns + n)  # [linear state | h]
+        self._res = np.empty(ns + n)
+
+        # output-side effects
+        cc = eff.cross_coupling
+        self._nlc = [(idx[k[0]], idx[k[1]], c) for k, c in cc.coefficients_per_um if c] if cc.enabled else []
+        dr = eff.drift
+        self._drift = (np.where(mask(dr.axes), 1.0, 0.0), dr) if dr.enabled else None
+        sn = eff.sensor_nonlinearity
+        if sn.enabled:
+            m = mask(sn.axes)
+            self._sn = (np.where(m, sn.quadratic / sn.range_um, 0.0), np.where(m, sn.cubic / sn.range_um**2, 0.0))
+        else:
+            self._sn = None
+        pdist = eff.periodic_disturbance
+        self._hum = (np.where(mask(pdist.axes), pdist.amplitude_um, 0.0), 2 * math.pi * pdist.freq_hz,
+                     math.radians(pdist.phase_deg)) if pdist.enabled else None
+        sens = [a.sensor for a in ax]
+        self._offset = np.array([s.offset_um for s in sens])
+        self._lsb = np.array([s.resolution_um for s in sens])
+        self._quant = bool((self._lsb > 0).all())
+        if not self._quant and (self._lsb > 0).any():
+            raise ConfigError("axes.*.sensor.resolution_um", self._lsb.tolist(), "all > 0 or all 0")
+        self._inv_lsb = 1.0 / self._lsb if self._quant else None
+        self._noise = _Noise(np.array([s.noise_rms_um for s in sens]), self.seed)
+
+        # work arrays
+        self._v = np.empty(n)
+        self._x = np.empty(n)
+        self._hr = np.empty(max(1, self._rich_idx.size))
+        self._y = np.empty(n)
+        self._tmp = np.empty(n)
+        self._vlo = np.empty(n)
+        self._vhi = np.empty(n)
+        self._scale = np.ones(max(1, self._rich_idx.size))
+        self.reset(self.seed)
+
+    # ---- state --------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the initial state: virgin hysteresis and all lags at rest at ``u_center``."""
+        if seed is not None:
+            self.seed = int(seed)
+        self.k = 0
+        self._vprev = self._vc.copy()
+        self._xprev = np.zeros(self.n)
+        self._rho = np.zeros(self.n)
+        if self._bank is not None:
+            self._bank.reset()
+        for t in self._twins:
+            t.reset()
+        self._lin.reset()
+        self._w[:] = 0.0  # also the play states (a view in the fast path)
+        self._din.reset()
+        self._dout.reset()
+        self._noise.reset(self.seed)
+
+    @property
+    def n_axes(self) -> int:
+        return self.n
+
+    @property
+    def t(self) -> float:
+        """Time since reset [s] (k·ts)."""
+        return self.k * self.ts
+
+    # ---- per sample ---------------------------------------------------------------------------------
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply amplifier inputs ``u`` (n_axes,) [V] for one sample; return measured positions [µm]."""
+        k = self.k
+        if self._din.on:
+            u = self._din.step(u, k)
+        v = self._v
+        mx, mn = np.maximum, np.minimum
+        # amplifier: rails, then slew limit around the previous output (= clip, bit for bit)
+        np.multiply(u, self._g, out=v)
+        v += self._off
+        mn(mx(v, self._rail_lo, out=v), self._rail_hi, out=v)
+        vp = self._vprev
+        np.subtract(vp, self._rs, out=self._vlo)
+        np.add(vp, self._rs, out=self._vhi)
+        mn(mx(v, self._vlo, out=v), self._vhi, out=v)
+        vp[:] = v
+        x = np.subtract(v, self._vc, out=self._x)
+        ns = self._ns
+        w = self._w
+        if self._all_rich:
+            r = self._bank.R
+            if self._rate_on:
+                t = np.subtract(x, self._xprev, out=self._tmp)
+                np.abs(t, out=t)
+                t *= self._rate_b / self.ts
+                self._rho *= self._rate_a
+                self._rho += t
+                self._xprev[:] = x
+                sc = np.multiply(self._rho, self._rate_k, out=self._scale)
+                sc += 1.0
+                r = np.multiply(r, sc[:, None], out=self._rsc)
+            xc = x[:, None]
+            z = self._bank.z
+            mn(mx(z, np.subtract(xc, r, out=self._lo), out=z), np.add(xc, r, out=self._hi), out=z)
+            np.multiply(z, z, out=self._z2)
+            res = np.dot(self._Mf, w, out=self._res)
+        else:
+            self._hyst_mixed(x, v, w[ns:])
+            res = np.dot(self._M, w, out=self._res)
+        w[:ns] = res[self.n :]
+        y = self._y
+        y[:] = res[: self.n]
+        self._output_step(y, k)
+        self.k = k + 1
+        if self._dout.on:
+            return self._dout.step(y, k)
+        return y.copy()
+
+    def _hyst_mixed(self, x: np.ndarray, v: np.ndarray, h: np.ndarray) -> None:
+        ri = self._rich_idx
+        if ri.size:
+            scale = None
+            if self._rate_on:
+                dx = np.abs(x - self._xprev) * (self._rate_b / self.ts)
+                self._rho = self._rate_a * self._rho + dx
+                self._xprev[:] = x
+                scale = 1.0 + self._rho[ri] * self._rate_k[ri]
+            self._bank.step(x[ri], scale, self._hr[: ri.size])
+            h[ri] = self._hr[: ri.size]
+        for j, i in enumerate(self._twin_idx):
+            h[i] = self._twins[j].step((v[i] - self._off[i]) / self._g[i])
+
+    def _output_step(self, y: np.ndarray, k: int) -> None:
+        for i, j, c in self._nlc:
+            y[i] += c * self._res[j] ** 2
+        t = k * self.ts
+        if self._drift is not None:
+            m, dr = self._drift
+            y += m * (dr.rate_um_per_s * t + dr.exp_amplitude_um * -math.expm1(-t / dr.tau_s))
+        if self._sn is not None:
+            q2, q3 = self._sn
+            y += y * y * (q2 + q3 * y)
+        y += self._offset
+        nz = self._noise
+        if nz.on:
+            if nz.pos >= _NOISE_BLOCK:
+                nz._refill()
+            y += nz.buf[nz.pos]
+            nz.pos += 1
+        if self._hum is not None:
+            a, w, ph = self._hum
+            y += a * math.sin(w * t + ph)
+        if self._quant:
+            y *= self._inv_lsb
+            np.rint(y, out=y)
+            y *= self._lsb
+
+    # ---- batch --------------------------------------------------------------------------------------
+    def simulate(self, U: np.ndarray) -> np.ndarray:
+        """Inputs U (N, n_axes) [V] → measured Y (N, n_axes) [µm]; same as N calls of :meth:`step`."""
+        U = np.asarray(U, dtype=float)
+        if U.ndim != 2 or U.shape[1] != self.n:
+            raise ValueError(f"U must have shape (N, {self.n}), got {U.shape}")
+        out = np.empty_like(U)
+        for s in range(0, U.shape[0], _CHUNK):
+            out[s : s + _CHUNK] = self._simulate_chunk(U[s : s + _CHUNK])
+        return out
+
+    def _slew(self, V: np.ndarray) -> np.ndarray:
+        """Slew limiting over a chunk: vectorised where the limit is inactive, sequential where it acts."""
+        rs = self._rs
+        out = V.copy()
+        n = V.shape[0]
+        prev = self._vprev.copy()
+        k = 0
+        while k < n:
+            d = np.diff(np.vstack([prev[None, :], out[k:]]), axis=0)
+            bad = np.abs(d) > rs
+            rows = np.flatnonzero(bad.any(axis=1))
+            if rows.size == 0:
+                break
+            k += int(rows[0])
+            if k > 0:
+                prev = out[k - 1].copy()
+            # sequential until every axis follows its command again
+            while k < n:
+                v = np.clip(V[k], prev - rs, prev + rs)
+                out[k] = v
+                prev = v
+                k += 1
+                if np.array_equal(v, V[k - 1]):
+                    break
+            if k < n:
+                prev = out[k - 1].copy()
+        if n:
+            self._vprev[:] = out[-1]
+        return out
+
+    def _simulate_chunk(self, U: np.ndarray) -> np.ndarray:
+        n_s = U.shape[0]
+        k0 = self.k
+        if self._din.on:
+            U = self._din.batch(U, k0)
+        V = U * self._g
+        V += self._off
+        np.clip(V, self._rail_lo, self._rail_hi, out=V)
+        V = self._slew(V)
+        X = V - self._vc
+        H = np.empty_like(X)
+        ri = self._rich_idx
+        if ri.size:
+            Xr = X[:, ri]
+            scale = None
+            if self._rate_on:
+                from scipy.signal import lfilter
+
+                dX = np.abs(np.diff(np.vstack([self._xprev[ri][None, :], Xr]), axis=0))
+                dX *= self._rate_b / self.ts
+                rho = np.empty_like(dX)
+                for q, i in enumerate(ri):
+                    rho[:, q], _ = lfilter([1.0], [1.0, -self._rate_a], dX[:, q], zi=[self._rate_a * self._rho[i]])
+                self._rho[ri] = rho[-1]
+                self._xprev[ri] = Xr[-1]
+                scale = 1.0 + rho * self._rate_k[ri]
+            H[:, ri] = self._bank.batch(Xr, scale)
+        for j, i in enumerate(self._twin_idx):
+            H[:, i] = self._twins[j].batch((V[:, i] - self._off[i]) / self._g[i])
+        self._lin.x[:] = self._w[: self._ns]
+        P = self._lin.batch(H)
+        self._w[: self._ns] = self._lin.x
+        Y = P.copy()
+        for i, j, c in self._nlc:
+            Y[:, i] += c * P[:, j] ** 2
+        t = (k0 + np.arange(n_s)) * self.ts
+        if self._drift is not None:
+            m, dr = self._drift
+            Y += m * (dr.rate_um_per_s * t + dr.exp_amplitude_um * -np.expm1(-t / dr.tau_s))[:, None]
+        if self._sn is not None:
+            q2, q3 = self._sn
+            Y += Y * Y * (q2 + q3 * Y)
+        Y += self._offset
+        if self._noise.on:
+            Y += self._noise.take(n_s)
+        if self._hum is not None:
+            a, w, ph = self._hum
+            Y += a * np.sin(w * t + ph)[:, None]
+        if self._quant:
+            Y *= self._inv_lsb
+            np.rint(Y, out=Y)
+            Y *= self._lsb
+        self.k = k0 + n_s
+        if self._dout.on:
+            Y = self._dout.batch(Y, k0)
+        return Y
+
+    # ---- helpers ------------------------------------------------------------------------------------
+    def static_input(self, r_um: np.ndarray) -> np.ndarray:
+        """Open-loop input for a reference [µm]: u_center + r/gain_um_per_v (no compensation), clipped."""
+        return np.clip(self.u_center + np.asarray(r_um) / self.gain_um_per_v, self.v_min, self.v_max)
+
+
+def load_stage(path: str | Path = "config/xyz200m-sim.yaml", seed: int = 0, ts: float | None = None,
+               overrides: Mapping[str, Any] | None = None) -> Stage:
+    """Build a :class:`Stage` from a YAML stage description, with optional nested ``overrides``."""
+    path = Path(path)
+    if not path.exists() and not path.is_absolute():
+        alt = Path(__file__).resolve().parent.parent / path
+        if alt.exists():
+            path = alt
+    return Stage(load_config(path, overrides), seed=seed, ts=ts)
