@@ -101,7 +101,8 @@ class ModbusDeviceEmulator:
     async def _action(self, func_code, start_address, address, count, registers, set_values):
         from pymodbus.constants import ExcCodes
 
-        self.requests += 1
+        if not (func_code == 23 and set_values is None):  # FC 23 reaches here twice: write, then read
+            self.requests += 1
         if self._delay_n > 0:
             self._delay_n -= 1
             await asyncio.sleep(self._delay_s)
