@@ -178,7 +178,7 @@ class Driver(ABC):
         """Best effort: outputs to the safe value. Must not raise."""
         try:
             self.on_deactivate()
-        except Exception:  # noqa: BLE001 - already faulting; nothing better to do
+        except Exception:  # already faulting: nothing better to do
             pass
 
     # ---- real time ---------------------------------------------------------------------------------

@@ -172,7 +172,7 @@ def test_open_loop_commit_keeps_states_tracking_for_bumpless_switch():
 def test_validation_names_axis_and_condition():
     p = random_axis(1)
     bad = p.with_weights(w_h=np.concatenate(([-0.1], p.w_h[1:])))
-    with pytest.raises(ModelError, match="axis y: H not invertible"):
+    with pytest.raises(ModelError, match=r"axis y: H not invertible"):
         ModelSet(("x", "y"), (p, bad))
     w_s = p.w_s.copy()
     w_s[np.flatnonzero(p.r_s == 0)[0]] = 0.0

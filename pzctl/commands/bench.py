@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import importlib
 
-BENCH_MODULES: tuple[str, ...] = ()
+BENCH_MODULES: tuple[str, ...] = (
+    "pzctl.commands.bench_core",)
 
 
 def register(sub) -> None:

@@ -1,0 +1,155 @@
+"""Benchmark of the real-time work of one control tick (3 axes, default model sizes).
+
+The tick's identification work in pzctl's design is only to hand the raw (applied u, measured y)
+samples to the background (a copy into a preallocated ring row); the regressor operators and the
+database products run in the solver process, once per database. So one tick here is:
+``comp.step`` + ``comp.commit`` + the ring write. The reference is the same tick written the
+straightforward way: a per-operator Python loop over plain floats.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+
+import numpy as np
+
+from pzctl.bench.stats import summarize_us
+from pzctl.ident.grids import grids_from_stroke
+from pzctl.ident.qp import params_from_weights
+from pzctl.mpi.compensator import Compensator
+from pzctl.mpi.params import ModelSet
+
+
+def default_model(n_axes: int = 3, ts: float = 2e-4, seed: int = 0, scale: int = 1) -> ModelSet:
+    """A valid model on the default grids (12 plays, ±3 superposition, creep 2 thresholds × 4 decades)."""
+    rng = np.random.default_rng(seed)
+    ps = []
+    for _ in range(n_axes):
+        g = grids_from_stroke(5.0, -100.0, 100.0, ts, x0=5.0, n_play=12 * scale, n_sup_pos=3 * scale,
+                              n_sup_neg=3 * scale)
+        b = g.blocks()
+        w = np.zeros(g.n_params)
+        w[b["play"]] = rng.uniform(0.0, 0.2, g.n_h - 1) / scale
+        ws = rng.uniform(-0.003, 0.003, g.n_s) / scale
+        ws[g.i0] = 0.05
+        w[b["sup"]] = ws
+        w[b["creep"]] = rng.uniform(0, 0.02, g.n_c)
+        w[b["offset"]] = 0.1
+        ps.append(params_from_weights(g, w))
+    return ModelSet(("x", "y", "z")[:n_axes], tuple(ps))
+
+
+class ReferenceTick:
+    """The same tick, per operator, in plain Python (the straightforward implementation)."""
+
+    def __init__(self, model: ModelSet):
+        self.ax = []
+        for p in model.params:
+            inv = p.inverse()
+            self.ax.append({
+                "rhi": inv.r_h.tolist(), "whi": inv.w_h.tolist(), "zi": [0.0] * p.n_h,
+                "rsi": (inv.r_s + p.y0).tolist(), "wsi": inv.w_s.tolist(),
+                "rk": np.repeat(p.r_k, p.lam.size).tolist(),
+                "alpha": np.tile(-np.expm1(-p.lam * p.ts), p.r_k.size).tolist(),
+                "wk": p.w_k.ravel().tolist(), "zk": [0.0] * p.n_c, "x0": p.x0, "off": p.offset,
+            })
+
+    def tick(self, y_d, u_out, ring_row, y_meas):
+        for i, a in enumerate(self.ax):
+            yd = y_d[i]
+            vs = 0.0
+            for r, w in zip(a["rsi"], a["wsi"], strict=True):
+                d = yd - r
+                if r > 0:
+                    d = d if d > 0 else 0.0
+                elif r < 0:
+                    d = d if d < 0 else 0.0
+                vs += w * d
+            k = 0.0
+            for w, z in zip(a["wk"], a["zk"], strict=True):
+                k += w * z
+            v = vs - k - a["off"]
+            zi = a["zi"]
+            x = a["x0"]
+            for j, (r, w) in enumerate(zip(a["rhi"], a["whi"], strict=True)):
+                z = zi[j]
+                lo, hi = v - r, v + r
+                z = hi if z > hi else (lo if z < lo else z)
+                zi[j] = z
+                x += w * z
+            u_out[i] = x
+            xr = x - a["x0"]
+            zk = a["zk"]
+            for j, (r, al) in enumerate(zip(a["rk"], a["alpha"], strict=True)):
+                e = xr - zk[j]
+                dz = e - r if e > r else (e + r if e < -r else 0.0)
+                zk[j] += al * dz
+            ring_row[i] = x
+            ring_row[3 + i] = y_meas[i]
+
+
+def run(n_ticks: int = 100_000, seed: int = 0) -> dict:
+    model = default_model(seed=seed)
+    comp = Compensator(model)
+    ref = ReferenceTick(model)
+    n_axes = model.n_axes
+    ring = np.zeros((4096, 2 * n_axes))
+    t = np.arange(4096) * 2e-4
+    yd_tab = np.column_stack([40 * np.sin(2 * math.pi * 0.3 * t + i) for i in range(n_axes)])
+    ym_tab = yd_tab + 0.01
+    u = np.empty(n_axes)
+    u_ref = [0.0] * n_axes
+
+    def fast_tick(k: int) -> None:
+        row = k & 4095
+        comp.step(yd_tab[row], u)
+        comp.commit(u)
+        r = ring[row]
+        r[:n_axes] = u
+        r[n_axes:] = ym_tab[row]
+
+    yd_list = yd_tab.tolist()
+    ym_list = ym_tab.tolist()
+    ring_list = [[0.0] * (2 * n_axes) for _ in range(4096)]
+
+    def ref_tick(k: int) -> None:
+        row = k & 4095
+        ref.tick(yd_list[row], u_ref, ring_list[row], ym_list[row])
+
+    # correctness first: both produce the same commands
+    for k in range(2000):
+        fast_tick(k)
+        ref_tick(k)
+        if abs(u[0] - u_ref[0]) > 1e-9 * (1 + abs(u_ref[0])):
+            raise AssertionError(f"reference and fast tick disagree at tick {k}: {u_ref[0]} vs {u[0]}")
+    res = {}
+    gc.collect()
+    gc.disable()
+    try:
+        # interleaved in blocks, so both see the same machine load
+        fast_ns = np.empty(n_ticks, dtype=np.int64)
+        ref_ns = np.empty(n_ticks, dtype=np.int64)
+        clock = time.perf_counter_ns
+        block = 1000
+        for start in range(0, n_ticks, block):
+            for k in range(start, min(start + block, n_ticks)):
+                t0 = clock()
+                fast_tick(k)
+                fast_ns[k] = clock() - t0
+            for k in range(start, min(start + block, n_ticks)):
+                t0 = clock()
+                ref_tick(k)
+                ref_ns[k] = clock() - t0
+    finally:
+        gc.enable()
+    res["tick"] = summarize_us(fast_ns)
+    res["reference"] = summarize_us(ref_ns)
+    res["ratio_p50"] = res["reference"]["p50_us"] / res["tick"]["p50_us"]
+    p0 = model.params[0]
+    res["sizes"] = {"axes": n_axes, "plays": p0.n_h, "superposition": p0.n_s,
+                    "creep": f"{p0.r_k.size}x{p0.lam.size}", "weights_per_axis": p0.n_h - 1 + p0.n_s + p0.n_c + 1}
+    res["targets"] = {"p50_us": 15.0, "p99_us": 30.0,
+                      "p50_met": res["tick"]["p50_us"] <= 15.0, "p99_met": res["tick"]["p99_us"] <= 30.0}
+    return res
