@@ -9,7 +9,9 @@ from __future__ import annotations
 import importlib
 
 BENCH_MODULES: tuple[str, ...] = (
-    "pzctl.commands.bench_core",)
+    "pzctl.commands.bench_core",
+    "pzctl.commands.bench_loop",
+)
 
 
 def register(sub) -> None:

@@ -81,19 +81,39 @@ def cmd_start(args) -> int:
         pid = c.ping().get("pid")
         raise PzctlError(f"a daemon is already running on {sock_path} (pid {pid})")
     log_path = Path(args.log) if args.log else rt / f"{cfg.name}.log"
+    proc, ready = spawn_daemon(args.config, log_path, args.timeout)
+    if not ready:
+        if proc.poll() is None:
+            proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(30)
+        tail = _tail(log_path, 15)
+        print(f"pzctl start: the daemon did not become ready (exit code {proc.returncode}); log {log_path}:",
+              file=sys.stderr)
+        print(tail, file=sys.stderr)
+        return proc.returncode if proc.returncode and proc.returncode > 0 else 1
+    print(f"pzctl: daemon ready (pid {proc.pid}, socket {sock_path}, log {log_path})")
+    return 0
+
+
+def spawn_daemon(config: str, log_path: Path, timeout: float, env_extra: dict | None = None):
+    """Start ``pzctl daemon -c CONFIG`` detached; wait for its READY=1 (sd_notify on a private socket).
+
+    Returns (Popen, ready). Not ready: the process exited (or timed out and is still running).
+    """
     tmp = tempfile.mkdtemp(prefix="pzctl-start-")
     nsock = os.path.join(tmp, "notify")
     ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     ns.bind(nsock)
     ns.settimeout(0.2)
-    env = dict(os.environ, NOTIFY_SOCKET=nsock)
+    env = dict(os.environ, NOTIFY_SOCKET=nsock, **(env_extra or {}))
     env.pop("WATCHDOG_USEC", None)
     env.pop("WATCHDOG_PID", None)
     with open(log_path, "ab") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "pzctl", "daemon", "-c", str(Path(args.config).resolve())],
+        proc = subprocess.Popen([sys.executable, "-m", "pzctl", "daemon", "-c", str(Path(config).resolve())],
                                 stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True, close_fds=True)
-    deadline = time.monotonic() + args.timeout
+    deadline = time.monotonic() + timeout
     ready = False
     try:
         while time.monotonic() < deadline:
@@ -111,18 +131,7 @@ def cmd_start(args) -> int:
         with contextlib.suppress(OSError):
             os.unlink(nsock)
             os.rmdir(tmp)
-    if not ready:
-        if proc.poll() is None:
-            proc.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(30)
-        tail = _tail(log_path, 15)
-        print(f"pzctl start: the daemon did not become ready (exit code {proc.returncode}); log {log_path}:",
-              file=sys.stderr)
-        print(tail, file=sys.stderr)
-        return proc.returncode if proc.returncode and proc.returncode > 0 else 1
-    print(f"pzctl: daemon ready (pid {proc.pid}, socket {sock_path}, log {log_path})")
-    return 0
+    return proc, ready
 
 
 def _tail(path: Path, n: int) -> str:

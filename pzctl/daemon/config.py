@@ -80,6 +80,7 @@ class DaemonConfig:
     cpu: int | None
     sched_fifo: bool
     priority: int
+    nice: int | None
     max_consecutive_missed: int
     max_driver_errors: int
     transition_s: float
@@ -242,7 +243,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
         raise v.err("name", name, "letters, digits, '-', '_' or '.' (it names the socket file)")
     runtime_dir = v.string(data, "runtime_dir", "", default=None, allow_none=True)
 
-    loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority",
+    loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority", "nice",
                                          "max_consecutive_missed", "max_driver_errors", "transition_s"})
     rate = v.num(loop, "rate_hz", "loop", 5000.0, lo=1.0, hi=100_000.0)
     pacing = v.choice(loop, "pacing", "loop", PACING, "auto")
@@ -251,6 +252,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     cpu = v.num(loop, "cpu", "loop", None, lo=0, hi=ncpu - 1, integer=True, allow_none=True)
     sched_fifo = v.boolean(loop, "sched_fifo", "loop", False)
     prio = v.num(loop, "priority", "loop", 50, lo=1, hi=99, integer=True)
+    nice = v.num(loop, "nice", "loop", -10, lo=-20, hi=19, integer=True, allow_none=True)
     max_missed = v.num(loop, "max_consecutive_missed", "loop", 50, lo=1, integer=True)
     max_derr = v.num(loop, "max_driver_errors", "loop", 10, lo=1, integer=True)
     transition_s = v.num(loop, "transition_s", "loop", 0.05, lo=0.0, hi=10.0)
@@ -352,7 +354,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
 
     return DaemonConfig(
         source=source, base_dir=base, name=name, runtime_dir=runtime_dir, axes=tuple(axes), rate_hz=rate,
-        pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio,
+        pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio, nice=nice,
         max_consecutive_missed=max_missed, max_driver_errors=max_derr, transition_s=transition_s, mode=mode,
         decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
         ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,

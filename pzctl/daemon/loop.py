@@ -143,6 +143,7 @@ class Loop:
         self.swap_solve = math.nan
         self.swap_install_us = math.nan
         self.pending_swap = False
+        self.swap_event = False
         self.pending_t_db = 0.0
         self.hk_forced = 0
         self.adapting = 1.0 if cfg.ident_enabled else 0.0
@@ -342,6 +343,7 @@ class Loop:
                     # installed now (between ticks); in use from the next tick on
                     self.pending_swap = False
                     self.swap_latency = max(deadline, clock()) * 1e-9 - self.pending_t_db
+                    self.swap_event = True
 
     # ---- idle-time work (not real time, but short: one task per call) ---------------------------------
     _hk_i = 0
@@ -350,6 +352,11 @@ class Loop:
         """One task per call, round robin. Returns True when the loop must exit."""
         self._hk_i = (self._hk_i + 1) & 3
         i = self._hk_i
+        if self.swap_event:
+            self.swap_event = False
+            self._event({"event": "swap", "version": self.weights_version, "latency_s": self.swap_latency,
+                         "install_us": self.swap_install_us, "k": self.k})
+            return False
         if i == 0:
             self._hk_weights(now_ns)
         elif i == 1:
@@ -670,7 +677,7 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
         stop["flag"] = True
 
     signal.signal(signal.SIGTERM, on_term)
-    rt = setup_realtime(cfg.cpu, cfg.sched_fifo, cfg.priority)
+    rt = setup_realtime(cfg.cpu, cfg.sched_fifo, cfg.priority, cfg.nice)
     log.info("loop ready", driver=cfg.driver_name, identity=getattr(info, "identity", "?"),
              paced=bool(getattr(drv, "paced", False)), rate_hz=cfg.rate_hz, realtime=rt)
     conn.send({"event": "ready", "identity": getattr(info, "identity", "?"), "paced": bool(drv.paced),

@@ -47,9 +47,16 @@ def mlockall() -> bool:
         return False
 
 
-def setup_realtime(cpu: int | None, sched_fifo: bool, priority: int) -> dict[str, object]:
+def setup_realtime(cpu: int | None, sched_fifo: bool, priority: int, nice: int | None = None) -> dict[str, object]:
     """Best-effort real-time setup of the calling process/thread; returns what took effect."""
     done: dict[str, object] = {"timer_slack_1ns": set_timer_slack(1)}
+    if nice is not None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            done["nice"] = nice
+        except OSError as exc:
+            done["nice"] = f"failed: {exc.strerror}"
+
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})

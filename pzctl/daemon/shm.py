@@ -20,7 +20,7 @@ creating process unlinks it.
 from __future__ import annotations
 
 import contextlib
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import shared_memory
 
 import numpy as np
 
@@ -28,12 +28,10 @@ _HDR = 8  # int64 header cells per block
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
-    shm = shared_memory.SharedMemory(name=name, create=False)
-    # Attaching processes must not unlink the block when they exit (Python < 3.13 registers every
-    # attach with the resource tracker, which then unlinks at exit and warns).
-    with contextlib.suppress(Exception):
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    return shm
+    # The attaching processes are spawned by the creator and share its resource tracker, so the
+    # registration Python < 3.13 makes on attach is the creator's own (a set: idempotent); the creator
+    # unlinks, and the tracker cleans up after a creator that was killed.
+    return shared_memory.SharedMemory(name=name, create=False)
 
 
 class _Block:

@@ -92,6 +92,13 @@ class LatencyStats:
         self.window_rows = window_rows
         self.lock = threading.Lock()
 
+    def reset(self) -> None:
+        with self.lock:
+            self.h_late[:] = 0
+            self.h_comp[:] = 0
+            self.max_late = self.max_comp = 0.0
+            self.rows = 0
+
     def add(self, rows: np.ndarray) -> None:
         late = rows[:, L.ROW_LATE]
         comp = rows[:, L.ROW_COMPUTE]
@@ -157,7 +164,9 @@ class Supervisor:
         self.solver = {"enabled": cfg.ident_enabled, "runs": 0, "solves": 0, "failures": 0, "published": 0,
                        "last_reason": None, "last_solve_ms": None, "last_wall_ms": None, "dropped_chunks": 0,
                        "fed_samples": 0}
-        self.swap_log: collections.deque = collections.deque(maxlen=1000)
+        self.swap_log: collections.deque = collections.deque(maxlen=5000)  # solver side, per published set
+        self.swap_events: collections.deque = collections.deque(maxlen=5000)  # loop side, per installed set
+        self.baseline: dict = {}
         self.loop_info: dict = {}
         self.fault_text: str | None = None
         self.loop_stopped = threading.Event()
@@ -280,6 +289,8 @@ class Supervisor:
                 self.fault_text = msg.get("cause")
                 self.log.error("fault latched: outputs ramping to the safe value", cause=self.fault_text)
                 self.notifier.status(f"FAULT: {self.fault_text}")
+            elif ev == "swap":
+                self.swap_events.append(msg)
             elif ev == "swap_failed":
                 self.log.warning("weight swap refused by the loop", **{k: v for k, v in msg.items() if k != "event"})
             elif ev == "stopped":
@@ -435,7 +446,20 @@ class Supervisor:
         return {"ok": True, **self.status()}
 
     def cmd_stats(self, req):
-        return {"ok": True, **self.stats.summary(), "status": self.status(), "swaps": list(self.swap_log)}
+        """Timing histograms and counters since the last ``stats_reset`` (for ``pzctl bench loop``)."""
+        st = self.status()
+        base = self.baseline
+        since = {k: st.get(k, 0) - base.get(k, 0) for k in ("ticks", "missed", "miss_events")}
+        return {"ok": True, **self.stats.summary(), "since_reset": since, "status": st,
+                "solver_log": list(self.swap_log), "swap_log": list(self.swap_events)}
+
+    def cmd_stats_reset(self, req):
+        self.stats.reset()
+        st = self.status()
+        self.baseline = {k: st.get(k, 0) for k in ("ticks", "missed", "miss_events")}
+        self.swap_log.clear()
+        self.swap_events.clear()
+        return {"ok": True}
 
     def cmd_stop(self, req):
         self.stop_event.set()
@@ -560,6 +584,8 @@ class Supervisor:
         st = self.status_buf.read_latest()
         cfg = self.cfg
         out: dict = {"name": cfg.name, "pid": os.getpid(), "uptime_s": time.monotonic() - self.t_started,
+                     "pids": {"supervisor": os.getpid(), "loop": self.loop_proc.pid if self.loop_proc else None,
+                              "solver": self.solver_proc.pid if self.solver_proc else None},
                      "driver": {"name": cfg.driver_name, "identity": self.loop_info.get("identity"),
                                 "paced": self.loop_info.get("paced"), "realtime": self.loop_info.get("realtime")}}
         if st is None:

@@ -1,0 +1,67 @@
+# pzctl daemon configuration: the simulated XYZ200M stage (the default; no hardware needed).
+# Check it with:  pzctl config check config/pzctl-sim.yaml
+# Relative paths are relative to this file's directory.
+
+name: pzctl                 # instance name: the control socket is <runtime dir>/<name>.sock
+runtime_dir: null           # null: $PZCTL_RUNTIME_DIR, $RUNTIME_DIRECTORY (systemd), /run/pzctl (root),
+                            #       $XDG_RUNTIME_DIR/pzctl
+
+loop:
+  rate_hz: 5000             # tick rate [Hz]
+  pacing: auto              # auto (hardware if the driver has a sample clock) | software | hardware
+  spin_us: 150              # software pacing: sleep until deadline - spin_us, then spin
+  cpu: 1                    # pin the loop process to this CPU (null: no pinning); the solver avoids it
+  sched_fifo: false         # SCHED_FIFO for the tick (needs LimitRTPRIO; see docs/daemon.md)
+  priority: 50
+  max_consecutive_missed: 50   # fault after this many missed ticks in a row
+  max_driver_errors: 10        # fault after this many consecutive driver errors
+  transition_s: 0.05           # mode switches blend over this time (bumpless)
+
+# Per axis: amplifier input range and slew limit (never exceeded), safe value (where outputs ramp on a
+# fault or stop), linear gain and centre (initial model, trajectories), valid sensor range (a reading
+# outside it, or NaN, is a fault). Positions are µm relative to the operating point (u_center).
+axes:
+  - {name: x, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+     safe_v: 0.0, stroke_um: [-150.0, 150.0]}
+  - {name: y, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+     safe_v: 0.0, stroke_um: [-150.0, 150.0]}
+  - {name: z, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+     safe_v: 0.0, stroke_um: [-150.0, 150.0]}
+
+control:
+  mode: comp                # open | comp | comp+dec (comp+dec needs decoupler:)
+  decoupler: null           # a decoupling-controller YAML (pzctl.control)
+
+model:
+  initial: linear           # 'linear' (from gain/u_center) or a parameter-set YAML (pzctl weights save)
+  n_plays: 10
+
+ident:
+  enabled: true             # online re-identification in the solver process
+  n_k: 500                  # samples per database
+  n_t: 10                   # databases in the recursive window
+  feed_period_s: 0.01       # how often samples are handed to the solver
+
+reference:
+  approach_speed_um_s: 200  # a new trajectory or move starts from the current reference at this speed
+
+driver:
+  name: sim                 # entry point in group pzctl.drivers (or module:Class)
+  options:
+    stage_config: xyz200m-sim.yaml
+    seed: 0
+
+recorder:
+  chunk_s: 0.25             # rows reach the file in chunks this long (a killed daemon loses < 1 chunk)
+
+supervisor:
+  watchdog_timeout_s: 2.0   # the loop faults if the supervisor's heartbeat stops this long
+
+log:
+  level: info
+  format: auto              # auto: JSON under systemd or when not a terminal, readable on a terminal
+
+server:
+  max_request_bytes: 65536
+  socket_mode: "0660"
+  group: null               # group owning the socket (e.g. pzctl)
