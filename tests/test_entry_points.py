@@ -1,0 +1,97 @@
+"""Driver discovery through the ``pzctl.drivers`` entry-point group, with a real registration.
+
+A tiny third-party package is written to tmp_path with an installed-distribution record
+(``thirdparty_pzdrv-0.1.dist-info`` with METADATA and entry_points.txt) and put on sys.path: that is what
+``pip install`` leaves in site-packages, and importlib.metadata finds it the same way. No mock of
+entry_points() is involved.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from pzctl.hw import Driver, DriverSpec, available_drivers, load_driver
+
+from pzctl.errors import ConfigError
+
+DRIVER_SRC = '''
+import numpy as np
+from pzctl.hw.base import DeviceInfo, Driver
+
+
+class ThirdPartyDriver(Driver):
+    """Echoes the written volts times two."""
+
+    def on_activate(self):
+        self.u = np.zeros(self.spec.n_axes)
+        return DeviceInfo(identity="third-party echo", axes=self.spec.axes, paced=False)
+
+    def on_deactivate(self):
+        self.u[:] = self.spec.safe_volts
+
+    def read(self, out):
+        out[:] = 2.0 * self.u
+
+    def write(self, volts):
+        self.u[:] = volts
+
+
+NOT_A_DRIVER = object()
+'''
+
+
+@pytest.fixture
+def thirdparty(tmp_path, monkeypatch):
+    pkg = tmp_path / "thirdparty_pzdrv"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text(DRIVER_SRC)
+    dist = tmp_path / "thirdparty_pzdrv-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: thirdparty-pzdrv\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(textwrap.dedent("""\
+        [pzctl.drivers]
+        thirdparty = thirdparty_pzdrv:ThirdPartyDriver
+        thirdparty-broken = thirdparty_pzdrv:NOT_A_DRIVER
+        """))
+    (dist / "RECORD").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    importlib.invalidate_caches()
+    yield
+    sys.modules.pop("thirdparty_pzdrv", None)
+
+
+def test_builtin_drivers_are_registered_and_load():
+    eps = available_drivers()
+    for name in ("sim", "serial", "serial-ascii", "modbus", "ni"):
+        assert name in eps
+        assert issubclass(load_driver(name), Driver)
+
+
+def test_a_third_party_driver_is_found_and_runs(thirdparty):
+    assert "thirdparty" in available_drivers()
+    cls = load_driver("thirdparty")
+    assert cls.__module__ == "thirdparty_pzdrv" and issubclass(cls, Driver)
+    d = cls()
+    d.configure(DriverSpec(axes=("x", "y"), rate_hz=100.0, v_min=(0.0, 0.0), v_max=(10.0, 10.0),
+                           safe_volts=(0.0, 0.0)))
+    assert d.activate().identity == "third-party echo"
+    d.write(np.array([1.0, 3.0]))
+    out = np.zeros(2)
+    d.read(out)
+    np.testing.assert_array_equal(out, [2.0, 6.0])
+    d.shutdown()
+
+
+def test_a_bad_registration_is_a_clear_error(thirdparty):
+    with pytest.raises(ConfigError, match="Driver subclass"):
+        load_driver("thirdparty-broken")
+
+
+def test_unknown_driver_lists_the_available_ones():
+    with pytest.raises(ConfigError) as ei:
+        load_driver("nope")
+    assert ei.value.path == "driver.name" and "modbus" in ei.value.expected
