@@ -136,7 +136,8 @@ class IdentQP:
         feasible = (xp - lb >= -tol).all() and (Gs @ xp - self._h >= -tol).all()
         if k and (sol[free.sum():] > tol).any():  # a multiplier of the wrong sign: wrong active set
             feasible = False
-        if not feasible or not np.isfinite(xp).all():
+        # a polish is a small correction; a large move means the KKT system was too ill-conditioned
+        if not feasible or not np.isfinite(xp).all() or np.abs(xp - x).max() > 1e-2 * max(1.0, np.abs(x).max()):
             return x
         def cost(v: np.ndarray) -> float:
             return float(0.5 * v @ P @ v + c @ v)
