@@ -46,8 +46,11 @@ class Compensator:
         self._whi = np.empty((A, nh + 1))
         self._zi = np.zeros((A, nh + 1))
         self._zi_pred = np.zeros((A, nh + 1))
-        self._lo = np.empty((A, nh + 1))
-        self._hi = np.empty((A, nh + 1))
+        # [v − r' | v + r'] in one add: the play bounds of the inverse bank
+        self._pm_rhi = np.empty((A, 2 * (nh + 1)))
+        self._lohi = np.empty((A, 2 * (nh + 1)))
+        self._lo = self._lohi[:, : nh + 1]
+        self._hi = self._lohi[:, nh + 1 :]
         # forward-play state maps (for swap and saturation): z' = Mf z, z = Mi z'
         self._mf = np.empty((A, nh, nh))
         self._mi = np.empty((A, nh, nh))
@@ -57,23 +60,30 @@ class Compensator:
         self._slo = np.empty((A, ns))
         self._shi = np.empty((A, ns))
         self._sk = np.zeros((A, ns + nc + 1))
+        self._sk_s = self._sk[:, :ns]
         self._wv = np.empty((A, ns + nc + 1))
         self._ds = np.empty((A, ns))
-        # creep
-        self._rk = np.empty((A, nc))
+        # creep: states kept in absolute input units (u, not u − x0) so the applied voltage feeds them
+        # directly; the x0 part of K rides on the constant column's weight
+        self._zc = self._sk[:, ns : ns + nc]
+        self._pm_rk = np.empty((A, 2 * nc))
+        self._clohi = np.empty((A, 2 * nc))
+        self._clo = self._clohi[:, :nc]
+        self._chi = self._clohi[:, nc:]
         self._alpha = np.empty((A, nc))
         self._e = np.empty((A, nc))
-        self._c = np.empty((A, nc))
         # per-axis scalars
         self._v = np.empty(A)
-        self._x0 = np.empty(A)
+        self._x0 = np.zeros(A)
         self._xrel = np.empty(A)
         self._pred = np.empty(A)
         self._col = np.empty((A, 1))
+        self._col0 = self._col[:, 0]  # a view: ufuncs write straight into the broadcast column
         self._zf = np.empty((A, nh, 1))
         self._zf2 = np.empty((A, nh, 1))
         self.model: ModelSet | None = None
         self._load(model, states_from=None)
+        self._zc[:] = self._x0[:, None]  # relative creep state 0
         self._sk[:, -1] = 1.0
         self._zi[:, -1] = 1.0
         self._zi_pred[:, -1] = 1.0
@@ -87,6 +97,8 @@ class Compensator:
             self._rhi[i, -1] = np.inf
             self._whi[i, :-1] = inv.w_h
             self._whi[i, -1] = p.x0
+            if states_from is not None and p.x0 != self._x0[i]:
+                self._zc[i] += p.x0 - self._x0[i]  # creep states are absolute: re-centre them
             self._x0[i] = p.x0
             self._mf[i] = play_state_matrix(p.w_h)
             self._mi[i] = play_state_matrix(inv.w_h)
@@ -96,13 +108,19 @@ class Compensator:
             self._slo[i], self._shi[i] = lo, hi
             self._wv[i, :ns] = inv.w_s
             self._wv[i, ns : ns + nc] = -p.w_k.ravel()
-            self._wv[i, -1] = -p.offset
-            self._rk[i] = np.repeat(p.r_k, p.lam.size)
+            # v = S⁻¹ − Σ w_k (z_abs − x0) − offset: the constant column carries x0·Σw_k − offset
+            self._wv[i, -1] = p.x0 * float(p.w_k.sum()) - p.offset
+            rk = np.repeat(p.r_k, p.lam.size)
+            self._pm_rk[i, :nc] = -rk
+            self._pm_rk[i, nc:] = rk
             self._alpha[i] = np.tile(creep_alpha(p.lam, p.ts), p.r_k.size)
         if states_from is not None:
             # forward play states are model independent: map them to the new inverse states
             np.matmul(self._mf, states_from, out=self._zf2)
             self._zi[:, :-1] = self._zf2[:, :, 0]
+        nh1 = self._nh + 1
+        self._pm_rhi[:, :nh1] = -self._rhi
+        self._pm_rhi[:, nh1:] = self._rhi
         self.model = model
 
     def swap(self, model: ModelSet) -> None:
@@ -124,18 +142,16 @@ class Compensator:
     def step(self, y_d: np.ndarray, out: np.ndarray) -> None:
         """Unlimited command for desired positions y_d (n_axes,) [µm] into ``out`` [V]."""
         col = self._col
-        col[:, 0] = y_d
+        self._col0[:] = y_d
         np.subtract(col, self._rsi, out=self._ds)
-        sk = self._sk[:, : self._ns]
+        sk = self._sk_s
         np.maximum(self._ds, self._slo, out=sk)
         np.minimum(sk, self._shi, out=sk)
-        np.vecdot(self._wv, self._sk, out=self._v)
-        col[:, 0] = self._v
-        # play update clip(z, v − r', v + r') as two ufuncs: np.clip's Python wrapper costs ~3 µs
-        np.add(col, self._rhi, out=self._hi)
-        np.minimum(self._zi, self._hi, out=self._zi_pred)
-        np.subtract(col, self._rhi, out=self._lo)
-        np.maximum(self._zi_pred, self._lo, out=self._zi_pred)
+        np.vecdot(self._wv, self._sk, out=self._col0)  # v = S⁻¹[y_d] − K − offset, into the column
+        # play update clip(z, v − r', v + r') as max/min: np.clip's Python wrapper costs ~3 µs
+        np.add(col, self._pm_rhi, out=self._lohi)
+        np.maximum(self._zi, self._lo, out=self._zi_pred)
+        np.minimum(self._zi_pred, self._hi, out=self._zi_pred)
         np.vecdot(self._whi, self._zi_pred, out=out)
         self._pred[:] = out
 
@@ -145,20 +161,17 @@ class Compensator:
         if u.tobytes() != self._pred.tobytes():
             self._follow_applied(u)
         else:
-            self._zi[:] = self._zi_pred
-        # creep states (previous-sample convention: used from the next tick on)
-        np.subtract(u, self._x0, out=self._xrel)
-        self._col[:, 0] = self._xrel
-        zc = self._sk[:, self._ns : self._ns + self._nc]
-        np.subtract(self._col, zc, out=self._e)
-        # d_r(e) = e − clip(e, −r, r) = max(e − r, 0) + min(e + r, 0)
-        np.subtract(self._e, self._rk, out=self._c)
-        np.maximum(self._c, 0.0, out=self._c)
-        np.add(self._e, self._rk, out=self._e)
-        np.minimum(self._e, 0.0, out=self._e)
-        np.add(self._e, self._c, out=self._e)
-        np.multiply(self._e, self._alpha, out=self._e)
-        np.add(zc, self._e, out=zc)
+            self._zi, self._zi_pred = self._zi_pred, self._zi
+        # creep (previous-sample convention: used from the next tick on), as a play then a blend:
+        # z ← z + α (clip(z, u − r, u + r) − z)
+        self._col0[:] = u
+        np.add(self._col, self._pm_rk, out=self._clohi)
+        e = self._e
+        np.maximum(self._zc, self._clo, out=e)
+        np.minimum(e, self._chi, out=e)
+        np.subtract(e, self._zc, out=e)
+        np.multiply(e, self._alpha, out=e)
+        np.add(self._zc, e, out=self._zc)
 
     def _follow_applied(self, u: np.ndarray) -> None:
         # the applied value differs from the prediction (limits, open loop): advance the forward plays
@@ -177,4 +190,5 @@ class Compensator:
         return np.matmul(self._mi, self._zf)[:, :, 0].copy()
 
     def creep_states(self) -> np.ndarray:
-        return self._sk[:, self._ns : self._ns + self._nc].copy()
+        """Creep states relative to the input centre (as ``forward_axis`` has them)."""
+        return self._zc - self._x0[:, None]

@@ -8,7 +8,8 @@ H: plays with thresholds r_h (r_h[0] = 0) and weights w_h; S: one-sided dead zon
 (exactly one 0) and weights w_s; K: creep elements with thresholds r_k × eigenvalues lam and weights
 w_k (n_k, m). x0 and y0 are the fixed operating point (input centre [V], output centre [µm]) the
 grids were built around; offset is identified. ``delay`` is an input latency in samples, used by
-forward simulation only (a feed-forward compensator cannot undo it). All arrays are read-only; a new identification yields a new object.
+forward simulation only (a feed-forward compensator cannot undo it). All arrays are read-only; a
+new identification yields a new object.
 
 Inverse (mpi-notes §1.3, §2.3), written through slopes, which makes the involution evident:
 - H⁻¹: w'_0 = 1/w_0, Σ_{j≤i} w'_j = 1/S_i (S_i = Σ_{j≤i} w_j), r'_i = φ(r_i) (the loading curve at r_i);
