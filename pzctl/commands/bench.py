@@ -11,6 +11,7 @@ import importlib
 BENCH_MODULES: tuple[str, ...] = (
     "pzctl.commands.bench_core",
     "pzctl.commands.bench_loop",
+    "pzctl.commands.bench_io",
 )
 
 

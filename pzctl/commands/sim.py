@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import importlib
 
-SIM_MODULES: tuple[str, ...] = ()
+SIM_MODULES: tuple[str, ...] = ("pzctl.commands.sim_serve",)
 
 
 def register(sub) -> None:
