@@ -212,7 +212,7 @@ class Rectangle(Trajectory):
     """
 
     def __init__(self, amp_um: Sequence[float], freq_hz: float, edge_s: float | None = None,
-                 fade_in_s: float = 0.0, mode: str = "corners", name: str = "rectangle") -> None:
+                 fade_in_s: float = 0.0, mode: str = "constant_speed", name: str = "rectangle") -> None:
         self.name = name
         self.amp = tuple(float(a) for a in amp_um)
         self.n_axes = len(self.amp)
@@ -392,7 +392,7 @@ def circle(gain_um_per_v, amp_v: float = 2.0, freq_hz: float = 0.3, fade_in_s: f
 
 
 def rectangle(gain_um_per_v, amp_x_v: float = 1.0, amp_y_v: float = 2.0, freq_hz: float = 0.25,
-              edge_s: float | None = None, fade_in_s: float = 0.0, mode: str = "corners") -> Rectangle:
+              edge_s: float | None = None, fade_in_s: float = 0.0, mode: str = "constant_speed") -> Rectangle:
     """Rectangle x ±``amp_x_v``, y ±``amp_y_v`` [V, paper scale] at ``freq_hz`` (paper: ±1 V, ±2 V,
     0.25 Hz). Default: both axes square waves 90° apart with half-sine edges of ``edge_s`` (default 10 %
     of the period, 0.4 s); ``mode="constant_speed"`` for a constant-speed perimeter (see Rectangle)."""

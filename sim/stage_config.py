@@ -54,6 +54,11 @@ class _Ctx:
             hi: float | None = None, lo_open: bool = False, hi_open: bool = False) -> float:
         p = f"{path}.{key}"
         v = d.get(key, default)
+        if isinstance(v, str):  # PyYAML (YAML 1.1) reads "5e4" or "1.0e4" as text: accept those
+            try:
+                v = float(v)
+            except ValueError:
+                raise self.err(p, v, "a number") from None
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise self.err(p, v, "a number")
         v = float(v)
