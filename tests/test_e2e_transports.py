@@ -1,0 +1,225 @@
+"""End to end: the daemon's real-time loop tracks the circle through each real transport.
+
+The loop (``pzctl.daemon.loop.Loop``, the code the loop process runs) drives the real drivers over their
+real transports: the binary serial protocol on a pty pair, Modbus TCP to a pymodbus server on loopback.
+The emulated devices hold the same plant as the in-process reference driver. The loop runs on a fake
+clock (as in test_daemon_loop.py), so the comparison is exact and independent of machine load: the
+transport must not change what the loop sees. Real-time figures over these transports are
+``pzctl bench io`` / ``pzctl bench loop --driver ...``, not asserted here.
+
+Plant: the simulated stage (``config/xyz200m-sim.yaml``) when its description exists, else a linear plant
+whose gain differs from the loop's linear model by 10 % (so the tracking error is not trivially zero).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from multiprocessing import Pipe
+from pathlib import Path
+
+import numpy as np
+import pytest
+from daemon_helpers import config_text
+
+pytest.importorskip("serial")
+pytest.importorskip("pymodbus")
+
+from pzctl.hw.base import DeviceInfo, Driver
+from pzctl.hw.modbus_driver import ModbusDriver
+from pzctl.hw.modbus_map import parse_map
+from pzctl.hw.serial_driver import SerialDriver
+from pzctl.hw.sim_driver import SimDriver
+from pzctl.sim.modbus_device import ModbusDeviceEmulator
+from pzctl.sim.serial_device import SerialDeviceEmulator
+
+from pzctl.daemon import loop as L
+from pzctl.daemon.config import load_yaml_lines, parse_config
+from pzctl.daemon.model import build_initial
+from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
+from pzctl.daemon.sources import build_source
+from pzctl.mpi.compensator import Compensator
+
+STAGE_YAML = Path(__file__).resolve().parents[1] / "config" / "xyz200m-sim.yaml"
+RATE = 1000.0
+N_TICKS = 2500
+MAP = {"setpoint": {"address": 0}, "position": {"table": "input", "address": 0}}
+
+
+class LinearPlant:
+    axes = ("x", "y", "z")
+
+    def __init__(self):
+        self.gain = 2.2  # the loop's model says 2.0
+        self.v_min = np.full(3, -2.0)
+        self.v_max = np.full(3, 12.0)
+
+    def step(self, u):
+        return self.gain * (np.asarray(u, float) - 5.0)
+
+
+class InProcessPlant(Driver):
+    """The in-process reference for the linear plant, with SimDriver's tick semantics."""
+
+    def __init__(self, plant):
+        super().__init__()
+        self.plant = plant
+
+    def on_activate(self):
+        self.yv = self.plant.step(np.array(self.spec.safe_volts))
+        return DeviceInfo(identity="in-process plant", axes=self.spec.axes, paced=False)
+
+    def on_deactivate(self):
+        pass
+
+    def read(self, out):
+        out[:] = self.yv
+
+    def write(self, volts):
+        self.yv = self.plant.step(volts)
+
+
+class FakeClock:
+    def __init__(self, step_ns=20_000):
+        self.t = 10**12
+        self.step = step_ns
+
+    def __call__(self):
+        self.t += self.step
+        return self.t
+
+
+def stop_after(drv, n, loop_box):
+    """Make ``drv`` end the run after n writes (the loop then ramps to safe and returns)."""
+    orig = drv.write
+    count = {"n": 0}
+
+    def write(volts):
+        orig(volts)
+        count["n"] += 1
+        if count["n"] == n:
+            loop_box["loop"].stop_requested = True
+
+    drv.write = write
+    return drv
+
+
+def run_loop(drv, stage_cfg: bool, options: dict):
+    axes = "{name: %s, v_min: %s, v_max: %s, u_center: 5.0, gain_um_per_v: %s, slew_v_per_s: 2000.0, " \
+           "safe_v: 0.0, stroke_um: [%s, %s]}"
+    txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False)
+    txt = txt.replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 1000000\n  spin_us: 10000")
+    if stage_cfg:
+        import yaml
+
+        raw = yaml.safe_load(txt)
+        raw["axes"] = [yaml.safe_load(axes % ("x", 0.0, 10.0, 20.0, -150, 150)),
+                       yaml.safe_load(axes % ("y", 0.0, 10.0, 20.0, -150, 150)),
+                       yaml.safe_load(axes % ("z", 0.0, 10.0, 20.0, -150, 150))]
+        txt = yaml.safe_dump(raw)
+    d, lines = load_yaml_lines(txt, "e2e.yaml")
+    cfg = parse_config(d, lines, "e2e.yaml", ".")
+    n = cfg.n_axes
+    ring = SampleRing(1 << 13, L.row_width(n), create=True)
+    status = SeqBuffer(L.status_size(n), create=True)
+    beats = Counters(4, create=True)
+    plumb = build_initial(cfg)
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    box = {}
+    conn_a, conn_b = Pipe()
+    try:
+        drv.configure(dataclasses.replace(L.driver_spec(cfg), options=options))
+        drv.activate()
+        stop_after(drv, N_TICKS, box)
+        loop = L.Loop(cfg, drv, Compensator(plumb.model), None, ring, status, weights, beats, conn_b,
+                      model_plumbing=plumb, clock=FakeClock())
+        box["loop"] = loop
+        beats.cells[0] = 1
+        src = build_source({"name": "circle", "options": {"freq_hz": 2.0}, "repeat": True}, cfg)
+        assert loop.command({"op": "track", "source": src})["ok"]
+        rows = []
+        # drain the ring while the loop runs (it holds fewer rows than the run produces)
+        res = {}
+        th = threading.Thread(target=lambda: res.setdefault("rc", loop.run()))
+        th.start()
+        while th.is_alive():
+            rows.append(ring.drain())
+            th.join(0.02)
+        rows.append(ring.drain())
+        rc = res["rc"]
+        stats = drv.stats()
+        drv.shutdown()
+    finally:
+        for s in (ring, status, beats, weights):
+            s.close()
+    rows = np.vstack([r for r in rows if r.size])
+    return rc, rows, stats, loop
+
+
+def nrmse(rows, n=3, skip=500):
+    r = rows[:, L.ROW_FIXED : L.ROW_FIXED + n]
+    y = rows[:, L.ROW_FIXED + 2 * n : L.ROW_FIXED + 3 * n]
+    k = rows[:, L.ROW_K]
+    sel = (k >= skip) & (k < N_TICKS - 5)
+    e = y[sel, :2] - r[sel, :2]  # x and y draw the circle
+    return float(np.sqrt(np.mean(e**2)) / (r[sel, :2].max() - r[sel, :2].min()))
+
+
+def transports(stage: bool):
+    if stage:
+        from pzctl.sim.stage import load_stage
+
+        def fresh():
+            return load_stage(STAGE_YAML, seed=0, ts=1.0 / RATE)
+    else:
+        fresh = LinearPlant
+    return fresh
+
+
+@pytest.fixture(params=["linear", "stage"])
+def plant_kind(request):
+    if request.param == "stage" and not STAGE_YAML.exists():
+        pytest.skip(f"{STAGE_YAML.name} not present: the simulated-stage description is not in the tree yet")
+    return request.param
+
+
+def test_circle_over_pty_serial_and_modbus_tcp_tracks_like_the_in_process_driver(plant_kind):
+    stage = plant_kind == "stage"
+    fresh = transports(stage)
+    results = {}
+    # the in-process reference
+    if stage:
+        ref, opts = SimDriver(), {"stage_config": str(STAGE_YAML), "seed": 0}
+    else:
+        ref, opts = InProcessPlant(fresh()), {}
+    rc, rows, _, _ = run_loop(ref, stage, opts)
+    assert rc == 0
+    results["in-process"] = (nrmse(rows), rows)
+    # pty serial
+    p = fresh()
+    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
+    try:
+        opts = {"port": emu.path, "timeout_s": 2.0, "watchdog_ms": 0}
+        rc, rows, st, _ = run_loop(SerialDriver(), stage, opts)
+        assert rc == 0 and st["timeouts"] == 0 and st["crc_errors"] == 0
+        results["serial"] = (nrmse(rows), rows)
+    finally:
+        emu.stop()
+    # Modbus TCP on loopback
+    p = fresh()
+    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3)).start()
+    try:
+        opts = {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 2.0}
+        rc, rows, st, _ = run_loop(ModbusDriver(), stage, opts)
+        assert rc == 0 and st["timeouts"] == 0 and st["exception_responses"] == 0
+        results["modbus"] = (nrmse(rows), rows)
+    finally:
+        memu.stop()
+    base = results["in-process"][0]
+    assert math.isfinite(base) and base > 0
+    for name in ("serial", "modbus"):
+        e, rows = results[name]
+        assert e <= 1.10 * base, f"{name}: NRMSE {e:.5f} vs in-process {base:.5f}"
+        assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))  # every tick recorded
+        assert rows.shape[0] == results["in-process"][1].shape[0]
