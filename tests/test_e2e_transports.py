@@ -90,14 +90,17 @@ class FakeClock:
         return self.t
 
 
-def stop_after(drv, n, loop_box):
-    """Make ``drv`` end the run after n writes (the loop then ramps to safe and returns)."""
+def stop_after(drv, n, loop_box, hook=None):
+    """Make ``drv`` end the run after n writes (the loop then ramps to safe and returns); ``hook(k)`` is
+    called after write k (fault injection)."""
     orig = drv.write
     count = {"n": 0}
 
     def write(volts):
         orig(volts)
         count["n"] += 1
+        if hook is not None:
+            hook(count["n"])
         if count["n"] == n:
             loop_box["loop"].stop_requested = True
 
@@ -105,10 +108,10 @@ def stop_after(drv, n, loop_box):
     return drv
 
 
-def run_loop(drv, stage_cfg: bool, options: dict):
+def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
     axes = "{name: %s, v_min: %s, v_max: %s, u_center: 5.0, gain_um_per_v: %s, slew_v_per_s: 2000.0, " \
            "safe_v: 0.0, stroke_um: [%s, %s]}"
-    txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False)
+    txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False, extra=extra)
     txt = txt.replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 1000000\n  spin_us: 10000")
     if stage_cfg:
         import yaml
@@ -131,7 +134,7 @@ def run_loop(drv, stage_cfg: bool, options: dict):
     try:
         drv.configure(dataclasses.replace(L.driver_spec(cfg), options=options))
         drv.activate()
-        stop_after(drv, N_TICKS, box)
+        stop_after(drv, N_TICKS, box, hook)
         loop = L.Loop(cfg, drv, Compensator(plumb.model), None, ring, status, weights, beats, conn_b,
                       model_plumbing=plumb, clock=FakeClock())
         box["loop"] = loop
@@ -146,6 +149,8 @@ def run_loop(drv, stage_cfg: bool, options: dict):
         while th.is_alive():
             rows.append(ring.drain())
             th.join(0.02)
+            if loop.state == L.ST_FAULT and loop.safe_reached:
+                loop.stop_requested = True  # what an operator would do after reading the fault
         rows.append(ring.drain())
         rc = res["rc"]
         stats = drv.stats()
@@ -223,3 +228,111 @@ def test_circle_over_pty_serial_and_modbus_tcp_tracks_like_the_in_process_driver
         assert e <= 1.10 * base, f"{name}: NRMSE {e:.5f} vs in-process {base:.5f}"
         assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))  # every tick recorded
         assert rows.shape[0] == results["in-process"][1].shape[0]
+
+
+# ---- faults mid-run, through the loop: the safe state is reached and every tick is recorded -------------
+def assert_all_recorded(rows):
+    assert rows.shape[0] > 0
+    assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))  # no recorded tick lost
+
+
+def wait_for(pred, timeout=10.0):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return pred()
+
+
+def test_serial_crc_errors_mid_run_are_counted_and_survived():
+    p = LinearPlant()
+    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
+    try:
+        def hook(k):
+            if k == 600:
+                emu.inject("corrupt_crc", 4)
+            if k == 900:
+                emu.inject("garbage", 3)
+
+        rc, rows, st, loop = run_loop(SerialDriver(), False, {"port": emu.path, "timeout_s": 2.0}, hook)
+        assert rc == 0 and loop.fault == L.F_NONE
+        assert loop.derr_total == 4 and st["crc_errors"] == 4 and st["discarded_bytes"] > 0
+        assert_all_recorded(rows)
+        assert rows.shape[0] >= N_TICKS
+    finally:
+        emu.stop()
+
+
+def test_serial_device_going_silent_mid_run_faults_and_outputs_go_safe():
+    p = LinearPlant()
+    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
+    try:
+        def hook(k):
+            if k == 500:
+                emu.inject("silent")
+
+        rc, rows, st, loop = run_loop(SerialDriver(), False,
+                                      {"port": emu.path, "timeout_s": 0.02, "max_consecutive_errors": 5}, hook)
+        assert loop.fault in (L.F_DRIVER, L.F_DRIVER_ERRORS)
+        assert st["timeouts"] >= 1
+        assert wait_for(lambda: emu.stops >= 1)  # STOP reached the (still listening) device
+        np.testing.assert_array_equal(emu.u, np.zeros(3))
+        assert_all_recorded(rows)
+    finally:
+        emu.stop()
+
+
+def test_serial_device_disappearing_mid_run_faults_and_every_tick_is_recorded():
+    p = LinearPlant()
+    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
+    try:
+        def hook(k):
+            if k == 500:
+                emu.inject("close")
+
+        rc, rows, st, loop = run_loop(SerialDriver(), False,
+                                      {"port": emu.path, "timeout_s": 0.5, "watchdog_ms": 50}, hook)
+        assert loop.fault == L.F_DRIVER
+        assert st["disconnects"] == 1
+        assert_all_recorded(rows)
+    finally:
+        emu.stop()
+
+
+def test_modbus_exception_responses_mid_run_are_counted_and_survived():
+    p = LinearPlant()
+    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3)).start()
+    try:
+        def hook(k):
+            if k == 700:
+                memu.fail_next(3)
+
+        rc, rows, st, loop = run_loop(ModbusDriver(), False,
+                                      {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 2.0},
+                                      hook)
+        assert rc == 0 and loop.fault == L.F_NONE
+        assert st["exception_responses"] == 3 and loop.derr_total >= 2  # write errors are counted by the driver
+        assert_all_recorded(rows)
+    finally:
+        memu.stop()
+
+
+def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_safe():
+    p = LinearPlant()
+    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3), watchdog_s=0.1).start()
+    try:
+        def hook(k):
+            if k == 500:
+                memu.go_away()
+
+        rc, rows, st, loop = run_loop(ModbusDriver(), False,
+                                      {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 0.2,
+                                       "reconnect": {"attempts": 0}}, hook)
+        assert loop.fault == L.F_DRIVER
+        assert st["disconnects"] == 1
+        assert wait_for(lambda: memu.watchdog_trips >= 1)  # nobody can write any more: the device goes safe
+        np.testing.assert_array_equal(memu.u, np.zeros(3))
+        assert_all_recorded(rows)
+    finally:
+        memu.stop()
