@@ -206,7 +206,9 @@ class SerialDeviceEmulator:
             if device_clock:
                 if next_tick == 0.0:
                     next_tick = now + 1.0 / self.rate_hz
-                timeout = max(0.0, next_tick - now)
+                # sleep in select() until ~200 µs before the tick, then poll: a firmware timer is exact
+                left = next_tick - now
+                timeout = left - 0.0002 if left > 0.0002 else 0.0
             else:
                 next_tick = 0.0
                 timeout = 0.05

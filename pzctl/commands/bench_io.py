@@ -35,6 +35,12 @@ def register(bsub) -> None:
     p.add_argument("--plant", choices=("stage", "linear"), default="stage")
     p.add_argument("--config", default="config/xyz200m-sim.yaml", help="stage description for the emulator")
     p.add_argument("--spin-us", type=float, default=150.0)
+    p.add_argument("--cpu", type=int, default=1, help="CPU for the driver (default 1; the emulator gets the "
+                   "other one); -1: no pinning")
+    p.add_argument("--nice", type=int, default=-10, help="niceness of both processes, as the daemon's loop "
+                   "(default -10; ignored without privileges)")
+    p.add_argument("--sched-fifo", action="store_true", help="driver and emulator SCHED_FIFO (needs privileges; "
+                   "as the daemon's loop.sched_fifo)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_io)
 
@@ -47,6 +53,12 @@ FC23_MAP = {"word_order": "big",
 def _serve(args, extra: list[str]) -> tuple[subprocess.Popen, dict]:
     cmd = [sys.executable, "-m", "pzctl", "sim", "serve", "--json", "--plant", args.plant, "--config",
            args.config, "--rate", str(args.rate), *extra]
+    if args.cpu is not None and args.cpu >= 0 and (os.cpu_count() or 1) > 1:
+        cmd += ["--cpu", str(0 if args.cpu != 0 else 1)]
+    if args.nice is not None:
+        cmd += ["--nice", str(args.nice)]
+    if args.sched_fifo:
+        cmd += ["--sched-fifo"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     if not line:
@@ -101,12 +113,17 @@ def run_io_bench(args) -> dict:
             opts = {"stage_config": args.config}
             axes = ("x", "y", "z")
         n = len(axes)
+        from pzctl.daemon.pacer import freeze_gc, setup_realtime
+
+        rt = setup_realtime(args.cpu if args.cpu is not None and args.cpu >= 0 else None, args.sched_fifo, 50,
+                            args.nice)
         cls = load_driver(args.driver)
         drv = cls()
         drv.configure(DriverSpec(axes=axes, rate_hz=args.rate, v_min=(0.0,) * n, v_max=(10.0,) * n,
                                  safe_volts=(0.0,) * n, options=opts))
         dev = drv.activate()
         paced = drv.paced
+        freeze_gc()
         period_ns = int(1e9 / args.rate)
         spin_ns = int(args.spin_us * 1e3)
         n_warm = int(args.warmup * args.rate)
@@ -169,6 +186,14 @@ def run_io_bench(args) -> dict:
             missed = int(st.get("missed_samples", 0) - m0)
         drv.shutdown()
     finally:
+        import gc
+
+        gc.enable()
+        if args.sched_fifo:
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
         if proc is not None:
             proc.terminate()
             try:
@@ -189,7 +214,7 @@ def run_io_bench(args) -> dict:
         "achieved_rate_hz": round(n_meas / elapsed, 1), "missed_ticks": missed,
         "missed_pct": round(100.0 * missed / (n_meas + missed), 4), "driver_errors": errors,
         "io_per_tick": summarize_us(io_ns), "read": summarize_us(rd_ns), "driver_stats": st,
-        "machine": machine(),
+        "realtime": rt, "machine": machine(),
     }
 
 

@@ -41,6 +41,9 @@ def register(simsub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--safe", type=float, default=0.0, help="safe output value [V] (default 0)")
     p.add_argument("--watchdog", type=float, default=0.0, help="with --modbus: setpoint watchdog [s] (0: off)")
+    p.add_argument("--cpu", type=int, help="pin the emulator to this CPU")
+    p.add_argument("--nice", type=int, help="process niceness (e.g. -10; needs privileges)")
+    p.add_argument("--sched-fifo", action="store_true", help="run the emulator SCHED_FIFO (needs privileges)")
     p.add_argument("--json", action="store_true", help="print the address as one JSON line")
     p.set_defaults(func=cmd_sim_serve)
 
@@ -84,6 +87,10 @@ def load_register_map(path: str | None, n_axes: int):
 
 
 def cmd_sim_serve(args) -> int:
+    if args.cpu is not None or args.nice is not None or args.sched_fifo:
+        from pzctl.daemon.pacer import setup_realtime
+
+        setup_realtime(args.cpu, args.sched_fifo, 40, args.nice)  # threads started later inherit it
     plant = make_plant(args.plant, args.config, args.rate, args.seed)
     n = len(plant.axes)
     safe = np.clip(np.full(n, args.safe), plant.v_min, plant.v_max)
