@@ -23,10 +23,11 @@ stage:
 
 axes:
   x:
-    # Nominal small-signal sensitivity at low frequency [µm per V of amplifier INPUT]: the slope of the
-    # best linear fit of the 0.3 Hz, ±2 V loop (the paper's operating amplitude). It converts the paper's
-    # "±2 V" amplitudes into µm references (r = A·sensitivity) and is stage.gain_um_per_v. Lower than the
-    # full-stroke secant (~200 µm / 10 V = 20 µm/V) because small loops engage fewer hysterons.
+    # Nominal small-signal sensitivity at low frequency [µm per V of amplifier INPUT] = stage.gain_um_per_v.
+    # It converts the paper's "±2 V" amplitudes into µm references (r = A·sensitivity) and is what an
+    # uncompensated controller divides by. It lies between the best linear fit of the 0.3 Hz, ±2 V loop
+    # (17.7 µm/V, 6 % lower) and the full-stroke secant (~200 µm / 10 V = 20 µm/V): small loops engage
+    # fewer hysterons, so the stage's effective gain depends on amplitude (calibrated, see docs).
     sensitivity_um_per_v: 18.78
     amplifier:
       # Linear piezo amplifier (LA75-class): 0..10 V in -> 0..150 V out.
@@ -163,9 +164,10 @@ effects:
     samples: 3                  # [samples] input -> amplifier delay
     output_samples: 0           # [samples] sensor -> caller delay
     axes: [x, y, z]
-  rate_dependence:              # loop width grows with |dv/dt|: thresholds x (1 + coeff·ρ/rate_ref)
+  rate_dependence:              # loop width grows with |dv/dt|: thresholds r_i + threshold_v·ρ/rate_ref
     enabled: false
-    coeff: 0.5                  # [-] relative threshold growth at ρ = rate_ref
+    threshold_v: 2.0            # [V_amp] added to every play threshold at ρ = rate_ref (+70 % loop
+                                # opening for a ±2 V sine at 2 Hz, +1.5 % at 0.05 Hz)
     rate_ref_v_per_s: 200.0     # [V_amp/s] (a ±2 V sine at 1 Hz peaks at ≈ 190 V_amp/s)
     tau_s: 0.05                 # [s] low-pass on |dv/dt|
     axes: [x, y, z]

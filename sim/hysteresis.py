@@ -78,12 +78,12 @@ class PreisachBank:
         self.z[:] = 0.0
 
     def step(self, x: np.ndarray, scale: np.ndarray | None, out: np.ndarray) -> None:
-        """x (n,) centred amplifier output [V]; scale (n,) threshold multipliers or None; h → out (n,)."""
+        """x (n,) centred amplifier output [V]; dr (n,) threshold increments [V] or None; h → out (n,)."""
         xc = x[:, None]
         if scale is None:
             r = self.R
         else:
-            r = np.multiply(self.R, scale[:, None], out=self._rs)
+            r = np.add(self.R, scale[:, None], out=self._rs)
         np.subtract(xc, r, out=self._lo)
         np.add(xc, r, out=self._hi)
         np.maximum(self.z, self._lo, out=self.z)  # = clip(z, lo, hi), bit for bit, but cheaper
@@ -94,7 +94,7 @@ class PreisachBank:
         np.sum(t, axis=1, out=out)
 
     def batch(self, X: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
-        """X (N, n) → H (N, n); advances the state.
+        """X (N, n) → H (N, n), with optional threshold increments ``scale`` (N, n); advances the state.
 
         The two-level clamp scan of :func:`clamp_scan`, fused with the play-output sum so that no
         (N, n, P) array is ever built: blocks of b samples are reduced to one clamp each, chained,
@@ -121,7 +121,7 @@ class PreisachBank:
         mx, mn = np.maximum, np.minimum
 
         def bounds(j: int) -> None:
-            r = R if S3 is None else np.multiply(R, S3[:, j], out=rr)
+            r = R if S3 is None else np.add(R, S3[:, j], out=rr)
             np.subtract(X3[:, j], r, out=lo)
             np.add(X3[:, j], r, out=hi)
 

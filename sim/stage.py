@@ -23,11 +23,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from pzctl.errors import ConfigError
 from pzctl.sim.hysteresis import PreisachBank, TwinAxis
 from pzctl.sim.linear import LinearPart
 from pzctl.sim.stage_config import StageConfig, load_config
+
+from pzctl.errors import ConfigError
 
 __all__ = ["Stage", "StageConfig", "load_stage"]
 
@@ -159,7 +159,7 @@ class Stage:
             rd = eff.rate_dependence
             self._rate_a = math.exp(-self.ts / rd.tau_s)
             self._rate_b = -math.expm1(-self.ts / rd.tau_s)
-            self._rate_k = np.where(mask(rd.axes), rd.coeff / rd.rate_ref_v_per_s, 0.0)
+            self._rate_k = np.where(mask(rd.axes), rd.threshold_v / rd.rate_ref_v_per_s, 0.0)
 
         # hysteresis
         kinds = [a.hysteresis.kind for a in ax]
@@ -301,8 +301,7 @@ class Stage:
                 self._rho += t
                 self._xprev[:] = x
                 sc = np.multiply(self._rho, self._rate_k, out=self._scale)
-                sc += 1.0
-                r = np.multiply(r, sc[:, None], out=self._rsc)
+                r = np.add(r, sc[:, None], out=self._rsc)
             xc = x[:, None]
             z = self._bank.z
             mn(mx(z, np.subtract(xc, r, out=self._lo), out=z), np.add(xc, r, out=self._hi), out=z)
@@ -328,7 +327,7 @@ class Stage:
                 dx = np.abs(x - self._xprev) * (self._rate_b / self.ts)
                 self._rho = self._rate_a * self._rho + dx
                 self._xprev[:] = x
-                scale = 1.0 + self._rho[ri] * self._rate_k[ri]
+                scale = self._rho[ri] * self._rate_k[ri]
             self._bank.step(x[ri], scale, self._hr[: ri.size])
             h[ri] = self._hr[: ri.size]
         for j, i in enumerate(self._twin_idx):
@@ -425,7 +424,7 @@ class Stage:
                     rho[:, q], _ = lfilter([1.0], [1.0, -self._rate_a], dX[:, q], zi=[self._rate_a * self._rho[i]])
                 self._rho[ri] = rho[-1]
                 self._xprev[ri] = Xr[-1]
-                scale = 1.0 + rho * self._rate_k[ri]
+                scale = rho * self._rate_k[ri]
             H[:, ri] = self._bank.batch(Xr, scale)
         for j, i in enumerate(self._twin_idx):
             H[:, i] = self._twins[j].batch((V[:, i] - self._off[i]) / self._g[i])

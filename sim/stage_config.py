@@ -445,12 +445,13 @@ class DelayEffect(_Plain):
 
 @dataclass(frozen=True)
 class RateDependenceEffect(_Plain):
-    """Rate-dependent hysteresis: every play threshold is scaled by 1 + coeff·ρ/rate_ref_v_per_s, with ρ
-    the |dv/dt| of the amplifier output [V/s] low-passed with time constant tau_s. Loop width grows with
-    the driving rate."""
+    """Rate-dependent hysteresis (rate-dependent PI form, thresholds r_i + β|v̇|): every play threshold,
+    including the r = 0 one, grows by threshold_v·ρ/rate_ref_v_per_s [V_amp], with ρ the |dv/dt| of the
+    amplifier output [V_amp/s] low-passed with time constant tau_s. The loop opens wider the faster it
+    is driven; at low rates the stage is rate independent."""
 
     enabled: bool = False
-    coeff: float = 0.5
+    threshold_v: float = 2.0
     rate_ref_v_per_s: float = 200.0
     tau_s: float = 0.05
     axes: tuple[str, ...] = ("x", "y", "z")
@@ -539,7 +540,7 @@ _EFFECTS: dict[str, type] = {
 
 # numeric constraints per effect field: (lo, lo_open)
 _EFFECT_LIMITS: dict[str, tuple[float | None, bool]] = {
-    "coeff": (0.0, False), "rate_ref_v_per_s": (0.0, True), "tau_s": (0.0, True), "freq_hz": (0.0, True),
+    "threshold_v": (0.0, False), "rate_ref_v_per_s": (0.0, True), "tau_s": (0.0, True), "freq_hz": (0.0, True),
     "damping": (0.0, True), "range_um": (0.0, True), "amplitude_um": (0.0, False),
     "slew_v_per_s": (0.0, True), "exp_amplitude_um": (None, False), "rate_um_per_s": (None, False),
     "quadratic": (None, False), "cubic": (None, False), "phase_deg": (None, False),
