@@ -95,3 +95,28 @@ def test_unknown_driver_lists_the_available_ones():
     with pytest.raises(ConfigError) as ei:
         load_driver("nope")
     assert ei.value.path == "driver.name" and "modbus" in ei.value.expected
+
+
+@pytest.mark.parametrize("name", ["serial", "modbus", "ni"])
+def test_example_driver_sections_pass_their_drivers_config_check(name):
+    from pathlib import Path
+
+    import yaml
+
+    f = Path(__file__).resolve().parents[1] / "config" / f"driver-{name}.yaml"
+    sect = yaml.safe_load(f.read_text())["driver"]
+    assert set(sect) == {"name", "options"}
+    load_driver(sect["name"]).check_options(sect["options"], "driver.options", 3)
+
+
+def test_modbus_example_map_is_the_emulators_default():
+    from pathlib import Path
+
+    import yaml
+    from pzctl.hw.modbus_map import load_map, parse_map
+
+    from pzctl.commands.sim_serve import DEFAULT_MAP
+
+    f = Path(__file__).resolve().parents[1] / "config" / "driver-modbus.yaml"
+    opts = yaml.safe_load(f.read_text())["driver"]["options"]
+    assert load_map(opts, "driver.options", 3) == parse_map(DEFAULT_MAP, "driver.options.registers", 3)

@@ -304,3 +304,34 @@ def test_nothing_listening_is_a_clear_fault():
     d = make_driver(port, INPUT_MAP)
     with pytest.raises(DriverFault, match="cannot connect"):
         d.activate()
+
+
+def test_sim_serve_modbus_cli_serves_a_real_server_on_loopback():
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "pzctl", "sim", "serve", "--json", "--modbus", "127.0.0.1:0",
+                             "--plant", "linear"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        info = json.loads(line)
+        assert info["host"] == "127.0.0.1" and info["port"] > 0
+        from pzctl.commands.sim_serve import DEFAULT_MAP
+
+        d = make_driver(info["port"], DEFAULT_MAP)
+        d.activate()
+        out = np.zeros(3)
+        d.write(np.array([6.0, 5.0, 4.0]))
+        d.read(out)
+        np.testing.assert_allclose(out, [20.0, 0.0, -20.0], atol=1e-5)  # 20 µm/V · (u − 5 V)
+        d.shutdown()
+    finally:
+        proc.terminate()
+        try:
+            assert proc.wait(30) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)

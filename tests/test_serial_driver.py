@@ -250,3 +250,61 @@ def test_bad_options_name_their_key(opts, path):
     with pytest.raises(ConfigError) as ei:
         SerialDriver.check_options(opts, "driver.options", 3)
     assert ei.value.path == path
+
+
+def _serve(*args):
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "pzctl", "sim", "serve", "--json", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    assert line, proc.stderr.read()
+    return proc, json.loads(line)
+
+
+def _end(proc):
+    proc.terminate()
+    try:
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+@pytest.mark.parametrize("plant", ["linear", "stage"])
+def test_sim_serve_serial_cli_serves_the_stage_on_a_pty(plant):
+    proc, info = _serve("--serial", "--plant", plant, "--rate", "1000")
+    try:
+        assert info["driver"] == "serial" and os.path.exists(info["port"])
+        d = SerialDriver()
+        d.configure(DriverSpec(axes=tuple(info["axes"]), rate_hz=1000.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3,
+                               safe_volts=(0.0,) * 3, options={"port": info["port"], "timeout_s": 2.0}))
+        d.activate()
+        out = np.zeros(3)
+        for _ in range(20):
+            d.read(out)
+            d.write(np.full(3, 5.0))
+        assert np.isfinite(out).all()
+        if plant == "linear":
+            np.testing.assert_allclose(out, 0.0, atol=1e-9)  # 20 µm/V · (5 V − 5 V)
+        d.shutdown()
+    finally:
+        _end(proc)
+
+
+def test_bench_io_reports_its_figures():
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pzctl", "bench", "io", "--driver", "serial", "--plant", "linear",
+                        "--rate", "500", "--duration", "0.4", "--warmup", "0.1", "--cpu", "-1", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["ticks"] == 200 and res["driver_errors"] == 0
+    assert {"p50_us", "p99_us", "max_us"} <= set(res["io_per_tick"])
+    assert res["missed_ticks"] >= 0 and res["achieved_rate_hz"] > 0
