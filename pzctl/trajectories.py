@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from fractions import Fraction
@@ -114,7 +115,7 @@ class Trajectory:
         span = self.duration if math.isinf(self.period) else periods * self.period
         if math.isinf(span):
             raise ValueError(f"{self.name}: endless and aperiodic, give the time vector yourself")
-        return np.arange(int(round(span / ts))) * ts
+        return np.arange(round(span / ts)) * ts
 
 
 class Periodic(Trajectory):
@@ -327,7 +328,7 @@ class Moves(Trajectory):
             raise ConfigError("moves.points", points, "at least one point")
         segs = []  # (t0, t1, p0, p1) of each move
         t = float(rest_s)
-        for p0, p1 in zip(pts[:-1], pts[1:], strict=True):
+        for p0, p1 in itertools.pairwise(pts):
             dist = float(np.linalg.norm(p1 - p0))
             dur = 1.875 * dist / speed
             segs.append((t, t + dur, p0.tolist(), p1.tolist()))
