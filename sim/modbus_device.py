@@ -27,7 +27,8 @@ PlantStep = Callable[[np.ndarray], np.ndarray]
 
 class ModbusDeviceEmulator:
     def __init__(self, plant_step: PlantStep, reg_map: RegisterMap, *, v_safe: Sequence[float],
-                 host: str = "127.0.0.1", port: int = 0, device_id: int = 1, watchdog_s: float = 0.0):
+                 host: str = "127.0.0.1", port: int = 0, device_id: int = 1, watchdog_s: float = 0.0,
+                 serial_port: str | None = None, baudrate: int = 115200):
         self.plant_step = plant_step
         self.map = reg_map
         self.n = reg_map.n_axes
@@ -36,6 +37,8 @@ class ModbusDeviceEmulator:
         self.port = port
         self.device_id = device_id
         self.watchdog_s = watchdog_s
+        self.serial_port = serial_port  # set: Modbus RTU on this serial device instead of TCP
+        self.baudrate = baudrate
         self.u = self.v_safe.copy()
         self.y = np.zeros(self.n)
         self.steps = 0
@@ -166,8 +169,13 @@ class ModbusDeviceEmulator:
         return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
 
     async def _listen(self) -> None:
-        from pymodbus.server import ModbusTcpServer
+        from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 
+        if self.serial_port is not None:
+            server = ModbusSerialServer(self._simdevice(), port=self.serial_port, baudrate=self.baudrate)
+            await server.serve_forever(background=True)
+            self._server = server
+            return
         last = None
         for _ in range(50):  # the port may linger briefly after go_away()
             server = ModbusTcpServer(self._simdevice(), address=(self.host, self.port))
@@ -236,4 +244,4 @@ class ModbusDeviceEmulator:
 
     @property
     def address(self) -> str:
-        return f"{self.host}:{self.port}"
+        return self.serial_port if self.serial_port is not None else f"{self.host}:{self.port}"

@@ -398,3 +398,55 @@ class SerialDeviceEmulator:
                 raise ValueError(line)
         except (ValueError, IndexError):
             self._reply("ERR unknown command")
+
+
+class PtyNullModem:
+    """Two pty pairs with their masters cross-connected: a virtual null-modem cable between two serial
+    device paths (``a`` and ``b``), for protocols where both ends open a port by path (Modbus RTU)."""
+
+    def __init__(self):
+        self._fds = []
+        self.paths = []
+        for _ in range(2):
+            m, s = pty.openpty()
+            tty.setraw(m)
+            tty.setraw(s)
+            os.set_blocking(m, False)
+            self._fds.append((m, s))
+            self.paths.append(os.ttyname(s))
+        self.a, self.b = self.paths
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="pty-null-modem", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        ma, mb = self._fds[0][0], self._fds[1][0]
+        peer = {ma: mb, mb: ma}
+        while not self._stop.is_set():
+            try:
+                r, _, _ = select.select([ma, mb], [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for fd in r:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:  # EIO while no one has the slave open
+                    time.sleep(0.001)
+                    continue
+                if data:
+                    with contextlib.suppress(OSError):
+                        os.write(peer[fd], data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for m, s in self._fds:
+            for fd in (m, s):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+    def __enter__(self) -> PtyNullModem:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -335,3 +335,38 @@ def test_sim_serve_modbus_cli_serves_a_real_server_on_loopback():
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
+
+
+def test_rtu_over_a_pty_null_modem():
+    """Modbus RTU: a pymodbus serial server on one end of a virtual null-modem cable, the driver on the other."""
+    from pzctl.sim.serial_device import PtyNullModem
+
+    with PtyNullModem() as nm:
+        emu = ModbusDeviceEmulator(plant, parse_map(INPUT_MAP, "r", 3), v_safe=SAFE, serial_port=nm.a).start()
+        try:
+            d = ModbusDriver()
+            d.configure(DriverSpec(axes=AXES, rate_hz=50.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3, safe_volts=SAFE,
+                                   options={"transport": "rtu", "serial_port": nm.b, "baudrate": 115200,
+                                            "registers": INPUT_MAP, "timeout_s": 2.0}))
+            info = d.activate()
+            assert "rtu" in info.identity
+            out = np.zeros(3)
+            for k in range(5):
+                u = np.array([1.0, 2.0, 3.0 + k])
+                d.write(u)
+                d.read(out)
+                np.testing.assert_allclose(out, plant(u), rtol=1e-6)
+            d.shutdown()
+            np.testing.assert_allclose(emu.u, SAFE)
+        finally:
+            emu.stop()
+
+
+def test_rtu_options_are_checked():
+    with pytest.raises(ConfigError) as ei:
+        ModbusDriver.check_options({"transport": "rtu", "registers": INPUT_MAP}, "driver.options", 3)
+    assert ei.value.path == "driver.options.serial_port"
+    with pytest.raises(ConfigError) as ei:
+        ModbusDriver.check_options({"transport": "rtu", "serial_port": "/dev/x", "parity": "X",
+                                    "registers": INPUT_MAP}, "driver.options", 3)
+    assert ei.value.path == "driver.options.parity"
