@@ -29,7 +29,7 @@ from pzctl.sim.stage_config import StageConfig, load_config
 
 from pzctl.errors import ConfigError
 
-__all__ = ["Stage", "StageConfig", "load_stage"]
+__all__ = ["Stage", "StageConfig", "load_stage", "twin_overrides"]
 
 _NOISE_BLOCK = 4096
 _CHUNK = 8192
@@ -471,3 +471,37 @@ def load_stage(path: str | Path = "config/xyz200m-sim.yaml", seed: int = 0, ts: 
         if alt.exists():
             path = alt
     return Stage(load_config(path, overrides), seed=seed, ts=ts)
+
+
+def twin_overrides(model, coupling: Mapping[str, float] | None = None,
+                   dynamics: Mapping[str, Mapping[str, float]] | None = None) -> dict[str, Any]:
+    """Overrides that turn a stage description into a digital twin of an identified model.
+
+    ``model``: a ``pzctl.mpi.params.ModelSet`` (or a mapping axis → ``AxisParams``); each of its axes
+    gets ``hysteresis.kind: twin`` with that parameter set (its input is the amplifier input in V, as
+    the identification sees it; ``x0`` and ``offset`` are kept). ``coupling``: static gains
+    {"xy": g, ...} (onto x from y); ``dynamics``: {"x": {"freq_hz": f, "damping": z}, ...}. A model
+    input delay (``AxisParams.delay``, equal on all axes) becomes ``effects.delay.samples``.
+    Use as ``load_stage(path, overrides=twin_overrides(model, ...))``.
+    """
+    items = list(zip(model.axes, model.params, strict=True)) if hasattr(model, "params") else list(model.items())
+    axes: dict[str, Any] = {}
+    delays = set()
+    for a, p in items:
+        mpi = {
+            "r_h": p.r_h.tolist(), "w_h": p.w_h.tolist(), "r_s": p.r_s.tolist(), "w_s": p.w_s.tolist(),
+            "r_k": p.r_k.tolist(), "lam": p.lam.tolist(), "w_k": np.asarray(p.w_k).tolist(),
+            "offset": float(p.offset), "x0": float(p.x0),
+        }
+        axes[a] = {"hysteresis": {"kind": "twin", "mpi": mpi}}
+        if dynamics and a in dynamics:
+            axes[a]["dynamics"] = dict(dynamics[a])
+        delays.add(int(getattr(p, "delay", 0)))
+    out: dict[str, Any] = {"axes": axes}
+    if coupling is not None:
+        out["coupling"] = {"gains": dict(coupling)}
+    if delays - {0}:
+        if len(delays) != 1:
+            raise ConfigError("model.delay", sorted(delays), "one input delay shared by all axes")
+        out["effects"] = {"delay": {"enabled": True, "samples": delays.pop(), "axes": [a for a, _ in items]}}
+    return out

@@ -576,7 +576,8 @@ class EffectsConfig(_Plain):
                 elif f.name in ("samples", "output_samples"):
                     kw[f.name] = c.int_(e, f.name, p, default, lo=0, hi=10000)
                 elif f.name == "coefficients_per_um":
-                    g = c.mapping(e.get(f.name, dict(default)), f"{p}.{f.name}")
+                    dflt = {k: v for k, v in default if k[0] in axes and k[1] in axes}
+                    g = c.mapping(e.get(f.name, dflt), f"{p}.{f.name}")
                     pairs = []
                     for k in g:
                         if not (isinstance(k, str) and len(k) == 2 and k[0] in axes and k[1] in axes

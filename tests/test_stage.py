@@ -494,3 +494,20 @@ def test_uncompensated_nrmse_within_25_percent_of_table1():
     for r in rows:
         if r["trajectory"].startswith("sinusoid"):
             assert 0.3 < r["crosstalk_pp_um"] < 2.0  # the still axis moves ~1 µm p-p
+
+
+def test_twin_from_an_identified_model_set():
+    from pzctl.sim.stage import twin_overrides
+
+    from pzctl.mpi.params import AxisParams, ModelSet
+
+    p = StageConfig.from_dict(
+        {"axes": {"x": {"hysteresis": {"kind": "twin", "mpi": TWIN_MPI}}}}
+    ).axis("x").hysteresis.mpi.axis_params(1e-3, 5.0)
+    ms = ModelSet(("x", "y"), (p, AxisParams(**{**p.__dict__, "offset": 0.5})))
+    over = twin_overrides(ms, coupling={"xy": -0.01, "yx": -0.01}, dynamics={"x": {"freq_hz": 250.0}})
+    s = load_stage(CFG, ts=1e-3, overrides=merge(QUIET, over))
+    assert s.config.axis("x").hysteresis.kind == "twin" and s.config.axis("z").hysteresis.kind == "preisach"
+    assert s.config.axis("x").dynamics.freq_hz == 250.0
+    y = s.simulate(np.tile(s.u_center, (200, 1)))
+    assert y[-1, 1] == pytest.approx(0.5 * 1.0, abs=0.02)  # the y model's offset, through S (w_s0 = 1)
