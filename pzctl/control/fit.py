@@ -160,12 +160,44 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
     s = 1j * w / w0
     wt = _weights(H, floor_rel)
     if max_delay is None:
-        max_delay = 4.0 / w0 * 2 * np.pi  # a couple of periods of the highest line
-    grid = np.linspace(0.0, max_delay, 41) if delay else np.zeros(1)
+        max_delay = 2 * np.pi / w0  # one period of the highest line
+    grid = np.linspace(0.0, max_delay, 21) if delay else np.zeros(1)
+
+    n_q, n_l = divmod(n_den, 2)  # denominator = Π quadratics (1 + e^θ1 s + e^θ2 s²) × (1 + e^θ s): stable
+
+    def den_of(th):
+        a = np.ones(1)
+        for q in range(n_q):
+            a = np.convolve(a, [1.0, np.exp(th[2 * q]), np.exp(th[2 * q + 1])])
+        if n_l:
+            a = np.convolve(a, [1.0, np.exp(th[-1])])
+        return a
+
+    def th_of(a):
+        """Stable sections from an ascending denominator (unstable roots reflected)."""
+        r = np.roots(np.asarray(a, dtype=float)[::-1]) if len(a) > 1 else np.zeros(0)
+        r = np.where(r.real > 0, -r.conj(), r)
+        r = np.where(np.abs(r.real) < 1e-9, -1e-9 + 1j * r.imag, r)
+        cplx = sorted([z for z in r if z.imag > 1e-12], key=abs)
+        real = sorted([z.real for z in r if abs(z.imag) <= 1e-12])
+        secs = []
+        for z in cplx:
+            secs.append((-2 * z.real / abs(z) ** 2, 1 / abs(z) ** 2))
+        while len(real) >= 2:
+            r1, r2 = real.pop(0), real.pop(0)
+            secs.append((-1 / r1 - 1 / r2, 1 / (r1 * r2)))
+        th = []
+        for c1, c2 in secs[:n_q]:
+            th += [np.log(max(c1, 1e-9)), np.log(max(c2, 1e-9))]
+        while len(th) < 2 * n_q:
+            th += [np.log(1e-3), np.log(1e-6)]
+        if n_l:
+            th.append(np.log(max(-1 / real[0], 1e-9)) if real else np.log(1e-3))
+        return np.array(th)
 
     def unpack(p):
         b = p[: n_num + 1]
-        a = np.concatenate([[1.0], p[n_num + 1 : n_num + 1 + n_den]])
+        a = den_of(p[n_num + 1 : n_num + 1 + n_den])
         T = p[-1] if delay else 0.0
         return b, a, T
 
@@ -175,30 +207,47 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
         r = (H - G) * wt
         return np.concatenate([r.real, r.imag])
 
-    best = None
-    for T in grid:
+    def pack(b, a, T):
+        bb = np.zeros(n_num + 1)
+        bb[: min(b.size, n_num + 1)] = b[: n_num + 1]
+        aa = np.zeros(n_den + 1)
+        aa[: min(a.size, n_den + 1)] = a[: n_den + 1]
+        return np.concatenate([bb, th_of(aa) if n_den else [], [min(max(T, 0.0), max_delay)] if delay else []])
+
+    cands = []
+    for T in grid:  # Sanathanan–Koerner on the delay-compensated response
         b, a = _sk(s, H * np.exp(1j * w * T), wt, n_num, n_den)
-        p0 = np.concatenate([b, a[1:], [T] if delay else []])
-        c = float(np.sum(res(p0) ** 2))
-        if best is None or c < best[0]:
-            best = (c, p0)
-    p0 = best[1]
-    lo = np.full(p0.size, -np.inf)
-    hi = np.full(p0.size, np.inf)
+        cands.append(pack(b, a, T))
+    # the all-pass fit and a static gain as starts too: the rational family contains both
+    ap = fit_allpass(f, H, floor_rel=floor_rel)
+    c = ap.den[1] * w0  # 1/a in scaled units
+    if n_num >= 1 and n_den >= 1:
+        cands.append(pack(ap.k * np.array([1.0, -c]), np.array([1.0, c]), 0.0))
+    cands.append(pack(np.array([ap.k]), np.array([1.0]), 2.0 * ap.den[1]))
+    costs = [float(np.sum(res(p) ** 2)) for p in cands]
+    order = np.argsort(costs)[:4]
+    lo = np.full(cands[0].size, -np.inf)
+    hi = np.full(cands[0].size, np.inf)
+    if n_den:
+        lo[n_num + 1 : n_num + 1 + n_den] = np.log(1e-9)
+        hi[n_num + 1 : n_num + 1 + n_den] = np.log(1e9)
     if delay:
         lo[-1], hi[-1] = 0.0, max_delay
-        p0[-1] = min(max(p0[-1], 0.0), max_delay)
-    sol = least_squares(res, p0, bounds=(lo, hi), method="trf" if delay else "lm")
+    sol = None
+    for i in order:
+        p0 = np.where(np.isfinite(cands[i]), cands[i], 0.0)
+        p0 = np.minimum(np.maximum(p0, lo + 1e-9), hi - 1e-9)
+        try:
+            si = least_squares(res, p0, bounds=(lo, hi), method="trf", max_nfev=600)
+        except ValueError:
+            continue
+        if sol is None or si.cost < sol.cost:
+            sol = si
     b, a, T = unpack(sol.x)
     # back to unscaled s, normalise to k·N/D with N(0) = D(0) = 1, reflect unstable poles
     scale = w0 ** -np.arange(max(n_num, n_den) + 1)
     b = b * scale[: n_num + 1]
     a = a * scale[: n_den + 1]
-    poles = np.roots(a[::-1]) if n_den else np.zeros(0)
-    if np.any(poles.real > 0):
-        poles = np.where(poles.real > 0, -poles.conj(), poles)
-        a = np.real(np.poly(poles))[::-1]
-        a = a / a[0]
     k = b[0]
     if abs(k) < 1e-300:
         raise ValueError("rational fit has zero DC gain")

@@ -39,6 +39,24 @@ class FRF:
         m = (self.freqs >= f_lo) & (self.freqs <= f_hi)
         return FRF(self.freqs[m], self.H[m], None if self.std is None else self.std[m])
 
+    def log_bands(self, n_bands: int, f_lo: float | None = None, f_hi: float | None = None) -> FRF:
+        """Average H over log-spaced frequency bands (fewer, less noisy lines; frequency = mean of the lines
+        in the band; empty bands skipped). Gives the low frequencies their share in a fit."""
+        lo = self.freqs.min() if f_lo is None else f_lo
+        hi = self.freqs.max() if f_hi is None else f_hi
+        edges = np.geomspace(lo, hi * (1 + 1e-12), n_bands + 1)
+        idx = np.searchsorted(edges, self.freqs, side="right") - 1
+        fs, Hs, Ss = [], [], []
+        for b in range(n_bands):
+            m = idx == b
+            if not m.any():
+                continue
+            fs.append(self.freqs[m].mean())
+            Hs.append(self.H[m].mean(axis=0))
+            if self.std is not None:
+                Ss.append(np.sqrt((self.std[m] ** 2).sum(axis=0)) / m.sum())
+        return FRF(np.array(fs), np.array(Hs), np.array(Ss) if self.std is not None else None)
+
     def low_frequency_gain(self, f_hi: float, f_lo: float = 0.0) -> np.ndarray:
         """Real gain matrix: mean real part of H over the lines in [f_lo, f_hi] (sign kept)."""
         b = self.band(f_lo, f_hi)
