@@ -92,7 +92,10 @@ def test_device_clock_paces_and_counts_missed_samples(emu):
     for _ in range(5):
         d.read(out)
         d.write(np.array([1.0, 1.0, 1.0]))
-    time.sleep(0.3)  # the host is late: ~60 samples pile up
+    sent = emu.samples_sent
+    deadline = time.monotonic() + 20
+    while emu.samples_sent < sent + 10 and time.monotonic() < deadline:
+        time.sleep(0.05)  # the host is late: samples pile up
     d.read(out)  # takes the newest, counts the skipped ones
     assert d.stats()["missed_samples"] > 0
     d.read(out)
@@ -127,7 +130,7 @@ def test_no_device_on_the_port(tmp_path):
 
 
 def test_crc_errors_truncation_and_garbage_are_counted_and_survived(emu):
-    d = make_driver(emu.path, timeout_s=0.2)
+    d = make_driver(emu.path, timeout_s=1.0)
     d.activate()
     run_ticks(d, 5)
     emu.inject("corrupt_crc", 3)
