@@ -40,7 +40,7 @@ TRAJECTORY_NAMES = ("sinusoid_x", "sinusoid_y", "circle", "rectangle", "lissajou
 def run_open_loop(stage, trajectory_name: str, periods: float = 2.0, skip_periods: float = 1.0, **kw):
     """(t, R, U, Y) of an uncompensated run from the virgin state; ``kw`` go to the trajectory."""
     traj = make_trajectory(trajectory_name, stage.gain_um_per_v, **kw)
-    n = int(round((skip_periods + periods) * traj.period / stage.ts))
+    n = round((skip_periods + periods) * traj.period / stage.ts)
     t = np.arange(n) * stage.ts
     R = traj.sample(t)
     U = np.clip(stage.u_center + R / stage.gain_um_per_v, stage.v_min, stage.v_max)
