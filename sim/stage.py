@@ -272,8 +272,11 @@ class Stage:
         return self.k * self.ts
 
     # ---- per sample ---------------------------------------------------------------------------------
-    def step(self, u: np.ndarray) -> np.ndarray:
-        """Apply amplifier inputs ``u`` (n_axes,) [V] for one sample; return measured positions [µm]."""
+    def step(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Apply amplifier inputs ``u`` (n_axes,) [V] for one sample; return measured positions [µm].
+
+        With ``out`` (a float64 (n_axes,) array) the result is written there and ``out`` is returned,
+        so a real-time caller allocates nothing; otherwise a new array is returned."""
         k = self.k
         if self._din.on:
             u = self._din.step(u, k)
@@ -316,8 +319,11 @@ class Stage:
         self._output_step(y, k)
         self.k = k + 1
         if self._dout.on:
-            return self._dout.step(y, k)
-        return y.copy()
+            y = self._dout.step(y, k)
+        if out is None:
+            return y.copy()
+        out[:] = y
+        return out
 
     def _hyst_mixed(self, x: np.ndarray, v: np.ndarray, h: np.ndarray) -> None:
         ri = self._rich_idx

@@ -511,3 +511,40 @@ def test_twin_from_an_identified_model_set():
     assert s.config.axis("x").dynamics.freq_hz == 250.0
     y = s.simulate(np.tile(s.u_center, (200, 1)))
     assert y[-1, 1] == pytest.approx(0.5 * 1.0, abs=0.02)  # the y model's offset, through S (w_s0 = 1)
+
+
+def test_step_into_out_and_empty_simulate():
+    s = load_stage(CFG, seed=2)
+    ref = load_stage(CFG, seed=2)
+    out = np.empty(3)
+    U = rich_input(s, 50)
+    for u in U:
+        r = s.step(u, out)
+        assert r is out
+        np.testing.assert_array_equal(out, ref.step(u))
+    assert s.simulate(np.empty((0, 3))).shape == (0, 3)
+    with pytest.raises(ValueError):
+        s.simulate(np.zeros((10, 2)))
+
+
+def test_clamp_scan_equals_the_sequential_play_loop():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from pzctl.sim.hysteresis import clamp_scan
+
+    @settings(max_examples=40, deadline=None)
+    @given(n=st.integers(1, 300), m=st.integers(1, 5), seed=st.integers(0, 10_000),
+           block=st.one_of(st.none(), st.integers(1, 40)))
+    def check(n, m, seed, block):
+        rng = np.random.default_rng(seed)
+        x = np.cumsum(rng.standard_normal((n, m)), axis=0)
+        r = rng.uniform(0, 2, (n, m)) * (rng.random((n, m)) < 0.9)  # time-varying, some zero
+        lo, hi = x - r, x + r
+        z0 = rng.standard_normal(m)
+        Z = clamp_scan(lo, hi, z0, block=block)
+        z = z0.copy()
+        for k in range(n):
+            z = np.clip(z, lo[k], hi[k])
+            np.testing.assert_array_equal(Z[k], z)  # bit for bit
+
+    check()
