@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 from multiprocessing import Pipe
 from pathlib import Path
@@ -336,3 +337,90 @@ def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_sa
         assert_all_recorded(rows)
     finally:
         memu.stop()
+
+
+# ---- the real daemon (separate processes, real pacing) --------------------------------------------------
+def _read_recording(path):
+    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
+    names = lines[0].split(",")
+    data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+    return {n: data[:, i] for i, n in enumerate(names)}
+
+
+def _daemon_track(tmp_path, tag, driver, rate, seconds):
+    import time
+
+    import yaml
+
+    from pzctl.commands.daemon import spawn_daemon
+    from pzctl.daemon.client import Client
+
+    base = Path(__file__).resolve().parents[1] / "config" / "pzctl-sim.yaml"
+    raw = yaml.safe_load(base.read_text())
+    name = f"e2e{tag}{os.getpid()}"
+    raw.update({"name": name, "runtime_dir": str(tmp_path / "rt")})
+    raw["loop"].update({"rate_hz": rate, "max_consecutive_missed": 10**9, "cpu": None})
+    raw["ident"] = {"enabled": False}
+    raw["log"] = {"level": "warning", "format": "json"}
+    raw["driver"] = driver
+    cfg = tmp_path / f"{name}.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    proc, ready = spawn_daemon(str(cfg), tmp_path / f"{name}.log", 120.0)
+    try:
+        assert ready, (tmp_path / f"{name}.log").read_text()[-3000:]
+        rec = tmp_path / f"{name}.csv"
+        with Client(Path(raw["runtime_dir"]) / f"{name}.sock", timeout=30) as c:
+            assert c.track("circle", repeat=True)["ok"]
+            c.record_start(str(rec))
+            time.sleep(seconds)
+            stats = c.stats()
+            c.record_stop()
+            c.stop()
+        assert proc.wait(120) == 0
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(30)
+    d = _read_recording(rec)
+    r = np.column_stack([d["r_x"], d["r_y"]])
+    y = np.column_stack([d["y_x"], d["y_y"]])
+    sel = slice(len(r) // 5, None)  # after the approach to the circle
+    e = float(np.sqrt(np.mean((y[sel] - r[sel]) ** 2)) / (r[sel].max() - r[sel].min()))
+    return e, stats
+
+
+@pytest.mark.slow
+def test_real_daemon_tracks_the_circle_over_each_transport_like_the_sim_driver(tmp_path):
+    """The daemon as deployed (supervisor, loop and solver processes; software pacing) at 200 Hz, the
+    emulated devices in their own processes (``pzctl sim serve``) holding the same stage and seed."""
+    import json
+    import subprocess
+    import sys
+
+    if not STAGE_YAML.exists():
+        pytest.skip("no stage description")
+    rate = 200.0
+    stage = ["--config", str(STAGE_YAML), "--rate", str(rate), "--seed", "0"]
+    res = {}
+    res["sim"] = _daemon_track(tmp_path, "sim", {"name": "sim", "options": {"stage_config": str(STAGE_YAML)}},
+                               rate, 4.0)
+    for kind, args in (("serial", ["--serial"]), ("modbus", ["--modbus", "127.0.0.1:0"])):
+        proc = subprocess.Popen([sys.executable, "-m", "pzctl", "sim", "serve", "--json", *args, *stage],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            info = json.loads(proc.stdout.readline() or "{}")
+            assert info, proc.stderr.read()
+            if kind == "serial":
+                drv = {"name": "serial", "options": {"port": info["port"], "timeout_s": 0.5}}
+            else:
+                from pzctl.commands.sim_serve import DEFAULT_MAP
+
+                drv = {"name": "modbus", "options": {"host": "127.0.0.1", "port": info["port"],
+                                                     "registers": DEFAULT_MAP, "timeout_s": 0.5}}
+            res[kind] = _daemon_track(tmp_path, kind, drv, rate, 4.0)
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    base = res["sim"][0]
+    for kind in ("serial", "modbus"):
+        assert res[kind][0] <= 1.10 * base, {k: v[0] for k, v in res.items()}
