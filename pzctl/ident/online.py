@@ -45,7 +45,7 @@ class _AxisIdent:
         self.window = DatabaseWindow(n_t)
         self.qp = IdentQP(g, settings, eps_scale)
         self.state = RegressorState.zeros(g)
-        self.hist = np.full(delay, np.nan)  # inputs still in flight (x(k−d) pairs with y(k))
+        self.hist: np.ndarray | None = None  # inputs still in flight (x(k−d) pairs with y(k))
         self.xbuf = np.empty(n_k)
         self.ybuf = np.empty(n_k)
         self.fill = 0
@@ -98,6 +98,8 @@ class OnlineIdentifier:
             for i, ax in enumerate(self._axes):
                 x = U[pos : pos + take, i] - ax.g.x0
                 if ax.delay:
+                    if ax.hist is None:  # before the first sample the actuator rested at it
+                        ax.hist = np.full(ax.delay, x[0])
                     xs = np.concatenate((ax.hist, x))
                     ax.hist = xs[-ax.delay :].copy()
                     x = xs[: take]
@@ -121,8 +123,7 @@ class OnlineIdentifier:
             ax.fill = 0
             valid = np.isfinite(x) & np.isfinite(y)
             if not valid.all():
-                # samples still inside the delay line at start-up (NaN) or bad sensor values: skip the
-                # window but keep the operator states running on the finite part
+                # bad sensor values: skip the window but keep the operator states running
                 self.counters["rejected_nonfinite"] += 1
                 xf = np.where(np.isfinite(x), x, 0.0)
                 _, ax.state = regressor(xf, np.where(np.isfinite(y), y, 0.0), ax.g, ax.state)
