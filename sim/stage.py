@@ -226,10 +226,11 @@ class Stage:
         sens = [a.sensor for a in ax]
         self._offset = np.array([s.offset_um for s in sens])
         self._lsb = np.array([s.resolution_um for s in sens])
-        self._quant = bool((self._lsb > 0).all())
-        if not self._quant and (self._lsb > 0).any():
-            raise ConfigError("axes.*.sensor.resolution_um", self._lsb.tolist(), "all > 0 or all 0")
-        self._inv_lsb = 1.0 / self._lsb if self._quant else None
+        # quantisation per axis; an axis with resolution 0 is not quantised (step 1 and rint skipped by
+        # a mask, so the common all-quantised case stays three numpy calls)
+        self._quant = bool((self._lsb > 0).any())
+        self._qmask = None if (self._lsb > 0).all() else (self._lsb > 0)
+        self._inv_lsb = np.where(self._lsb > 0, 1.0 / np.where(self._lsb > 0, self._lsb, 1.0), 1.0)
         self._noise = _Noise(np.array([s.noise_rms_um for s in sens]), self.seed)
 
         # work arrays
@@ -360,9 +361,13 @@ class Stage:
             a, w, ph = self._hum
             y += a * math.sin(w * t + ph)
         if self._quant:
-            y *= self._inv_lsb
-            np.rint(y, out=y)
-            y *= self._lsb
+            if self._qmask is None:
+                y *= self._inv_lsb
+                np.rint(y, out=y)
+                y *= self._lsb
+            else:
+                q = self._qmask
+                y[q] = np.rint(y[q] * self._inv_lsb[q]) * self._lsb[q]
 
     # ---- batch --------------------------------------------------------------------------------------
     def simulate(self, U: np.ndarray) -> np.ndarray:
@@ -454,9 +459,13 @@ class Stage:
             a, w, ph = self._hum
             Y += a * np.sin(w * t + ph)[:, None]
         if self._quant:
-            Y *= self._inv_lsb
-            np.rint(Y, out=Y)
-            Y *= self._lsb
+            if self._qmask is None:
+                Y *= self._inv_lsb
+                np.rint(Y, out=Y)
+                Y *= self._lsb
+            else:
+                q = self._qmask
+                Y[:, q] = np.rint(Y[:, q] * self._inv_lsb[q]) * self._lsb[q]
         self.k = k0 + n_s
         if self._dout.on:
             Y = self._dout.batch(Y, k0)

@@ -548,3 +548,14 @@ def test_clamp_scan_equals_the_sequential_play_loop():
             np.testing.assert_array_equal(Z[k], z)  # bit for bit
 
     check()
+
+
+def test_sensor_quantisation_per_axis():
+    s = load_stage(CFG, overrides={"axes": {"z": {"sensor": {"resolution_um": 0.0}}}})
+    U = rich_input(s, 400)
+    Y = s.simulate(U)
+    lsb = 0.002
+    np.testing.assert_allclose(Y[:, :2] / lsb, np.rint(Y[:, :2] / lsb), atol=1e-6)  # on the 2 nm grid
+    assert np.mean(np.abs(Y[:, 2] / lsb - np.rint(Y[:, 2] / lsb)) > 1e-3) > 0.5  # z is not
+    s.reset()
+    np.testing.assert_allclose(step_all(s, U), Y, atol=1e-9)
