@@ -21,13 +21,19 @@ class LinearDriver(Driver):
         self.u = None
         self.writes = 0
         self.reads = 0
-        self.nan_after = None  # read index from which the sensor returns NaN on axis 0
+        self.nan_after = None  # reads nan_after+1 .. nan_after+nan_count return NaN on axis 0
+        self.nan_count = 10**12
         self.fault_after = None
         self.error_every = None
         self.written: list[np.ndarray] = []
         self.keep_writes = False
 
     def on_configure(self, spec):
+        o = spec.options or {}
+        self.nan_after = o.get("nan_after", self.nan_after)
+        self.nan_count = o.get("nan_count", self.nan_count)
+        self.fault_after = o.get("fault_after", self.fault_after)
+        self.error_every = o.get("error_every", self.error_every)
         n = spec.n_axes
         self.gain = self.gain[:n]
         self.uc = self.uc[:n]
@@ -41,13 +47,13 @@ class LinearDriver(Driver):
 
     def read(self, out):
         self.reads += 1
-        if self.fault_after is not None and self.reads > self.fault_after:
+        if self.fault_after is not None and self.reads == self.fault_after + 1:
             raise DriverFault("scripted fault")
         if self.error_every and self.reads % self.error_every == 0:
             raise DriverError("scripted error")
         np.subtract(self.u, self.uc, out=out)
         out *= self.gain
-        if self.nan_after is not None and self.reads > self.nan_after:
+        if self.nan_after is not None and self.nan_after < self.reads <= self.nan_after + self.nan_count:
             out[0] = math.nan
 
     def write(self, volts):

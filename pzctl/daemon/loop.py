@@ -197,6 +197,8 @@ class Loop:
         hk_margin = self.hk_margin_ns
         hk_every = self.hk_every_ns
         housekeeping = self.housekeeping
+        isfinite = math.isfinite
+        uc_sum = np.add.reduce
 
         t0 = clock()
         self.t_start = t0 * 1e-9
@@ -273,6 +275,8 @@ class Loop:
             else:
                 np_copyto(yd, r)
             comp.step(yd, uc)
+            if not isfinite(uc_sum(uc)):
+                self._latch(F_OUTPUT)
             wc = self.w_comp
             if wc < 1.0:
                 np_multiply(r, inv_gain, out=ul)
@@ -525,7 +529,7 @@ class Loop:
             self.adapting = 1.0 if msg.get("on") else 0.0
             return {"ok": True}
         if op in ("hold", "move", "track"):
-            if self.state != ST_RUNNING:
+            if self.state not in (ST_RUNNING, ST_STARTING):
                 return {"ok": False, "error": f"loop is {STATE_NAMES[self.state]}"
                         + (f" ({self.fault_text()}); run pzctl reset" if self.fault else "")}
             cur = self.r.copy()

@@ -17,18 +17,23 @@ from __future__ import annotations
 
 import numpy as np
 
-#: compensator buffers that depend only on the model (not on the operator states)
-PARAM_FIELDS = ("_rhi", "_whi", "_x0", "_mf", "_mi", "_rh", "_rsi", "_slo", "_shi", "_wv", "_rk", "_alpha")
-STATE_FIELDS = ("_zi", "_zf", "_zf2")
+#: compensator buffers that depend only on the model (what ``Compensator._load`` writes)
+PARAM_FIELDS = ("_rhi", "_whi", "_x0", "_mf", "_mi", "_rh", "_rsi", "_slo", "_shi", "_wv", "_pm_rk", "_alpha",
+                "_pm_rhi")
+#: operator states and scratch buffers (not copied; states are carried over as Compensator.swap does)
+OTHER_FIELDS = ("_chi", "_clo", "_clohi", "_col", "_col0", "_ds", "_e", "_hi", "_lo", "_lohi", "_pred", "_sk",
+                "_sk_s", "_v", "_xrel", "_zc", "_zf", "_zf2", "_zi", "_zi_pred")
 
 
 def prepared_layout(comp) -> list[tuple[str, tuple[int, ...], int, int]] | None:
-    """[(field, shape, offset, size)] of the prepared vector for this compensator, or None."""
+    """[(field, shape, offset, size)] of the prepared vector for this compensator, or None when the
+    compensator's buffers are not exactly the known set (then the daemon uses the slow path)."""
+    arrays = {k for k, v in vars(comp).items() if isinstance(v, np.ndarray)}
+    if arrays != set(PARAM_FIELDS) | set(OTHER_FIELDS):
+        return None
+    if any(getattr(comp, f).dtype != np.float64 for f in PARAM_FIELDS):
+        return None
     out, off = [], 0
-    for f in PARAM_FIELDS + STATE_FIELDS:
-        a = getattr(comp, f, None)
-        if not isinstance(a, np.ndarray) or a.dtype != np.float64:
-            return None
     for f in PARAM_FIELDS:
         a = getattr(comp, f)
         out.append((f, a.shape, off, a.size))
@@ -61,9 +66,13 @@ class PreparedSwap:
         self.size = sum(s for *_, s in lay)
         if buf.size < self.size:
             raise ValueError(f"buffer holds {buf.size} values, prepared vector needs {self.size}")
-        self.pairs = [(getattr(comp, f), buf[off : off + n].reshape(shape)) for f, shape, off, n in lay]
+        views = {f: buf[off : off + n].reshape(shape) for f, shape, off, n in lay}
+        self.pairs = [(f, views[f]) for f, *_ in lay]
+        self.new_x0 = views["_x0"]
         self._zf_old = np.empty_like(comp._zf)
         self._zin = np.empty_like(comp._zf)
+        self._dx0col = np.empty((comp._x0.size, 1))
+        self._dx0 = self._dx0col[:, 0]
 
     def install(self) -> None:
         """Swap at a tick boundary: same result as ``Compensator.swap(model)``; no allocation."""
@@ -71,7 +80,9 @@ class PreparedSwap:
         zin = self._zin
         zin[:, :, 0] = c._zi[:, :-1]
         np.matmul(c._mi, zin, out=self._zf_old)  # forward play states under the old model
-        for dst, src in self.pairs:
-            np.copyto(dst, src)
+        np.subtract(self.new_x0, c._x0, out=self._dx0)
+        np.add(c._zc, self._dx0col, out=c._zc)  # creep states are absolute: re-centre on a new x0
+        for f, src in self.pairs:
+            np.copyto(getattr(c, f), src)
         np.matmul(c._mf, self._zf_old, out=c._zf2)  # inverse play states under the new model
         c._zi[:, :-1] = c._zf2[:, :, 0]

@@ -1,0 +1,307 @@
+"""The real-time loop, in process, on a fake clock (deterministic: no timing assertions)."""
+
+from __future__ import annotations
+
+import math
+from multiprocessing import Pipe
+
+import numpy as np
+import pytest
+from daemon_helpers import LinearDriver, config_text
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pzctl.daemon import loop as L
+from pzctl.daemon import reference as refs
+from pzctl.daemon.config import load_yaml_lines, parse_config
+from pzctl.daemon.model import W_HDR, build_initial, pack_weights
+from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
+from pzctl.daemon.swap import PreparedSwap
+from pzctl.mpi.compensator import Compensator
+
+
+class FakeClock:
+    """Advances ``step_ns`` per call; ``jump(ns)`` simulates a stall."""
+
+    def __init__(self, step_ns=2000):
+        self.t = 10**12
+        self.step = step_ns
+        self.watch = None
+        self.calls = 0
+
+    def __call__(self):
+        self.t += self.step
+        self.calls += 1
+        if self.watch is not None:
+            self.watch()
+        return self.t
+
+    def jump(self, ns):
+        self.t += ns
+
+
+class StopAfter(LinearDriver):
+    """Ends the run after ``n`` writes (the loop then ramps to the safe value and exits)."""
+
+    def __init__(self, n, hook=None, **kw):
+        super().__init__(**kw)
+        self.n_stop = n
+        self.hook = hook
+        self.loop = None
+        self.keep_writes = True
+
+    def write(self, volts):
+        super().write(volts)
+        if self.hook is not None:
+            self.hook(self, self.writes)
+        if self.writes == self.n_stop:
+            self.loop.stop_requested = True
+
+
+def make_loop(n_stop=400, hook=None, extra="", ident=False, mode="comp", rate=5000, clock_step=2000, **drv):
+    txt = config_text(rate=rate, driver="daemon_helpers:LinearDriver", mode=mode, ident=ident,
+                      extra=extra).replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 20\n"
+                                                                               "  spin_us: 10000")
+    d, lines = load_yaml_lines(txt, "test.yaml")
+    cfg = parse_config(d, lines, "test.yaml", ".")
+    n = cfg.n_axes
+    ring = SampleRing(1 << 16, L.row_width(n), create=True)
+    status = SeqBuffer(L.status_size(n), create=True)
+    beats = Counters(4, create=True)
+    plumb = build_initial(cfg)
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    comp = Compensator(plumb.model)
+    a, b = Pipe()
+    drv_obj = StopAfter(n_stop, hook, **drv)
+    drv_obj.configure(L.driver_spec(cfg))
+    drv_obj.activate()
+    clock = FakeClock(clock_step)
+    loop = L.Loop(cfg, drv_obj, comp, None, ring, status, weights, beats, b, model_plumbing=plumb, clock=clock)
+    loop.prepared = PreparedSwap(comp, loop.wbuf[W_HDR + plumb.n_model :])
+    drv_obj.loop = loop
+    beats.cells[0] = 1
+    loop._test = {"ring": ring, "status": status, "beats": beats, "weights": weights, "conn": a, "plumb": plumb,
+                  "clock": clock, "cfg": cfg}
+    return loop
+
+
+def close(loop):
+    for k in ("ring", "status", "beats", "weights"):
+        loop._test[k].close()
+
+
+def run(loop):
+    try:
+        rc = loop.run()
+        rows = loop._test["ring"].drain()
+    finally:
+        close(loop)
+    return rc, rows, np.array(loop.driver.written)
+
+
+def check_limits(loop, U):
+    cfg = loop._test["cfg"]
+    vmin = np.array([a.v_min for a in cfg.axes])
+    vmax = np.array([a.v_max for a in cfg.axes])
+    dv = np.array([a.slew_v_per_s for a in cfg.axes]) / cfg.rate_hz
+    assert np.isfinite(U).all()
+    assert (U >= vmin - 1e-12).all() and (U <= vmax + 1e-12).all()
+    prev = np.vstack([np.array([a.safe_v for a in cfg.axes]), U[:-1]])
+    assert (np.abs(U - prev) <= dv * (1 + 1e-9) + 1e-12).all()
+
+
+class Wild:
+    """A reference source from hypothesis: arbitrary values (huge, NaN, inf) that change every tick."""
+
+    kind = refs.KIND_TRACK
+    name = "wild"
+    duration = math.inf
+
+    def __init__(self, vals, ts):
+        self.vals = np.array(vals, dtype=float)
+        self.ts = ts
+
+    def value(self, t, out):
+        i = int(round(t / self.ts)) % self.vals.shape[0]
+        out[:] = self.vals[i]
+
+
+finite_or_not = st.one_of(st.floats(-1e6, 1e6), st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1e300]))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(vals=st.lists(st.lists(finite_or_not, min_size=3, max_size=3), min_size=1, max_size=40),
+       mode=st.sampled_from(["open", "comp"]), switch=st.sampled_from([None, "open", "comp"]))
+def test_voltage_and_slew_limits_hold_whatever_the_reference(vals, mode, switch):
+    def hook(drv, k):
+        if k == 5:
+            drv.loop.src = Wild(vals, drv.loop.ts)
+        if k == 60 and switch:
+            drv.loop.command({"op": "mode", "mode": switch})
+
+    loop = make_loop(n_stop=150, hook=hook, mode=mode)
+    rc, rows, U = run(loop)
+    assert rc == 0
+    check_limits(loop, U)
+    # it ended by ramping to the safe value
+    assert np.allclose(U[-1], [a.safe_v for a in loop._test["cfg"].axes])
+
+
+def test_tracks_a_reference_through_the_compensator_and_records_every_tick():
+    loop = make_loop(n_stop=600)
+    loop.command({"op": "move", "target": [10.0, -5.0, 2.0], "speed": 1000.0})
+    rc, rows, U = run(loop)
+    assert rc == 0
+    n = 3
+    y = rows[:, L.ROW_FIXED + 2 * n : L.ROW_FIXED + 3 * n]
+    r = rows[:, L.ROW_FIXED : L.ROW_FIXED + n]
+    i = 590 - 1
+    # linear plant + linear initial model: position follows the reference (one-tick read delay)
+    assert np.allclose(y[i], [10.0, -5.0, 2.0], atol=1e-6), y[i]
+    assert np.allclose(r[i], [10.0, -5.0, 2.0])
+    assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))  # no tick lost
+    check_limits(loop, U)
+
+
+def test_missed_ticks_are_counted_and_skipped_not_accumulated():
+    def hook(drv, k):
+        if k == 100:
+            drv.loop._test["clock"].jump(10 * drv.loop.period_ns + 1000)
+
+    loop = make_loop(n_stop=300, hook=hook)
+    rc, rows, U = run(loop)
+    ks = rows[:, L.ROW_K]
+    gaps = np.diff(ks)
+    # the stall ate 10 periods, one of which the stalled tick itself used: 9 deadlines were missed
+    assert loop.missed == 9
+    assert gaps.max() == 10 and (gaps == 10).sum() == 1  # one jump of k, then on schedule again
+    assert (gaps[gaps != 10] == 1).all()
+    assert loop.fault == L.F_NONE  # 9 < max_consecutive_missed (20)
+
+
+def _run_until_fault_safe(loop, extra_calls=500):
+    """Run until the fault latched and the outputs reached the safe value, then stop."""
+    clock = loop._test["clock"]
+    box = {}
+
+    def watch():
+        if loop.safe_reached and loop.fault and "t" not in box:
+            box["t"] = clock.calls
+        if "t" in box and clock.calls == box["t"] + extra_calls:
+            loop.exit_when_safe = True
+
+    clock.watch = watch
+    return run(loop)
+
+
+@pytest.mark.parametrize("cause", ["nan", "range", "driver_fault", "missed", "watchdog"])
+def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(cause):
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 200:
+            if cause == "nan":
+                drv.nan_after = drv.reads
+            elif cause == "range":
+                drv.uc = drv.uc - 100.0  # sensor now reads 200 µm: outside the ±30 µm stroke
+            elif cause == "driver_fault":
+                drv.fault_after = drv.reads
+            elif cause == "missed":
+                lp._test["clock"].jump(25 * lp.period_ns)
+            elif cause == "watchdog":
+                lp._test["clock"].jump(6 * 10**9)  # supervisor heartbeat silent for 6 s (> 5 s)
+                lp.consec_missed = -10**9  # (isolate the watchdog from the missed-tick fault)
+
+    loop = make_loop(n_stop=10**9, hook=hook)
+    loop.command({"op": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
+    rc, rows, U = _run_until_fault_safe(loop)
+    expected = {"nan": L.F_SENSOR_NAN, "range": L.F_SENSOR_RANGE, "driver_fault": L.F_DRIVER,
+                "missed": L.F_MISSED, "watchdog": L.F_WATCHDOG}[cause]
+    assert loop.fault == expected
+    text = loop.fault_text()
+    assert text and L.FAULT_NAMES[expected] in text
+    if cause == "nan":
+        assert "axis x" in text
+    check_limits(loop, U)
+    if cause != "driver_fault":  # a dead driver gets driver.fault() (its own safe state) instead of writes
+        assert np.allclose(U[-1], [0.0, 0.0, 0.0])
+        # the ramp took several ticks (slew-limited), it did not jump
+        assert (np.abs(np.diff(U, axis=0)) > 0).sum() > 3
+    else:
+        assert loop.driver.state.value == "fault"
+    # rows up to and after the fault are in the ring; the fault flag is visible
+    flags = rows[:, L.ROW_FLAGS]
+    assert (flags < 8).any() and (flags >= 8).any()
+    # the supervisor got a fault event naming the cause
+    conn = loop._test["conn"]
+    evs = []
+    while conn.poll():
+        evs.append(conn.recv())
+    assert any(e.get("event") == "fault" and e["cause"] == text for e in evs)
+
+
+def test_commands_are_refused_while_faulted_and_reset_clears_once_the_cause_is_gone():
+    def hook(drv, k):
+        if k == 50:
+            drv.nan_after = drv.reads
+            drv.nan_count = 5
+
+    loop = make_loop(n_stop=10**9, hook=hook)
+    rc, rows, U = _run_until_fault_safe(loop, extra_calls=50)
+    rep = loop.command({"op": "move", "target": [1.0, 1.0, 1.0]})
+    assert not rep["ok"] and "fault" in rep["error"]
+    loop.stop_requested = False
+    rep = loop.command({"op": "reset"})
+    assert rep["ok"], rep
+    assert loop.fault == L.F_NONE and loop.state == L.ST_RUNNING
+
+
+def test_bad_commands_get_errors_and_change_nothing():
+    loop = make_loop(n_stop=10)
+    try:
+        src = loop.src
+        for msg in ({"op": "nope"}, {"op": "mode", "mode": "turbo"}, {"op": "mode", "mode": "comp+dec"},
+                    {"op": "move", "target": [1.0]}, {"op": "move", "target": [1e6, 0, 0]},
+                    {"op": "move", "target": [math.nan, 0, 0]}):
+            rep = loop.command(msg)
+            assert rep["ok"] is False and rep["error"], msg
+        assert loop.src is src and loop.mode == L.MODE_COMP
+    finally:
+        close(loop)
+
+
+def test_mode_switch_is_bumpless():
+    # comp -> open while tracking: the output blends over transition_s instead of stepping
+    def hook(drv, k):
+        if k == 300:
+            drv.loop.command({"op": "mode", "mode": "open"})
+
+    loop = make_loop(n_stop=600, hook=hook)
+    loop.command({"op": "move", "target": [15.0, -15.0, 5.0], "speed": 5000.0})
+    rc, rows, U = run(loop)
+    assert loop.mode == L.MODE_OPEN and loop.w_comp == 0.0
+    d = np.abs(np.diff(U[280:320], axis=0)).max()
+    assert d < 1e-6  # linear plant, linear model: open loop and compensated agree, so nothing moves
+
+
+def test_new_weights_are_swapped_in_at_a_tick_boundary_without_an_output_jump():
+    from pzctl.mpi.params import ModelSet
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 250:
+            plumb = lp._test["plumb"]
+            m = plumb.model
+            # same grids, gain 5 % higher on every axis
+            params = tuple(p.with_weights(w_s=np.asarray(p.w_s) * 1.05) for p in m.params)
+            new = ModelSet(m.axes, params, 7, m.meta)
+            lp._test["weights"].publish(pack_weights(plumb, new, 7, 0.0, 0.001))
+
+    loop = make_loop(n_stop=600, hook=hook)
+    loop.command({"op": "move", "target": [10.0, 10.0, 10.0], "speed": 5000.0})
+    rc, rows, U = run(loop)
+    assert loop.weights_version == 7 and loop.swaps == 1
+    # before the swap u = 5 + 10/2 = 10 V... (gain 2 µm/V): after, the compensator keeps the output
+    # continuous at the swap and then converges to the new inverse
+    du = np.abs(np.diff(U[240:270], axis=0)).max()
+    assert du < 0.5  # no jump beyond ordinary tracking steps (slew limit is 0.4 V per tick)
+    assert not np.allclose(U[550], U[240])  # the new weights are in use
