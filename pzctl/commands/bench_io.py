@@ -35,8 +35,8 @@ def register(bsub) -> None:
     p.add_argument("--plant", choices=("stage", "linear"), default="stage")
     p.add_argument("--config", default="config/xyz200m-sim.yaml", help="stage description for the emulator")
     p.add_argument("--spin-us", type=float, default=150.0)
-    p.add_argument("--cpu", type=int, default=1, help="CPU for the driver (default 1; the emulator gets the "
-                   "other one); -1: no pinning")
+    p.add_argument("--cpu", type=int, default=-1, help="pin the driver to this CPU and the emulator to another "
+                   "(default -1: no pinning, which does better on a shared machine)")
     p.add_argument("--nice", type=int, default=-10, help="niceness of both processes, as the daemon's loop "
                    "(default -10; ignored without privileges)")
     p.add_argument("--sched-fifo", action="store_true", help="driver and emulator SCHED_FIFO (needs privileges; "
