@@ -9,7 +9,7 @@
 - :class:`PreisachBank`: the rich hysteresis (a discrete Preisach model written as plays with
   per-play quadratic output functions, i.e. a density depending on the loop centre; see
   ``HysteresisConfig``), vectorised over axes × plays.
-- :class:`TwinAxis`: the identified mPI model of one axis (``pzctl.mpi``) for the digital-twin mode.
+- :class:`TwinBank`: the identified mPI models (``pzctl.mpi``) of the digital-twin axes.
 """
 
 from __future__ import annotations
@@ -157,40 +157,80 @@ def preisach_weights(h) -> tuple[np.ndarray, np.ndarray]:
     return r, w
 
 
-class TwinAxis:
-    """One axis's identified mPI model y = S[H[x − x0] + K[x − x0] + offset] (pzctl.mpi conventions: the
-    creep elements use the previous sample's input). Input x: amplifier-input volts."""
+class TwinBank:
+    """The identified mPI models y = S[H[x − x0] + K[x − x0] + offset] of a group of axes (pzctl.mpi
+    conventions: the creep elements use the previous sample's input). Input: amplifier-input volts.
 
-    def __init__(self, params) -> None:
-        from pzctl.mpi.operators import creep_alpha
+    The per-sample path runs all axes at once on zero-weight-padded arrays (a padded play or creep
+    element has weight 0, a padded dead zone is r = 0 with weight 0, so padding changes nothing);
+    the batch path is ``pzctl.mpi.model.forward_axis`` per axis on the same states."""
 
-        self.p = params
-        self.alpha = creep_alpha(params.lam, params.ts)[None, :]
-        self.rk = params.r_k[:, None]
-        self.reset()
+    def __init__(self, params: list) -> None:
+        from pzctl.mpi.operators import creep_alpha, deadzone_bounds
+
+        self.params = params
+        n = self.n = len(params)
+        ph = max(p.n_h for p in params)
+        ps = max(p.n_s for p in params)
+        pk = max(p.w_k.size for p in params)
+        self.Rh, self.Wh = np.zeros((n, ph)), np.zeros((n, ph))
+        self.Rs, self.Ws = np.zeros((n, ps)), np.zeros((n, ps))
+        self.Rk, self.Wk, self.Ak = np.zeros((n, pk)), np.zeros((n, pk)), np.zeros((n, pk))
+        self.x0 = np.array([p.x0 for p in params])
+        self.offset = np.array([p.offset for p in params])
+        for i, p in enumerate(params):
+            self.Rh[i, : p.n_h], self.Wh[i, : p.n_h] = p.r_h, p.w_h
+            self.Rs[i, : p.n_s], self.Ws[i, : p.n_s] = p.r_s, p.w_s
+            k = p.w_k.size
+            self.Rk[i, :k] = np.broadcast_to(p.r_k[:, None], p.w_k.shape).ravel()
+            self.Ak[i, :k] = np.broadcast_to(creep_alpha(p.lam, p.ts)[None, :], p.w_k.shape).ravel()
+            self.Wk[i, :k] = p.w_k.ravel()
+        self.Slo, self.Shi = deadzone_bounds(self.Rs)
+        self.nRk = -self.Rk
+        self.zh = np.zeros((n, ph))
+        self.zk = np.zeros((n, pk))
+        self._x = np.empty(n)
+        self._v = np.empty(n)
+        self._h = [np.empty((n, ph)) for _ in range(3)]
+        self._s = [np.empty((n, ps)) for _ in range(2)]
+        self._k = [np.empty((n, pk)) for _ in range(2)]
 
     def reset(self) -> None:
-        self.z_h = np.zeros(self.p.n_h)
-        self.z_k = np.zeros((self.p.r_k.size, self.p.lam.size))
+        self.zh[:] = 0.0
+        self.zk[:] = 0.0
 
-    def step(self, u: float) -> float:
-        from pzctl.mpi.operators import superposition
+    def step(self, u: np.ndarray, out: np.ndarray) -> None:
+        """u (n,) amplifier-input volts → out (n,) µm."""
+        mx, mn = np.maximum, np.minimum
+        x = np.subtract(u, self.x0, out=self._x)
+        xc = x[:, None]
+        lo, hi, t = self._h
+        zh = self.zh
+        mn(mx(zh, np.subtract(xc, self.Rh, out=lo), out=zh), np.add(xc, self.Rh, out=hi), out=zh)
+        v = np.einsum("ij,ij->i", zh, self.Wh, out=self._v)
+        v += np.einsum("ij,ij->i", self.zk, self.Wk)
+        v += self.offset
+        sv, _ = self._s
+        np.subtract(v[:, None], self.Rs, out=sv)
+        mn(mx(sv, self.Slo, out=sv), self.Shi, out=sv)
+        np.einsum("ij,ij->i", sv, self.Ws, out=out)
+        e, c = self._k
+        np.subtract(xc, self.zk, out=e)
+        mn(mx(e, self.nRk, out=c), self.Rk, out=c)
+        e -= c
+        e *= self.Ak
+        self.zk += e
 
-        p = self.p
-        x = u - p.x0
-        np.minimum(np.maximum(self.z_h, x - p.r_h, out=self.z_h), x + p.r_h, out=self.z_h)
-        v = float(self.z_h @ p.w_h) + float(np.sum(p.w_k * self.z_k)) + p.offset
-        y = float(superposition(np.array([v]), p.r_s, p.w_s)[0])
-        e = x - self.z_k
-        d = e - np.clip(e, -self.rk, self.rk)
-        self.z_k = self.z_k + self.alpha * d
-        return y
-
-    def batch(self, u: np.ndarray) -> np.ndarray:
+    def batch(self, U: np.ndarray) -> np.ndarray:
+        """U (N, n) amplifier-input volts → (N, n) µm; advances the states."""
         from pzctl.mpi.model import AxisState, forward_axis
 
-        y, st = forward_axis(self.p, u, AxisState(self.z_h, self.z_k), apply_delay=False)
-        if u.size:
-            self.z_h = np.array(st.z_h, dtype=float)
-            self.z_k = np.array(st.z_k, dtype=float)
-        return y
+        out = np.empty_like(U)
+        for i, p in enumerate(self.params):
+            k = p.w_k.size
+            st = AxisState(self.zh[i, : p.n_h].copy(), self.zk[i, :k].reshape(p.w_k.shape).copy())
+            out[:, i], st = forward_axis(p, U[:, i], st, apply_delay=False)
+            if U.shape[0]:
+                self.zh[i, : p.n_h] = st.z_h
+                self.zk[i, :k] = np.asarray(st.z_k).ravel()
+        return out

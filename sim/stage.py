@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pzctl.sim.hysteresis import PreisachBank, TwinAxis
+from pzctl.sim.hysteresis import PreisachBank, TwinBank
 from pzctl.sim.linear import LinearPart
 from pzctl.sim.stage_config import StageConfig, load_config
 
@@ -164,12 +164,13 @@ class Stage:
         # hysteresis
         kinds = [a.hysteresis.kind for a in ax]
         self._rich_idx = np.array([i for i, k in enumerate(kinds) if k == "preisach"], dtype=int)
-        self._twin_idx = [i for i, k in enumerate(kinds) if k == "twin"]
+        self._twin_idx = np.array([i for i, k in enumerate(kinds) if k == "twin"], dtype=int)
         self._all_rich = len(self._rich_idx) == n
         self._bank = PreisachBank([ax[i].hysteresis for i in self._rich_idx]) if self._rich_idx.size else None
-        self._twins = [
-            TwinAxis(ax[i].hysteresis.mpi.axis_params(self.ts, float(self.u_center[i]))) for i in self._twin_idx
-        ]
+        self._twin = TwinBank(
+            [ax[i].hysteresis.mpi.axis_params(self.ts, float(self.u_center[i])) for i in self._twin_idx]
+        ) if self._twin_idx.size else None
+        self._ht = np.empty(max(1, self._twin_idx.size))
 
         # linear part
         idx = self.axis_index
@@ -255,8 +256,8 @@ class Stage:
         self._rho = np.zeros(self.n)
         if self._bank is not None:
             self._bank.reset()
-        for t in self._twins:
-            t.reset()
+        if self._twin is not None:
+            self._twin.reset()
         self._lin.reset()
         self._w[:] = 0.0  # also the play states (a view in the fast path)
         self._din.reset()
@@ -337,8 +338,11 @@ class Stage:
                 scale = self._rho[ri] * self._rate_k[ri]
             self._bank.step(x[ri], scale, self._hr[: ri.size])
             h[ri] = self._hr[: ri.size]
-        for j, i in enumerate(self._twin_idx):
-            h[i] = self._twins[j].step((v[i] - self._off[i]) / self._g[i])
+        ti = self._twin_idx
+        if ti.size:
+            nt = ti.size
+            self._twin.step((v[ti] - self._off[ti]) / self._g[ti], self._ht[:nt])
+            h[ti] = self._ht[:nt]
 
     def _output_step(self, y: np.ndarray, k: int) -> None:
         for i, j, c in self._nlc:
@@ -437,8 +441,9 @@ class Stage:
                 self._xprev[ri] = Xr[-1]
                 scale = rho * self._rate_k[ri]
             H[:, ri] = self._bank.batch(Xr, scale)
-        for j, i in enumerate(self._twin_idx):
-            H[:, i] = self._twins[j].batch((V[:, i] - self._off[i]) / self._g[i])
+        ti = self._twin_idx
+        if ti.size:
+            H[:, ti] = self._twin.batch((V[:, ti] - self._off[ti]) / self._g[ti])
         self._lin.x[:] = self._w[: self._ns]
         P = self._lin.batch(H)
         self._w[: self._ns] = self._lin.x
