@@ -166,8 +166,9 @@ effects:
     axes: [x, y, z]
   rate_dependence:              # loop width grows with |dv/dt|: thresholds r_i + threshold_v·ρ/rate_ref
     enabled: false
-    threshold_v: 2.0            # [V_amp] added to every play threshold at ρ = rate_ref (+70 % loop
-                                # opening for a ±2 V sine at 2 Hz, +1.5 % at 0.05 Hz)
+    threshold_v: 2.0            # [V_amp] added to every play threshold at ρ = rate_ref (loop opening
+                                # of a ±2 V sine: ×1.03 at 0.05 Hz, ×1.2 at 0.3 Hz, ×2.0 at 2 Hz;
+                                # Preisach axes only, a twin axis is rate independent)
     rate_ref_v_per_s: 200.0     # [V_amp/s] (a ±2 V sine at 1 Hz peaks at ≈ 190 V_amp/s)
     tau_s: 0.05                 # [s] low-pass on |dv/dt|
     axes: [x, y, z]
