@@ -1,0 +1,206 @@
+"""Steps 2–4: compare the nominal twin with the data, try every extension, name the cause.
+
+The false-alarm rule (docs/analysis.md): a cause is *significant* when its extension's held-out gain
+``1 − nrmse_extended / nrmse_nominal`` on its axis is at least ``GAIN_MIN`` (the same for all causes,
+chosen from the largest gain any extension reached on effect-free data from the simulated stage, times
+a margin; see the docs for the calibration). The top cause is the significant one with the largest
+gain; if none is significant the answer is ``none``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pzctl.analysis.effects import CAUSES, FITTERS, Candidate, Context, holdout_nrmse
+from pzctl.analysis.nominal import Split, base_config, fit_nominal, nrmse
+from pzctl.analysis.twin import TwinModel
+from pzctl.data import Record
+from pzctl.errors import DataError
+
+#: minimum held-out gain for a cause to be named (see the module docstring and docs/analysis.md)
+GAIN_MIN = 0.10
+#: held-out share of the record (the last part)
+HOLDOUT_FRAC = 0.4
+MIN_SECONDS = 2.0
+MIN_SAMPLES = 1000
+
+
+@dataclass
+class Ranked:
+    cause: str
+    axis: tuple[str, ...]
+    gain: float
+    params: dict[str, Any]
+    evidence: dict[str, Any]
+    nrmse_nominal: float
+    nrmse_extended: float
+    significant: bool
+    candidate: Candidate | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"cause": self.cause, "axis": list(self.axis), "gain": self.gain, "params": _plain(self.params),
+                "evidence": _plain(self.evidence), "nrmse_nominal": self.nrmse_nominal,
+                "nrmse_extended": self.nrmse_extended, "significant": self.significant}
+
+
+@dataclass
+class Analysis:
+    cause: str
+    axis: tuple[str, ...]
+    params: dict[str, Any]
+    nrmse_nominal: float
+    nrmse_extended: float
+    gain: float
+    holdout: tuple[float, float]
+    ranked: list[Ranked]
+    ctx: Context = field(repr=False)
+    record: Record = field(repr=False)
+    base: dict[str, Any] = field(repr=False)
+    elapsed_s: float = 0.0
+    nominal_nrmse_per_axis: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def best(self) -> Ranked | None:
+        return self.ranked[0] if self.ranked and self.ranked[0].significant else None
+
+    @property
+    def model(self) -> TwinModel:
+        """The extended twin (the nominal one when the cause is ``none``)."""
+        b = self.best
+        return b.candidate.model if b is not None and b.candidate is not None else self.ctx.nominal
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "cause": self.cause,
+            "axis": list(self.axis),
+            "params": _plain(self.params),
+            "nrmse_nominal": self.nrmse_nominal,
+            "nrmse_extended": self.nrmse_extended,
+            "gain": self.gain,
+            "holdout": {"from_s": self.holdout[0], "to_s": self.holdout[1]},
+            "ranked": [r.to_dict() for r in self.ranked],
+            "gain_min": GAIN_MIN,
+            "nominal": {"nrmse_holdout_per_axis": self.nominal_nrmse_per_axis,
+                        "modes": {a: {"freq_hz": f, "damping": z} for a, (f, z) in
+                                  zip(self.ctx.nominal.axes, self.ctx.nominal.modes, strict=True)},
+                        "coupling": {self.ctx.nominal.axes[i] + self.ctx.nominal.axes[j]: g
+                                     for (i, j), g in self.ctx.nominal.couplings.items()}},
+            "source": self.record.source,
+            "elapsed_s": self.elapsed_s,
+        }
+
+    def stage_config(self) -> dict[str, Any]:
+        """The stage YAML (dict) of the extended twin."""
+        return self.model.stage_dict(self.base)
+
+    def nominal_stage_config(self) -> dict[str, Any]:
+        return self.ctx.nominal.stage_dict(self.base)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return v
+
+
+def check_record(record: Record) -> None:
+    """Refuse records the analysis cannot answer honestly."""
+    dur = record.n * record.ts
+    if record.n < MIN_SAMPLES or dur < MIN_SECONDS:
+        raise DataError(f"record too short for a held-out comparison: {record.n} samples / {dur:.3g} s "
+                        f"(need >= {MIN_SAMPLES} samples and >= {MIN_SECONDS:g} s)", record.source)
+    dt = np.diff(record.t)
+    if (dt <= 0).any() or np.max(np.abs(dt - record.ts)) > 0.01 * record.ts:
+        raise DataError("time grid is not uniform (resample it first: --resample)", record.source)
+    for a in record.axes:
+        for kind, arr in (("u", record.u[a]), ("y", record.y[a])):
+            if not np.isfinite(arr).all():
+                raise DataError(f"axis {a}: {kind}_{a} has NaN/inf values (use --drop-nan)", record.source)
+        nf = int((1 - HOLDOUT_FRAC) * record.n)
+        if np.ptp(record.u[a][:nf]) == 0:
+            raise DataError(f"axis {a}: the input is constant over the fit part; nothing to identify", record.source)
+        if np.ptp(record.y[a]) == 0:
+            raise DataError(f"axis {a}: the measured position is constant", record.source)
+        if np.ptp(record.y[a][nf:]) == 0:
+            raise DataError(f"axis {a}: the measured position is constant over the held-out part", record.source)
+
+
+def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] = CAUSES,
+            holdout_frac: float = HOLDOUT_FRAC, progress: Callable[[str], None] | None = None) -> Analysis:
+    """The whole analysis of one record. ``config``: a StageConfig (the stage description) or None."""
+    t0 = time.perf_counter()
+    check_record(record)
+    base = base_config(record, config)
+    split = Split(record.n, int(round((1 - holdout_frac) * record.n)))
+    say = progress or (lambda s: None)
+    say(f"fitting the nominal twin on {split.n_fit * record.ts:.1f} s ({len(record.axes)} axes)")
+    nominal, sts = fit_nominal(record, base, split, progress=say)
+    ctx = Context(record.U(), record.Y(), record.ts, split, nominal, sts, base)
+    idx_all = list(range(nominal.n))
+    per_axis = {a: holdout_nrmse(ctx, ctx.Yh, [i]) for i, a in enumerate(nominal.axes)}
+    ranked: list[Ranked] = []
+    for cause in causes:
+        best: Ranked | None = None
+        for i, a in enumerate(nominal.axes):
+            say(f"extension {cause} on axis {a}")
+            cand = FITTERS[cause](ctx, i)
+            if cand is None:
+                continue
+            Yh = cand.model.simulate(ctx.U, cand.sts)
+            n_nom = per_axis[a]
+            n_ext = holdout_nrmse(ctx, Yh, [i])
+            gain = 1.0 - n_ext / n_nom if n_nom > 0 else 0.0
+            r = Ranked(cause, cand.axis, float(gain), cand.params, cand.evidence, float(n_nom), float(n_ext),
+                       bool(gain >= GAIN_MIN), cand)
+            if best is None or r.gain > best.gain:
+                best = r
+        if best is not None:
+            ranked.append(best)
+    ranked.sort(key=lambda r: -r.gain)
+    hold = (float(record.t[split.n_fit] - record.t[0]), float(record.t[-1] - record.t[0]))
+    if ranked and ranked[0].significant:
+        top = ranked[0]
+        res = Analysis(top.cause, top.axis, top.params, top.nrmse_nominal, top.nrmse_extended, top.gain, hold,
+                       ranked, ctx, record, base)
+    else:
+        n_nom = holdout_nrmse(ctx, ctx.Yh, idx_all)
+        res = Analysis("none", tuple(nominal.axes), {}, n_nom, n_nom, 0.0, hold, ranked, ctx, record, base)
+    res.nominal_nrmse_per_axis = per_axis
+    res.elapsed_s = time.perf_counter() - t0
+    say(f"done in {res.elapsed_s:.1f} s: {res.cause}")
+    return res
+
+
+def terminal_progress(stream=sys.stderr) -> Callable[[str], None] | None:
+    """A progress printer for a terminal (None when stderr is not a terminal)."""
+    if not getattr(stream, "isatty", lambda: False)():
+        return None
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        stream.write(f"\r\x1b[K[{time.perf_counter() - t0:5.1f} s] {msg}")
+        stream.flush()
+        if msg.startswith("done"):
+            stream.write("\n")
+
+    return say
+
+
+def nrmse_of(Y: np.ndarray, Yh: np.ndarray, rows: slice, idx: list[int]) -> float:
+    return nrmse(Y[rows][:, idx], Yh[rows][:, idx])

@@ -1,0 +1,513 @@
+"""Step 3: candidate extensions of the nominal twin, each a real model term with fitted parameters.
+
+Every extension is one of the simulated stage's effects (``effects.<name>`` in the stage YAML, same
+parameters, same formula, see ``sim/stage.py``), fitted on the fit part only, on one axis at a time:
+
+- ``delay``: integer input latency d; each d in 0..d_max re-identifies the axis's mPI on the shifted
+  operator states (a shift of rows, no new loop), the best fit-part output error wins;
+- ``saturation``: amplifier rails and slew limit, coordinate search (coarse grid of input quantiles,
+  then bisection refinement) with the mPI re-identified on the limited input for each candidate;
+- ``rate_dependence``: play thresholds scaled by 1 + k·ρ, ρ = low-passed |dv/dt|; grid over (k, τ);
+- ``resonance``: an extra 2nd-order mode; starts at the largest peaks of the residual spectrum,
+  output-error least squares of (f, ζ) together with the axis's structural mode;
+- ``drift``: rate·t + A·(1 − e^{−t/τ}); linear least squares for each τ of a grid, mPI re-identified on
+  the drift-free output, then refitted;
+- ``periodic_disturbance``: the most prominent narrow line of the residual periodogram (peak over the
+  local median), frequency refined by maximising the least-squares tone amplitude, amplitude and phase
+  by linear least squares;
+- ``cross_coupling``: Δy_i = c·p_j² (the other axis's simulated position), least squares, mPI
+  re-identified, refitted;
+- ``sensor_nonlinearity``: y = p + q2·p²/R + q3·p³/R², output-error least squares, mPI re-identified.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.signal import welch
+
+from pzctl.analysis.nominal import (
+    Split,
+    converge,
+    fit_axis_linear,
+    fit_output_params,
+    linear_target,
+    mode_prior,
+    nrmse,
+)
+from pzctl.analysis.twin import States, TwinModel, identify, input_chain, mpi_forward, rate_scale, shifted, states
+
+CAUSES = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling", "sensor_nonlinearity",
+          "periodic_disturbance", "saturation")
+
+
+@dataclass
+class Context:
+    """Everything the candidates share: data, split, the nominal twin and its signals."""
+
+    U: np.ndarray
+    Y: np.ndarray
+    ts: float
+    split: Split
+    nominal: TwinModel
+    sts: list[States]
+    base: dict[str, Any]
+    H: np.ndarray = field(init=False)
+    P: np.ndarray = field(init=False)
+    Yh: np.ndarray = field(init=False)
+    t: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.t = np.arange(self.U.shape[0]) * self.ts
+        self.H = self.nominal.hysteresis(self.sts)
+        self.P = self.nominal.linear(self.H)
+        self.Yh = self.nominal.output(self.P, self.t)
+
+    @property
+    def fit(self) -> slice:
+        return self.split.fit
+
+    @property
+    def search_rows(self) -> slice:
+        """Fit-part rows for the many identifications of a parameter search (every k-th sample)."""
+        return slice(0, self.split.n_fit, max(1, self.split.n_fit // 10000))
+
+    @property
+    def resid(self) -> np.ndarray:
+        return self.Y - self.Yh
+
+    def priors(self) -> list[tuple[float, float]]:
+        return [mode_prior(self.base, a, 1.0 / self.ts) for a in self.nominal.axes]
+
+    def fit_error(self, m: TwinModel, sts: list[States], i: int, upto: int | None = None) -> float:
+        """Output error (sum of squares) of axis i on the fit part."""
+        hi = self.split.n_fit if upto is None else upto
+        Yh = m.output(m.linear(m.hysteresis([s if s.x.size == hi else _cut(s, hi) for s in sts])), self.t[:hi])
+        return float(np.sum((self.Y[:hi, i] - Yh[:hi, i]) ** 2))
+
+
+def _cut(s: States, hi: int) -> States:
+    return States(s.x[:hi], s.ZH[:hi], s.ZK[:hi])
+
+
+@dataclass
+class Candidate:
+    cause: str
+    axis: tuple[str, ...]
+    params: dict[str, Any]
+    model: TwinModel
+    sts: list[States]
+    evidence: dict[str, Any]
+
+
+def _finish_mpi(ctx: Context, m: TwinModel, sts: list[States], i: int, passes: int = 4) -> TwinModel:
+    """Refit the extended model as the nominal one was: alternate axis i's mPI re-identification and its
+    dynamics/coupling fit to the fixpoint (so the extension is compared at equal effort)."""
+    from pzctl.analysis.nominal import reidentify
+
+    m = reidentify(m, sts, ctx.Y, ctx.fit, [i])
+    m, _ = converge(m, sts, ctx.Y, ctx.fit, ctx.priors(), max(1, ctx.split.n_fit // 8000), axes_idx=[i],
+                    max_passes=passes)
+    return m
+
+
+# ---- delay ------------------------------------------------------------------------------------------------
+
+
+def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
+    fs = 1.0 / ctx.ts
+    d_max = d_max or int(max(10, min(100, round(0.025 * fs))))
+    m0 = ctx.nominal
+    base_st = ctx.sts[i]
+    yt = ctx.Y[:, i] - (ctx.Yh[:, i] - ctx.H[:, i])
+    nf = ctx.split.n_fit
+    errs = {}
+    params = {}
+    for d in range(0, d_max + 1):
+        st = shifted(base_st, d)
+        p = identify(st, m0.grids[i], yt, ctx.search_rows)
+        if p is None:
+            continue
+        m = m0.copy()
+        m.params[i] = p
+        sts = list(ctx.sts)
+        sts[i] = st
+        errs[d] = ctx.fit_error(m, sts, i)
+        params[d] = p
+    d_best = min(errs, key=errs.get)
+    m = m0.copy()
+    m.params[i] = params[d_best]
+    m.effects["delay"] = {"samples": int(d_best), "output_samples": 0, "axes": [m0.axes[i]]}
+    sts = list(ctx.sts)
+    sts[i] = shifted(base_st, d_best)
+    m = _finish_mpi(ctx, m, sts, i)
+    ev = {"fit_sse_vs_delay": {int(k): round(v, 6) for k, v in errs.items()}, "best_delay_samples": int(d_best),
+          "sse_ratio_best_to_zero": errs[d_best] / max(errs.get(0, np.inf), 1e-300)}
+    del nf
+    return Candidate("delay", (m0.axes[i],), {"samples": int(d_best), "seconds": d_best * ctx.ts}, m, sts, ev)
+
+
+# ---- input-side searches (saturation, rate dependence) --------------------------------------------------
+
+
+def _eval_input(ctx: Context, m: TwinModel, i: int, scale_fn=None) -> tuple[float, list[States]]:
+    """Fit-part error of axis i after recomputing its states under m's input chain (fit part only)."""
+    nf = ctx.split.n_fit
+    amp = m.amplifier()
+    ue = input_chain(ctx.U[:nf], amp, ctx.ts, m.delays())
+    g = m.grids[i]
+    scale = scale_fn(ue[:, i] - g.x0) if scale_fn else None
+    st = states(ue[:, i], g, scale)
+    yt = ctx.Y[:nf, i] - (ctx.Yh[:nf, i] - ctx.H[:nf, i])
+    p = identify(st, g, yt, ctx.search_rows)
+    if p is None:
+        return np.inf, []
+    m.params[i] = p
+    sts = [_cut(s, nf) for s in ctx.sts]
+    sts[i] = st
+    return ctx.fit_error(m, sts, i), sts
+
+
+def _refine(f: Callable[[float], float], grid: list[float], log: bool = True, iters: int = 6) -> tuple[float, float]:
+    """Best of a grid, then golden-section refinement between its neighbours."""
+    vals = [f(x) for x in grid]
+    k = int(np.argmin(vals))
+    best_x, best_v = grid[k], vals[k]
+    a = grid[max(k - 1, 0)]
+    b = grid[min(k + 1, len(grid) - 1)]
+    if a == b:
+        return best_x, best_v
+    tr = (np.log, np.exp) if log and a > 0 and b > 0 else (lambda v: v, lambda v: v)
+    lo, hi = tr[0](a), tr[0](b)
+    gr = (math.sqrt(5) - 1) / 2
+    c, d = hi - gr * (hi - lo), lo + gr * (hi - lo)
+    fc, fd = f(tr[1](c)), f(tr[1](d))
+    for _ in range(iters):
+        if fc < fd:
+            hi, d, fd = d, c, fc
+            c = hi - gr * (hi - lo)
+            fc = f(tr[1](c))
+        else:
+            lo, c, fc = c, d, fd
+            d = lo + gr * (hi - lo)
+            fd = f(tr[1](d))
+    for x, v in ((tr[1](c), fc), (tr[1](d), fd)):
+        if v < best_v:
+            best_x, best_v = x, v
+    return float(best_x), float(best_v)
+
+
+def fit_saturation(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    amp = m0.amp
+    nf = ctx.split.n_fit
+    v = amp.gain[i] * ctx.U[:nf, i] + amp.offset[i]
+    lo0, hi0, sl0 = float(amp.lo[i]), float(amp.hi[i]), float(amp.slew[i])
+    vmin, vmax = float(max(v.min(), lo0)), float(min(v.max(), hi0))
+    span = max(vmax - vmin, 1e-9)
+    state = {"lo": lo0, "hi": hi0, "slew": sl0}
+
+    def err(**kw: float) -> float:
+        s = dict(state, **kw)
+        m = m0.copy()
+        m.effects["saturation"] = {"v_out_min": s["lo"], "v_out_max": s["hi"], "slew_v_per_s": s["slew"],
+                                   "axes": [m0.axes[i]]}
+        return _eval_input(ctx, m, i)[0]
+
+    e0 = err()
+    q = [1.0, 0.98, 0.95, 0.9, 0.85, 0.8, 0.7]
+    hi_grid = [vmin + f * span for f in q]
+    state["hi"], e_hi = _refine(lambda x: err(hi=x), hi_grid, log=False)
+    lo_grid = [vmax - f * span for f in q]
+    state["lo"], e_lo = _refine(lambda x: err(lo=x), lo_grid, log=False)
+    dv = np.abs(np.diff(v)) / ctx.ts
+    vmax_rate = float(min(np.max(dv) if dv.size else sl0, sl0))
+    sl_grid = [vmax_rate * f for f in (1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.005)]
+    state["slew"], e_sl = _refine(lambda x: err(slew=x), sl_grid, log=True)
+    # a rail at (or beyond) the recorded extreme, or a slew above the fastest command, changes nothing:
+    # write the amplifier's own value
+    if state["hi"] >= vmax - 1e-6 * span:
+        state["hi"] = hi0
+    if state["lo"] <= vmin + 1e-6 * span:
+        state["lo"] = lo0
+    if state["slew"] >= vmax_rate * 0.999:
+        state["slew"] = sl0
+    m = m0.copy()
+    m.effects["saturation"] = {"v_out_min": float(state["lo"]), "v_out_max": float(state["hi"]),
+                               "slew_v_per_s": float(state["slew"]), "axes": [m0.axes[i]]}
+    sts = list(ctx.sts)
+    sts[i] = m.mpi_states(ctx.U, only=i)[i]
+    m = _finish_mpi(ctx, m, sts, i)
+    vf = amp.gain[i] * ctx.U[:, i] + amp.offset[i]
+    ev = {"sse_nominal": e0, "sse_rails": min(e_hi, e_lo), "sse_slew": e_sl,
+          "share_above_rail": float(np.mean(vf > state["hi"])), "share_below_rail": float(np.mean(vf < state["lo"])),
+          "commanded_v_range": [float(vf.min()), float(vf.max())]}
+    prm = {k: v for k, v in m.effects["saturation"].items() if k != "axes"}
+    return Candidate("saturation", (m0.axes[i],), prm, m, sts, ev)
+
+
+def fit_rate(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    rd0 = ctx.base.get("effects", {}).get("rate_dependence", {}) or {}
+    ref = float(rd0.get("rate_ref_v_per_s", 200.0))
+    gain = float(m0.amp.gain[i])
+    nf = ctx.split.n_fit
+    x = input_chain(ctx.U[:nf], m0.amp, ctx.ts)[:, i] - m0.grids[i].x0
+    rho_scale = float(np.median(rate_scale(x, ctx.ts, gain, 1.0, 0.05) - 1.0)) or 1.0
+    best = (np.inf, 0.0, 0.05)
+    e0 = _eval_input(ctx, m0.copy(), i)[0]
+    for tau in (0.01, 0.05, 0.2):
+        def err(k: float, tau: float = tau) -> float:
+            m = m0.copy()
+            return _eval_input(ctx, m, i, lambda xx: rate_scale(xx, ctx.ts, gain, k, tau))[0]
+
+        grid = [f / rho_scale for f in (0.03, 0.1, 0.3, 1.0, 3.0)]
+        k, e = _refine(err, grid, log=True, iters=5)
+        if e < best[0]:
+            best = (e, k, tau)
+    e, k, tau = best
+    m = m0.copy()
+    m.effects["rate_dependence"] = {"coeff": float(k * ref), "rate_ref_v_per_s": ref, "tau_s": float(tau),
+                                    "axes": [m0.axes[i]]}
+    sts = list(ctx.sts)
+    sts[i] = m.mpi_states(ctx.U, only=i)[i]
+    m = _finish_mpi(ctx, m, sts, i)
+    ev = {"sse_nominal": e0, "sse_rate": e, "median_rate_v_per_s": rho_scale,
+          "threshold_scale_at_median_rate": 1.0 + k * rho_scale}
+    return Candidate("rate_dependence", (m0.axes[i],), {"coeff": float(k * ref), "rate_ref_v_per_s": ref,
+                                                        "tau_s": float(tau)}, m, sts, ev)
+
+
+# ---- output-side terms --------------------------------------------------------------------------------------
+
+
+def fit_drift(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    nf = ctx.split.n_fit
+    t = ctx.t
+    T = nf * ctx.ts
+    sts = list(ctx.sts)
+
+    def ls(resid: np.ndarray) -> tuple[float, float, float, float]:
+        best = None
+        for tau in np.geomspace(0.05 * T, 20 * T, 16):
+            A = np.column_stack([t[:nf], -np.expm1(-t[:nf] / tau), np.ones(nf)])
+            coef, *_ = np.linalg.lstsq(A, resid[:nf], rcond=None)
+            sse = float(np.sum((A @ coef - resid[:nf]) ** 2))
+            if best is None or sse < best[0]:
+                best = (sse, float(coef[0]), float(coef[1]), float(tau))
+        return best[1], best[2], best[3], best[0]
+
+    m = m0.copy()
+    sse0 = float(np.sum(ctx.resid[:nf, i] ** 2))
+    for _ in range(2):
+        m.effects.pop("drift", None)
+        Yh_nd = m.simulate(ctx.U, sts)
+        r = ctx.Y[:, i] - Yh_nd[:, i]
+        rate, amp_, tau, sse = ls(r)
+        m.effects["drift"] = {"rate_um_per_s": rate, "exp_amplitude_um": amp_, "tau_s": tau, "axes": [m0.axes[i]]}
+        # offset: the constant of the LS fit goes into the sensor offset
+        d = rate * t[:nf] + amp_ * -np.expm1(-t[:nf] / tau)
+        m.offset[i] += float(np.mean(r[:nf] - d))
+        m = _finish_mpi(ctx, m, sts, i)
+    e = m.effects["drift"]
+    ev = {"residual_slope_um_per_s": float(np.polyfit(t[:nf], ctx.resid[:nf, i], 1)[0]), "sse_nominal": sse0,
+          "sse_drift": sse, "drift_over_record_um": float(e["rate_um_per_s"] * t[-1]
+                                                          + e["exp_amplitude_um"] * -math.expm1(-t[-1] / e["tau_s"]))}
+    return Candidate("drift", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m, sts, ev)
+
+
+def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float) -> tuple[float, float]:
+    """Frequency of the most prominent narrow line (power over the running median of the spectrum)."""
+    n = r.size
+    w = np.hanning(n)
+    nfft = 1 << int(math.ceil(math.log2(4 * n)))
+    spec = np.abs(np.fft.rfft((r - r.mean()) * w, nfft)) ** 2
+    f = np.fft.rfftfreq(nfft, ts)
+    from scipy.ndimage import median_filter
+
+    width = max(int(2.0 / (f[1] - f[0])), 15)  # ≈ ±1 Hz of background
+    bg = median_filter(spec, size=width, mode="nearest") + 1e-300
+    ok = (f >= f_lo) & (f <= 0.49 / ts)
+    ratio = np.where(ok, spec / bg, 0.0)
+    k = int(np.argmax(ratio))
+    return float(f[k]), float(ratio[k])
+
+
+def _tone_ls(r: np.ndarray, t: np.ndarray, f: float) -> tuple[float, float, float]:
+    A = np.column_stack([np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t), np.ones_like(t)])
+    c, *_ = np.linalg.lstsq(A, r, rcond=None)
+    return float(math.hypot(c[0], c[1])), float(math.degrees(math.atan2(c[1], c[0]))), float(np.sum((A @ c - r) ** 2))
+
+
+def fit_periodic(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    nf = ctx.split.n_fit
+    t = ctx.t[:nf]
+    r = ctx.resid[:nf, i]
+    T = nf * ctx.ts
+    f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T))
+    df = 1.0 / T
+    f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
+                        log=False, iters=20)
+    amp_, ph, _ = _tone_ls(r, t, f_best)
+    m = m0.copy()
+    m.effects["periodic_disturbance"] = {"freq_hz": f_best, "amplitude_um": amp_, "phase_deg": ph % 360.0,
+                                         "axes": [m0.axes[i]]}
+    e = m.effects["periodic_disturbance"]
+    ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300))}
+    return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
+                     list(ctx.sts), ev)
+
+
+def _resid_psd_peaks(r: np.ndarray, ts: float, n_peaks: int = 3) -> list[tuple[float, float]]:
+    nper = int(min(r.size, max(256, 2 ** int(math.log2(max(r.size // 8, 256))))))
+    f, p = welch(r - r.mean(), fs=1.0 / ts, nperseg=nper)
+    from scipy.ndimage import median_filter
+
+    bg = median_filter(p, size=max(9, p.size // 20), mode="nearest") + 1e-300
+    ratio = p / bg
+    ok = (f >= 10.0) & (f <= 0.45 / ts)
+    order = np.argsort(-(np.where(ok, ratio * p, 0.0)))
+    peaks: list[tuple[float, float]] = []
+    for k in order:
+        if not ok[k]:
+            break
+        if all(abs(f[k] - q) > 0.15 * q for q, _ in peaks):
+            peaks.append((float(f[k]), float(ratio[k])))
+        if len(peaks) >= n_peaks:
+            break
+    return peaks
+
+
+def _arx_mode(y: np.ndarray, p: np.ndarray, ts: float) -> tuple[float, float] | None:
+    """A 2nd-order mode between the nominal prediction p and the measurement y by equation-error ARX
+    least squares (y = R·p with R a unit-DC-gain resonance): frequency and damping of its poles."""
+    A = np.column_stack([-y[1:-1], -y[:-2], p[2:], p[1:-1], p[:-2], np.ones(y.size - 2)])
+    c, *_ = np.linalg.lstsq(A, y[2:], rcond=None)
+    roots = np.roots([1.0, c[0], c[1]])
+    if np.all(np.abs(roots.imag) < 1e-12) or np.any(np.abs(roots) >= 1):
+        return None
+    z = roots[np.argmax(roots.imag)]
+    s = np.log(z) / ts
+    w = abs(s)
+    return float(w / (2 * np.pi)), float(-s.real / w)
+
+
+def fit_resonance(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    nf = ctx.split.n_fit
+    r = ctx.resid[ctx.fit, i]
+    peaks = _resid_psd_peaks(r, ctx.ts, n_peaks=2)
+    fs = 1.0 / ctx.ts
+    prior = ctx.priors()[i]
+    ax = m0.axes[i]
+    T = linear_target(m0, ctx.H, ctx.Y)[:, i]
+    arx = _arx_mode(T[:nf] - T[:nf].mean(), ctx.P[:nf, i] - ctx.P[:nf, i].mean(), ctx.ts)
+    starts = ([arx] if arx and 5.0 <= arx[0] <= 0.45 * fs else []) + [(f, 0.03) for f, _ in peaks]
+    decim = max(1, nf // 8000)
+    f_m, z_m = m0.modes[i]
+    mb = ((0.85 * f_m, 1.15 * f_m), (0.5 * z_m, 2 * z_m))
+    best = None
+    for f0, z0 in starts:
+        bounds = ((max(0.7 * f0, 5.0), min(1.3 * f0, 0.45 * fs)), (0.002, 0.5))
+        m, cost = fit_axis_linear(m0, i, ctx.H, T, ctx.fit, prior, resonance=(f0, min(max(z0, 0.003), 0.4)),
+                                  res_bounds=bounds, decim=decim, mode_bounds=mb)
+        if best is None or cost < best[1]:
+            best = (m, cost, f0)
+    m, _, f0 = best
+    sts = list(ctx.sts)
+    m = _finish_mpi(ctx, m, sts, i, passes=2)
+    e = m.effects["resonance"]
+    ev = {"arx_mode": None if arx is None else {"freq_hz": arx[0], "damping": arx[1]},
+          "residual_psd_peaks_hz": [round(p[0], 2) for p in peaks],
+          "peak_to_background": [round(p[1], 2) for p in peaks], "start_hz": f0}
+    return Candidate("resonance", (ax,), {"freq_hz": e["freq_hz"], "damping": e["damping"]}, m, sts, ev)
+
+
+def fit_cross_coupling(ctx: Context, i: int) -> Candidate | None:
+    m0 = ctx.nominal
+    if m0.n < 2:
+        return None
+    nf = ctx.split.n_fit
+    best = None
+    for j in range(m0.n):
+        if j == i:
+            continue
+        x = ctx.P[:nf, j] ** 2
+        A = np.column_stack([x, np.ones(nf)])
+        c, *_ = np.linalg.lstsq(A, ctx.resid[:nf, i], rcond=None)
+        sse = float(np.sum((A @ c - ctx.resid[:nf, i]) ** 2))
+        if best is None or sse < best[0]:
+            best = (sse, j, float(c[0]), float(c[1]))
+    _, j, c, off = best
+    key = m0.axes[i] + m0.axes[j]
+    c = float(np.clip(c, -0.01, 0.01))
+    m = m0.copy()
+    m.effects["cross_coupling"] = {"coefficients_per_um": {key: c}}
+    m.offset[i] += off
+    sts = list(ctx.sts)
+    m = _finish_mpi(ctx, m, sts, i)
+
+    def apply(mm: TwinModel, th: np.ndarray) -> TwinModel:
+        m2 = mm.copy()
+        m2.effects["cross_coupling"] = {"coefficients_per_um": {key: float(th[0])}}
+        return m2
+
+    m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, np.array([c]),
+                             (np.array([-0.01]), np.array([0.01])), axes_idx=[i])
+    c = m.effects["cross_coupling"]["coefficients_per_um"][key]
+    corr = float(np.corrcoef(ctx.P[:nf, j] ** 2, ctx.resid[:nf, i])[0, 1])
+    ev = {"from_axis": m0.axes[j], "corr_residual_vs_other_position_sq": corr}
+    return Candidate("cross_coupling", (m0.axes[i],), {"coefficients_per_um": {key: c}}, m, sts, ev)
+
+
+def fit_sensor_nonlinearity(ctx: Context, i: int) -> Candidate:
+    m0 = ctx.nominal
+    sn0 = ctx.base.get("effects", {}).get("sensor_nonlinearity", {}) or {}
+    R = float(sn0.get("range_um", 100.0))
+    ax = m0.axes[i]
+    sts = list(ctx.sts)
+
+    def apply(m: TwinModel, th: np.ndarray) -> TwinModel:
+        m2 = m.copy()
+        m2.effects["sensor_nonlinearity"] = {"quadratic": float(th[0]), "cubic": float(th[1]), "range_um": R,
+                                             "axes": [ax]}
+        return m2
+
+    m = m0
+    th = np.zeros(2)
+    for _ in range(2):
+        m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, th,
+                                 (np.array([-0.2, -0.2]), np.array([0.2, 0.2])), axes_idx=[i],
+                                 decim=max(1, ctx.split.n_fit // 8000))
+        e = m.effects["sensor_nonlinearity"]
+        th = np.array([e["quadratic"], e["cubic"]])
+        m = _finish_mpi(ctx, m, sts, i)
+    nf = ctx.split.n_fit
+    p = ctx.P[:nf, i]
+    ev = {"corr_residual_vs_p2": float(np.corrcoef(p**2, ctx.resid[:nf, i])[0, 1]),
+          "corr_residual_vs_p3": float(np.corrcoef(p**3, ctx.resid[:nf, i])[0, 1])}
+    e = m.effects["sensor_nonlinearity"]
+    return Candidate("sensor_nonlinearity", (ax,), {k: v for k, v in e.items() if k != "axes"}, m, sts, ev)
+
+
+FITTERS: dict[str, Callable[[Context, int], Candidate | None]] = {
+    "delay": fit_delay,
+    "rate_dependence": fit_rate,
+    "drift": fit_drift,
+    "resonance": fit_resonance,
+    "cross_coupling": fit_cross_coupling,
+    "sensor_nonlinearity": fit_sensor_nonlinearity,
+    "periodic_disturbance": fit_periodic,
+    "saturation": fit_saturation,
+}
+
+
+def holdout_nrmse(ctx: Context, Yh: np.ndarray, idx: list[int]) -> float:
+    h = ctx.split.hold
+    return nrmse(ctx.Y[h][:, idx], Yh[h][:, idx])

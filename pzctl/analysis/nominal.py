@@ -1,0 +1,373 @@
+"""Step 1: fit the nominal twin (per-axis mPI + structural modes + linear coupling) to the fit part.
+
+Order: (1) per-axis mPI by the identification core's QP (Kuhnen's error model, ``pzctl.ident``) on the
+amplifier-limited input; (2) structural mode of each axis (frequency within ±40 % of the stage
+description's, damping free) and the linear coupling gains g_ij, by output-error least squares on the
+simulated output; (3) the mPI is re-identified on the output with the fitted dynamics/coupling
+contribution removed, and (2) repeated. The sensor offset of each axis is the closed-form mean residual.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from pzctl.analysis.twin import Amplifier, States, TwinModel, identify, input_chain, make_grids, states
+from pzctl.data import Record
+from pzctl.errors import ConfigError, DataError
+
+
+def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """Pooled centred NRMSE over columns: sqrt(Σ e² / Σ (y − ȳ_col)²)."""
+    y = np.atleast_2d(np.asarray(y, dtype=float).T).T
+    y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float).T).T
+    yc = y - y.mean(axis=0)
+    return float(math.sqrt(np.sum((y - y_hat) ** 2) / max(np.sum(yc**2), 1e-300)))
+
+
+@dataclass(frozen=True)
+class Split:
+    """Fit part [0, n_fit) and held-out part [n_fit, n) of a record (samples)."""
+
+    n: int
+    n_fit: int
+
+    @property
+    def fit(self) -> slice:
+        return slice(0, self.n_fit)
+
+    @property
+    def hold(self) -> slice:
+        return slice(self.n_fit, self.n)
+
+
+def base_config(record: Record, config: Any | None) -> dict[str, Any]:
+    """The stage description the twin starts from, as a dict (``StageConfig.to_dict()`` form).
+
+    Without a stage file: one axis per record axis with a unity amplifier (u is then the actuator
+    voltage), rails wide outside the recorded input, no slew limit in practice, and a well damped
+    structural mode at a quarter of the sampling rate (capped at 1 kHz) as the starting point."""
+    if config is not None:
+        d = config.to_dict()
+        missing = [a for a in record.axes if a not in d["axes"]]
+        if missing:
+            raise ConfigError("axes", list(d["axes"]), f"the record's axes {list(record.axes)} (missing {missing})")
+        d["axes"] = {a: d["axes"][a] for a in record.axes}
+        d["coupling"]["gains"] = {k: v for k, v in d["coupling"]["gains"].items()
+                                  if k[0] in record.axes and k[1] in record.axes}
+        return d
+    fs = 1.0 / record.ts
+    axes = {}
+    for a in record.axes:
+        u, y = record.u[a], record.y[a]
+        lo, hi = float(u.min()), float(u.max())
+        m = max(hi - lo, 1e-6)
+        slope = float(np.polyfit(u, y, 1)[0]) if np.ptp(u) > 0 else 1.0
+        axes[a] = {
+            "sensitivity_um_per_v": abs(slope) or 1.0,
+            "amplifier": {"gain_v_per_v": 1.0, "offset_v": 0.0, "v_in_min": lo - m, "v_in_max": hi + m,
+                          "v_out_min": lo - 10 * m, "v_out_max": hi + 10 * m, "slew_v_per_s": 1e3 * m * fs,
+                          "u_center_v": 0.5 * (lo + hi)},
+            "dynamics": {"freq_hz": min(0.25 * fs, 1000.0), "damping": 0.7},
+        }
+    return {"stage": {"name": "analysis-twin", "sample_rate_hz": fs}, "axes": axes,
+            "coupling": {"gains": {}, "zero_hz": 40.0, "pole_hz": 160.0}, "effects": {}}
+
+
+def amplifier_from(base: dict[str, Any], axes: Sequence[str]) -> Amplifier:
+    def col(key: str, default: float) -> np.ndarray:
+        return np.array([float(base["axes"][a].get("amplifier", {}).get(key, default)) for a in axes])
+
+    return Amplifier(col("gain_v_per_v", 15.0), col("offset_v", 0.0), col("v_out_min", -20.0),
+                     col("v_out_max", 150.0), col("slew_v_per_s", 5e4), col("u_center_v", 5.0))
+
+
+def mode_prior(base: dict[str, Any], a: str, fs: float) -> tuple[float, float]:
+    dyn = base["axes"][a].get("dynamics", {})
+    return float(dyn.get("freq_hz", 330.0)), float(dyn.get("damping", 0.05))
+
+
+def fit_output_params(
+    model: TwinModel,
+    H: np.ndarray,
+    Y: np.ndarray,
+    rows: slice,
+    apply: Callable[[TwinModel, np.ndarray], TwinModel],
+    theta0: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    axes_idx: Sequence[int] | None = None,
+    fit_offset: bool = True,
+    decim: int = 1,
+) -> tuple[TwinModel, float]:
+    """Output-error least squares of parameters θ that act after the mPI (linear part, output terms).
+
+    ``apply(model, θ)`` returns the model with θ in place; residuals are on ``rows`` of the axes
+    ``axes_idx`` (all by default), each axis scaled by its std; the sensor offset of each axis is the
+    mean residual (closed form) when ``fit_offset``. Returns (fitted model, cost)."""
+    idx = list(range(model.n)) if axes_idx is None else list(axes_idx)
+    t = np.arange(H.shape[0]) * model.ts
+    hi = rows.stop
+    Hs, ts_ = H[:hi], t[:hi]
+    scale = np.std(Y[rows][:, idx], axis=0) + 1e-12
+
+    def out(theta: np.ndarray) -> tuple[TwinModel, np.ndarray]:
+        m = apply(model, theta)
+        m.offset = np.array(m.offset, dtype=float)
+        Yh = m.output(m.linear(Hs), ts_)[rows]
+        if fit_offset:
+            corr = np.mean(Y[rows] - Yh, axis=0)
+            m.offset = m.offset + np.where(np.isin(np.arange(m.n), idx), corr, 0.0)
+            Yh = Yh + np.where(np.isin(np.arange(m.n), idx), corr, 0.0)
+        return m, Yh
+
+    def resid(theta: np.ndarray) -> np.ndarray:
+        _, Yh = out(theta)
+        r = (Y[rows] - Yh)[::decim, idx] / scale
+        return r.ravel()
+
+    theta0 = np.clip(theta0, bounds[0], bounds[1])
+    if theta0.size:
+        sol = least_squares(resid, theta0, bounds=bounds, x_scale="jac", max_nfev=60 * theta0.size,
+                            xtol=1e-10, ftol=1e-10)
+        theta = sol.x
+    else:
+        theta = theta0
+    m, Yh = out(theta)
+    return m, float(np.sum(((Y[rows] - Yh)[:, idx] / scale) ** 2))
+
+
+def fit_axis_linear(
+    model: TwinModel, i: int, H: np.ndarray, target: np.ndarray, rows: slice, prior: tuple[float, float],
+    resonance: tuple[float, float] | None = None, res_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    decim: int = 1, mode_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+) -> tuple[TwinModel, float]:
+    """Axis i's structural mode (and an extra resonance, if given) by output-error least squares; the
+    coupling gains onto axis i and a constant are linear given the modes and solved in closed form
+    inside. ``target`` = what the linear part must produce on axis i (output terms removed)."""
+    from scipy.signal import lfilter
+
+    from pzctl.analysis.twin import lead_lag_filter, mode_filter, resonance_filter
+
+    fs = 1.0 / model.ts
+    n = model.n
+    hi = rows.stop
+    others = [j for j in range(n) if j != i]
+    bl, al = lead_lag_filter(model.zero_hz, model.pole_hz, model.ts)
+    LH = {j: lfilter(bl, al, H[:hi, j]) for j in others}
+    tg = target[rows][::decim]
+
+    def cols(th: np.ndarray) -> np.ndarray:
+        b, a = mode_filter(th[0], th[1], model.ts)
+        sig = [H[:hi, i]] + [LH[j] for j in others]
+        out = [lfilter(b, a, x) for x in sig]
+        if resonance is not None:
+            br, ar = resonance_filter(th[2], th[3], model.ts)
+            out = [lfilter(br, ar, x) for x in out]
+        return np.column_stack([o[rows][::decim] for o in out] + [np.ones(tg.size)])
+
+    def solve(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        C = cols(th)
+        # own path has gain 1 (the mPI carries the gain): LS for the coupling gains and the constant only
+        rhs = tg - C[:, 0]
+        coef, *_ = np.linalg.lstsq(C[:, 1:], rhs, rcond=None)
+        coef[:-1] = np.clip(coef[:-1], -0.5, 0.5)
+        return coef, rhs - C[:, 1:] @ coef
+
+    f_lo, f_hi = max(0.6 * prior[0], 1e-3), max(min(1.4 * prior[0], 0.45 * fs), max(0.6 * prior[0], 1e-3) * 1.001)
+    lo = [f_lo, 0.003]
+    up = [f_hi, 3.0]
+    if mode_bounds is not None:
+        lo = [max(lo[0], mode_bounds[0][0]), max(lo[1], mode_bounds[1][0])]
+        up = [max(min(up[0], mode_bounds[0][1]), lo[0] * 1.0001), max(min(up[1], mode_bounds[1][1]), lo[1] * 1.0001)]
+    th0 = [model.modes[i][0], model.modes[i][1]]
+    if resonance is not None:
+        (r_lo, r_hi), (z_lo, z_hi) = res_bounds or ((1.0, 0.45 * fs), (0.002, 0.5))
+        lo += [r_lo, z_lo]
+        up += [r_hi, z_hi]
+        th0 += list(resonance)
+    lo_a, up_a = np.array(lo), np.array(up)
+    th0_a = np.clip(np.array(th0), lo_a, up_a)
+    scale = float(np.std(tg)) + 1e-12
+    sol = least_squares(lambda th: solve(th)[1] / scale, th0_a, bounds=(lo_a, up_a), x_scale="jac",
+                        max_nfev=40 * th0_a.size, xtol=1e-8, ftol=1e-10)
+    coef, r = solve(sol.x)
+    m = model.copy()
+    modes = list(m.modes)
+    modes[i] = (float(sol.x[0]), float(sol.x[1]))
+    m.modes = modes
+    for k, j in enumerate(others):
+        m.couplings[(i, j)] = float(coef[k])
+    m.offset[i] += float(coef[-1])
+    if resonance is not None:
+        m.effects["resonance"] = {"freq_hz": float(sol.x[2]), "damping": float(sol.x[3]), "axes": [m.axes[i]]}
+    return m, float(np.sum(r**2))
+
+
+def linear_target(model: TwinModel, H: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """What the linear part should output: y minus the output-side terms (first order) and the offset."""
+    t = np.arange(H.shape[0]) * model.ts
+    P = model.linear(H)
+    return Y - (model.output(P, t) - P)
+
+
+def fit_linear(model: TwinModel, H: np.ndarray, Y: np.ndarray, rows: slice,
+               priors: Sequence[tuple[float, float]], decim: int = 1,
+               axes_idx: Sequence[int] | None = None) -> TwinModel:
+    """Structural mode per axis (f within ±40 % of the prior, below 0.45·fs) and coupling gains."""
+    T = linear_target(model, H, Y)
+    m = model
+    for i in (range(model.n) if axes_idx is None else axes_idx):
+        res = None
+        e = m.effects.get("resonance")
+        if e and m.axes[i] in e.get("axes", ()):
+            res = (e["freq_hz"], e["damping"])
+        mb = None
+        if res:
+            f, z = m.modes[i]
+            mb = ((0.85 * f, 1.15 * f), (0.5 * z, 2 * z))
+        m, _ = fit_axis_linear(m, i, H, T[:, i], rows, priors[i], resonance=res,
+                               res_bounds=((0.9 * res[0], 1.1 * res[0]), (0.5 * res[1], 2 * res[1])) if res else None,
+                               decim=decim, mode_bounds=mb)
+    return m
+
+
+def reidentify(model: TwinModel, sts: Sequence[States], Y: np.ndarray, rows: slice,
+               axes_idx: Sequence[int] | None = None,
+               target: Callable[[np.ndarray], np.ndarray] | None = None) -> TwinModel:
+    """Re-identify the mPI of the given axes on the output with everything the twin adds after the mPI
+    (dynamics, coupling, output terms, offset) taken out: y_target = y − (ŷ − h) (first-order)."""
+    idx = list(range(model.n)) if axes_idx is None else list(axes_idx)
+    H = model.hysteresis(list(sts))
+    t = np.arange(Y.shape[0]) * model.ts
+    Yh = model.output(model.linear(H), t)
+    Yt = Y if target is None else target(Y)
+    m = model.copy()
+    for i in idx:
+        yt = Yt[:, i] - (Yh[:, i] - H[:, i])
+        p = identify(sts[i], m.grids[i], yt, rows)
+        if p is not None:
+            m.params[i] = p
+    return m
+
+
+def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=None) -> tuple[TwinModel, list[States]]:
+    axes = record.axes
+    ts = record.ts
+    U, Y = record.U(), record.Y()
+    amp = amplifier_from(base, axes)
+    fs = 1.0 / ts
+    ue = input_chain(U, amp, ts)
+    rows = split.fit
+    # first pass: leave the samples right after input jumps out of the mPI fit (the structural mode
+    # rings there; the second pass identifies on the output with the fitted dynamics removed)
+    quiet = []
+    for i in range(len(axes)):
+        f0, z0 = mode_prior(base, axes[i], fs)
+        w = int(min(max(3.0 / (2 * math.pi * f0 * max(z0, 0.01)) / ts, 1), 0.05 * split.n_fit))
+        du = np.abs(np.diff(ue[: split.n_fit, i], prepend=ue[0, i]))
+        jump = du > 0.02 * max(np.ptp(ue[: split.n_fit, i]), 1e-12)
+        bad = np.convolve(jump.astype(float), np.ones(w + 1))[: split.n_fit] > 0
+        keep = np.flatnonzero(~bad)
+        quiet.append(keep if keep.size > 0.4 * split.n_fit else np.arange(split.n_fit))
+    grids, params, sts, y_ref = [], [], [], []
+    for i, a in enumerate(axes):
+        yf = Y[rows, i]
+        yr = 0.5 * (float(yf.min()) + float(yf.max()))
+        y_ref.append(yr)
+        g = make_grids(ue[rows, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts)
+        st = states(ue[:, i], g)
+        p = identify(st, g, Y[:, i] - yr, quiet[i])
+        if p is None:
+            raise DataError(f"axis {a}: the mPI identification failed on the fit part (input too poor?)",
+                            record.source)
+        grids.append(g)
+        params.append(p)
+        sts.append(st)
+        if progress:
+            progress(f"nominal: mPI of axis {a} identified")
+    priors = [mode_prior(base, a, fs) for a in axes]
+    gains = base.get("coupling", {}).get("gains", {}) or {}
+    cpl = {}
+    for i, a in enumerate(axes):
+        for j, b in enumerate(axes):
+            if i != j:
+                cpl[(i, j)] = float(gains.get(a + b, 0.0))
+    cfg_c = base.get("coupling", {})
+    model = TwinModel(axes, ts, amp, grids, params,
+                      [(min(f, 0.45 * fs), z) for f, z in priors], cpl,
+                      float(cfg_c.get("zero_hz", 40.0)), float(cfg_c.get("pole_hz", 160.0)),
+                      np.array(y_ref))
+    decim = max(1, split.n_fit // 8000)
+    model, _ = converge(model, sts, Y, rows, priors, decim, progress=progress)
+    return model, sts
+
+
+def fit_sse(model: TwinModel, sts: Sequence[States], Y: np.ndarray, rows: slice) -> np.ndarray:
+    """Per-axis fit-part output error (sum of squares, each axis scaled by its std)."""
+    t = np.arange(rows.stop) * model.ts
+    Yh = model.output(model.linear(model.hysteresis([_cut(s, rows.stop) for s in sts])), t)
+    scale = np.std(Y[rows], axis=0) + 1e-12
+    return np.sum(((Y[rows] - Yh[rows]) / scale) ** 2, axis=0)
+
+
+def _cut(s: States, hi: int) -> States:
+    return States(s.x[:hi], s.ZH[:hi], s.ZK[:hi])
+
+
+def converge(model: TwinModel, sts: Sequence[States], Y: np.ndarray, rows: slice,
+             priors: Sequence[tuple[float, float]], decim: int, axes_idx: Sequence[int] | None = None,
+             max_passes: int = 8, rtol: float = 0.002, progress=None) -> tuple[TwinModel, float]:
+    """Alternate linear-part fit and mPI re-identification, per axis, until each axis's fit-part error
+    stops falling (relative change < rtol), keeping each axis's best pass.
+
+    The nominal twin is run to this fixpoint, so an extension cannot gain merely by refitting."""
+    active = list(range(model.n)) if axes_idx is None else list(axes_idx)
+    m = model
+    best_sse = np.full(model.n, np.inf)
+    best_m = model
+    for it in range(max_passes):
+        m = fit_linear(m, m.hysteresis(list(sts)), Y, rows, priors, decim=decim, axes_idx=active)
+        sse = fit_sse(m, sts, Y, rows)
+        still = []
+        for i in active:
+            if sse[i] < best_sse[i]:
+                improved = sse[i] < best_sse[i] * (1 - rtol)
+                best_sse[i] = sse[i]
+                best_m = _take_axis(best_m, m, i)
+                if improved:
+                    still.append(i)
+        if progress:
+            progress(f"nominal: pass {it + 1}, fit-part error {np.round(sse, 4).tolist()}")
+        if not still:
+            break
+        active = still
+        m = reidentify(_merge_axes(m, best_m, active), sts, Y, rows, active)
+    return best_m, float(np.sum(best_sse[np.isfinite(best_sse)]))
+
+
+def _take_axis(dst: TwinModel, src: TwinModel, i: int) -> TwinModel:
+    """dst with axis i's identified parts (mPI, mode, couplings onto i, offset, effects) from src."""
+    m = dst.copy()
+    m.params[i] = src.params[i]
+    modes = list(m.modes)
+    modes[i] = src.modes[i]
+    m.modes = modes
+    for (a, b), g in src.couplings.items():
+        if a == i:
+            m.couplings[(a, b)] = g
+    m.offset[i] = src.offset[i]
+    m.effects = {k: dict(v) for k, v in src.effects.items()}
+    return m
+
+
+def _merge_axes(m: TwinModel, best: TwinModel, active: Sequence[int]) -> TwinModel:
+    """Continue from the current model on the active axes and from the best one elsewhere."""
+    out = best.copy()
+    for i in active:
+        out = _take_axis(out, m, i)
+    return out

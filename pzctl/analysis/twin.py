@@ -1,0 +1,457 @@
+"""The identifiable digital twin and its extensions, simulated exactly as the simulated stage runs them.
+
+The twin is what ``pzctl.sim.stage`` runs with ``hysteresis.kind: twin`` (see ``sim/stage.py``)::
+
+    u ─(input delay)─► amplifier v = clip(g·u + off, rails), slew limited ─► u_eff = (v − off)/g
+      ─► per-axis mPI  h_i = S[H[x] + K[x] + offset],  x = u_eff − x0        (rate dependence: scaled r_h)
+      ─► coupling  e_i = h_i + Σ_j g_ij F(s) h_j ─► structural mode ─► (extra resonance) = p
+      ─► + c_ij p_j² + drift(t) ─► sensor nonlinearity ─► + offset + tone = y
+
+Every block here is the stage's block: the linear part *is* ``pzctl.sim.linear.LinearPart`` (same
+discretisations, same state), the output terms are the stage's formulas. So a fitted twin written as a
+stage YAML (:meth:`TwinModel.stage_dict`) and run by the stage reproduces :meth:`TwinModel.simulate`
+(noise and quantisation off), which is what the ``--write-config`` closure test checks.
+
+The mPI part is evaluated from its operator states (plays ``ZH``, creep ``ZK`` of the input), computed
+once per input signal and reused by the regressor (identification) and the forward model, so refits
+that only change the output side cost no Python loop over samples.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from scipy.signal import lfilter
+
+from pzctl.ident.database import Database
+from pzctl.ident.grids import Grids, grids_from_stroke
+from pzctl.ident.qp import IdentQP, QPSettings
+from pzctl.mpi.operators import creep_bank, superposition, superposition_elements
+from pzctl.mpi.params import AxisParams
+
+# ---- amplifier ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Amplifier:
+    """Per-axis amplifier arrays (n,): gain [V/V], offset [V], rails [V], slew [V/s], input centre [V]."""
+
+    gain: np.ndarray
+    offset: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    slew: np.ndarray
+    u_center: np.ndarray
+
+    def narrowed(self, i: int, lo: float, hi: float, slew: float) -> Amplifier:
+        """The amplifier with axis i's rails and slew tightened as the stage's saturation effect does."""
+        a = {k: np.array(getattr(self, k), dtype=float) for k in ("gain", "offset", "lo", "hi", "slew", "u_center")}
+        a["lo"][i] = max(a["lo"][i], lo)
+        a["hi"][i] = min(a["hi"][i], hi)
+        a["slew"][i] = min(a["slew"][i], slew)
+        return Amplifier(**a)
+
+
+def slew_limit(v: np.ndarray, rs: float, v_prev: float) -> np.ndarray:
+    """v(k) = clip(v_cmd(k), v(k−1) − rs, v(k−1) + rs): vectorised where the limit is inactive."""
+    out = v.copy()
+    n = v.size
+    prev = v_prev
+    k = 0
+    while k < n:
+        d = np.abs(np.diff(np.concatenate(([prev], out[k:]))))
+        bad = np.flatnonzero(d > rs * (1 + 1e-12))
+        if bad.size == 0:
+            break
+        k += int(bad[0])
+        prev = out[k - 1] if k > 0 else v_prev
+        while k < n:
+            vk = min(max(v[k], prev - rs), prev + rs)
+            out[k] = vk
+            prev = vk
+            k += 1
+            if vk == v[k - 1]:
+                break
+        if k < n:
+            prev = out[k - 1]
+    return out
+
+
+def input_chain(U: np.ndarray, amp: Amplifier, ts: float, delay: np.ndarray | None = None) -> np.ndarray:
+    """Inputs U (N, n) [V] → what the twin's mPI sees, u_eff = (v − off)/g (N, n), as the stage computes it."""
+    U = np.asarray(U, dtype=float)
+    n_s, n = U.shape
+    out = np.empty_like(U)
+    for i in range(n):
+        u = U[:, i]
+        d = 0 if delay is None else int(delay[i])
+        if d > 0:
+            u = np.concatenate((np.full(min(d, n_s), amp.u_center[i]), u[: max(n_s - d, 0)]))
+        v = np.clip(amp.gain[i] * u + amp.offset[i], amp.lo[i], amp.hi[i])
+        vc = float(np.clip(amp.gain[i] * amp.u_center[i] + amp.offset[i], amp.lo[i], amp.hi[i]))
+        v = slew_limit(v, float(amp.slew[i] * ts), vc)
+        out[:, i] = (v - amp.offset[i]) / amp.gain[i]
+    return out
+
+
+# ---- mPI from operator states -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class States:
+    """Operator states of one axis's input: plays ZH (N, n_h), creep ZK (N, n_c), and the centred input x."""
+
+    x: np.ndarray
+    ZH: np.ndarray
+    ZK: np.ndarray
+
+
+def rate_scale(x: np.ndarray, ts: float, gain: float, k_per_v_s: float, tau_s: float) -> np.ndarray:
+    """The stage's rate-dependence threshold multiplier 1 + k·ρ, ρ = low-pass(|dv/dt|) [V/s], v = gain·x."""
+    a = math.exp(-ts / tau_s)
+    b = -math.expm1(-ts / tau_s)
+    dx = np.abs(np.diff(np.concatenate(([0.0], x)))) * (abs(gain) * b / ts)
+    rho = lfilter([1.0], [1.0, -a], dx)
+    return 1.0 + k_per_v_s * rho
+
+
+def clamp_scan(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Z[k] = clip(Z[k−1], lo[k], hi[k]) from Z[−1] = 0 for (N, m) bounds, in O(√N) Python steps.
+
+    Clamps compose into clamps, so each block of b samples reduces to one clamp; the block start
+    states are chained, then all blocks are replayed side by side (the same min/max selections as the
+    sample loop, hence the same numbers; the idea of ``pzctl.sim.hysteresis.clamp_scan``)."""
+    n, m = lo.shape
+    if n == 0:
+        return np.empty((0, m))
+    b = max(1, int(math.sqrt(n / 2.0)))
+    nb = -(-n // b)
+    pad = nb * b - n
+    if pad:
+        lo = np.concatenate((lo, np.full((pad, m), -np.inf)))
+        hi = np.concatenate((hi, np.full((pad, m), np.inf)))
+    lo3 = lo.reshape(nb, b, m)
+    hi3 = hi.reshape(nb, b, m)
+    cl = np.full((nb, m), -np.inf)
+    ch = np.full((nb, m), np.inf)
+    for j in range(b):
+        np.minimum(np.maximum(cl, lo3[:, j], out=cl), hi3[:, j], out=cl)
+        np.minimum(np.maximum(ch, lo3[:, j], out=ch), hi3[:, j], out=ch)
+    starts = np.empty((nb, m))
+    z = np.zeros(m)
+    for i in range(nb):
+        starts[i] = z
+        z = np.minimum(np.maximum(z, cl[i]), ch[i])
+    out = np.empty((nb, b, m))
+    z = starts
+    for j in range(b):
+        np.minimum(np.maximum(z, lo3[:, j], out=z), hi3[:, j], out=z)
+        out[:, j] = z
+    return out.reshape(nb * b, m)[:n]
+
+
+def play_bank_fast(x: np.ndarray, r: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """Plays with thresholds r (scaled by scale(k) at sample k, if given) from zero states: (N, n)."""
+    rs = r[None, :] if scale is None else scale[:, None] * r[None, :]
+    return clamp_scan(x[:, None] - rs, x[:, None] + rs)
+
+
+def states(u_eff: np.ndarray, g: Grids, scale: np.ndarray | None = None) -> States:
+    x = np.asarray(u_eff, dtype=float) - g.x0
+    zh = play_bank_fast(x, g.r_h, scale)
+    if g.n_c:
+        zk = creep_bank(x, g.r_k, g.lam, g.ts).reshape(x.size, -1)
+    else:
+        zk = np.zeros((x.size, 0))
+    return States(x, zh, zk)
+
+
+def shifted(st: States, d: int) -> States:
+    """States of the input delayed by d samples (filled with the centre, x = 0, where plays stay at 0)."""
+    if d <= 0:
+        return st
+    n = st.x.size
+
+    def sh(a: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(a)
+        out[d:] = a[: n - d]
+        return out
+
+    return States(sh(st.x), sh(st.ZH), sh(st.ZK))
+
+
+def mpi_forward(st: States, p: AxisParams) -> np.ndarray:
+    v = st.ZH @ p.w_h + (st.ZK @ p.w_k.ravel() if st.ZK.shape[1] else 0.0) + p.offset
+    return superposition(v, p.r_s, p.w_s)
+
+
+#: lower bound of the inverse superposition's partial slopes, relative to (input range / output range):
+#: keeps the forward S's slope within ≈ 5× the average gain, so one badly excited threshold (a transient,
+#: a short record) cannot give an almost vertical output curve
+EPS_SUP = 0.2
+
+
+def identify(st: States, g: Grids, y: np.ndarray, rows: slice | np.ndarray) -> AxisParams | None:
+    """Kuhnen's error model on samples ``rows``: S⁻¹[y] = H[x] + K[x] + offset (y already centred)."""
+    zh, zk, x = st.ZH[rows], st.ZK[rows], st.x[rows]
+    phi = np.empty((x.size, g.n_params))
+    b = g.blocks()
+    phi[:, b["play"]] = zh[:, 1:]
+    phi[:, b["sup"]] = -superposition_elements(y[rows], g.r_s_inv)
+    phi[:, b["creep"]] = zk
+    phi[:, b["offset"]] = 1.0
+    db = Database.from_regressor(phi, x)
+    eps_scale = (g.r_h[-1] if g.n_h > 1 else 1.0) / max(float(np.abs(g.r_s_inv).max()), 1e-12)
+    res = IdentQP(g, QPSettings(eps_sup=EPS_SUP, ridge=1e-9), eps_scale=eps_scale).solve(db)
+    return res.params if res.ok else None
+
+
+def make_grids(x: np.ndarray, y: np.ndarray, ts: float, x0: float, duration: float) -> Grids:
+    """Threshold grids from the fit part's input and (centred) output ranges."""
+    half = max(float(np.max(np.abs(x - x0))), 1e-9) * 1.001
+    ylo, yhi = float(np.min(y)), float(np.max(y))
+    span = max(yhi - ylo, 1e-9)
+    taus = [t for t in (0.01, 0.1, 1.0, 10.0) if t <= 2 * duration and t >= 2 * ts]
+    return grids_from_stroke(
+        half, min(ylo, -0.05 * span) * 1.001, max(yhi, 0.05 * span) * 1.001, ts, x0=x0,
+        n_play=12, n_sup_pos=3, n_sup_neg=3, creep_r_frac=(0.0,) if taus else (), creep_taus=taus,
+    )
+
+
+# ---- the stage's linear elements, discretised in closed form ---------------------------------------------
+#
+# Same transfer functions as ``pzctl.sim.linear`` (ZOH structural mode advanced one sample with unit DC
+# gain; Tustin pre-warped resonance; Tustin lead-lag), computed without ``cont2discrete`` (≈ 15 ms a
+# call) because the fits evaluate them thousands of times. Equal to the stage's to rounding (tested).
+
+
+def _step2(t: float, w: float, z: float) -> float:
+    """Unit-step response of ω²/(s² + 2ζωs + ω²) at time t."""
+    if abs(z - 1.0) < 1e-6:
+        return 1.0 - math.exp(-w * t) * (1.0 + w * t)
+    if z < 1.0:
+        sg, wd = z * w, w * math.sqrt(1.0 - z * z)
+        return 1.0 - math.exp(-sg * t) * (math.cos(wd * t) + sg / wd * math.sin(wd * t))
+    q = w * math.sqrt(z * z - 1.0)
+    p1, p2 = -z * w + q, -z * w - q
+    return 1.0 + (p2 * math.exp(p1 * t) - p1 * math.exp(p2 * t)) / (p1 - p2)
+
+
+def mode_filter(freq_hz: float, damping: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """ZOH ω²/(s² + 2ζωs + ω²) advanced one sample, unit DC gain (``pzctl.sim.linear.structural_mode``),
+    from the step response: b1 = s(T), b2 = s(2T) + a1·s(T) − b1."""
+    w = 2 * math.pi * freq_hz
+    z = damping
+    if z < 1.0:
+        sg, wd = z * w, w * math.sqrt(1.0 - z * z)
+        a1, a2 = -2.0 * math.exp(-sg * ts) * math.cos(wd * ts), math.exp(-2.0 * sg * ts)
+    else:
+        q = w * math.sqrt(max(z * z - 1.0, 0.0))
+        e1, e2 = math.exp((-z * w + q) * ts), math.exp((-z * w - q) * ts)
+        a1, a2 = -(e1 + e2), e1 * e2
+    y1, y2 = _step2(ts, w, z), _step2(2 * ts, w, z)
+    b1 = y1
+    b2 = y2 + a1 * y1 - b1
+    a = np.array([1.0, a1, a2])
+    b = np.array([b1, b2, 0.0])
+    b *= a.sum() / b.sum()
+    return b, a
+
+
+def resonance_filter(freq_hz: float, damping: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    w = 2 * math.pi * freq_hz
+    ww = 2.0 / ts * math.tan(w * ts / 2.0)
+    K = 2.0 / ts
+    den = np.array([K * K + 2 * damping * ww * K + ww * ww, -2 * K * K + 2 * ww * ww,
+                    K * K - 2 * damping * ww * K + ww * ww])
+    num = ww * ww * np.array([1.0, 2.0, 1.0])
+    return num / den[0], den / den[0]
+
+
+_LL_CACHE: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def lead_lag_filter(zero_hz: float, pole_hz: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    key = (zero_hz, pole_hz, ts)
+    if key not in _LL_CACHE:
+        wz, wp = 2 * math.pi * zero_hz, 2 * math.pi * pole_hz
+        K = 2.0 / ts
+        num = np.array([K / wz + 1.0, 1.0 - K / wz])
+        den = np.array([K / wp + 1.0, 1.0 - K / wp])
+        _LL_CACHE[key] = (num / den[0], den / den[0])
+    return _LL_CACHE[key]
+
+
+# ---- the twin -------------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class TwinModel:
+    """Nominal twin plus any extension terms, in the stage's parameterisation.
+
+    ``effects`` holds the extension in the stage YAML's own terms (``effects.<name>``), so it can be
+    written out unchanged; ``simulate`` interprets exactly those keys.
+    """
+
+    axes: tuple[str, ...]
+    ts: float
+    amp: Amplifier
+    grids: list[Grids]
+    params: list[AxisParams]
+    modes: list[tuple[float, float]]  # per axis (freq_hz, damping)
+    couplings: dict[tuple[int, int], float]  # (onto i, from j) -> gain
+    zero_hz: float
+    pole_hz: float
+    offset: np.ndarray  # sensor offset per axis [µm]
+    effects: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.axes)
+
+    def copy(self, **kw: Any) -> TwinModel:
+        m = replace(self, grids=list(self.grids), params=list(self.params), modes=list(self.modes),
+                    couplings=dict(self.couplings), offset=np.array(self.offset, dtype=float),
+                    effects=copy.deepcopy(self.effects))
+        for k, v in kw.items():
+            setattr(m, k, v)
+        return m
+
+    def mask(self, eff: str) -> np.ndarray:
+        e = self.effects.get(eff)
+        return np.array([bool(e) and a in e.get("axes", ()) for a in self.axes])
+
+    # -- the blocks ------------------------------------------------------------------------------------
+    def delays(self) -> np.ndarray:
+        d = np.zeros(self.n, dtype=int)
+        e = self.effects.get("delay")
+        if e:
+            d[self.mask("delay")] = int(e["samples"])
+        return d
+
+    def amplifier(self) -> Amplifier:
+        e = self.effects.get("saturation")
+        amp = self.amp
+        if e:
+            for i in np.flatnonzero(self.mask("saturation")):
+                amp = amp.narrowed(int(i), e["v_out_min"], e["v_out_max"], e["slew_v_per_s"])
+        return amp
+
+    def mpi_states(self, U: np.ndarray, only: int | None = None) -> list[States | None]:
+        """Operator states per axis for inputs U (the expensive part: one loop over samples per axis);
+        with ``only``, just that axis (the others are None)."""
+        amp = self.amplifier()
+        ue = input_chain(U, amp, self.ts, self.delays())
+        rd = self.effects.get("rate_dependence")
+        out: list[States | None] = []
+        for i in range(self.n):
+            if only is not None and i != only:
+                out.append(None)
+                continue
+            scale = None
+            if rd and self.mask("rate_dependence")[i]:
+                x = ue[:, i] - self.grids[i].x0
+                scale = rate_scale(x, self.ts, float(amp.gain[i]), rd["coeff"] / rd["rate_ref_v_per_s"], rd["tau_s"])
+            out.append(states(ue[:, i], self.grids[i], scale))
+        return out
+
+    def hysteresis(self, sts: list[States]) -> np.ndarray:
+        return np.column_stack([mpi_forward(s, p) for s, p in zip(sts, self.params, strict=True)])
+
+    def linear(self, H: np.ndarray) -> np.ndarray:
+        """The stage's LinearPart from rest (twin: no creep lags): e = h + Σ g F(h_j), mode, resonance."""
+        H = np.asarray(H, dtype=float)
+        bl, al = lead_lag_filter(self.zero_hz, self.pole_hz, self.ts)
+        E = H.copy()
+        filt: dict[int, np.ndarray] = {}
+        for (i, j), g in self.couplings.items():
+            if g:
+                if j not in filt:
+                    filt[j] = lfilter(bl, al, H[:, j])
+                E[:, i] += g * filt[j]
+        out = np.empty_like(E)
+        e = self.effects.get("resonance")
+        res_mask = self.mask("resonance") if e else np.zeros(self.n, dtype=bool)
+        for i in range(self.n):
+            b, a = mode_filter(*self.modes[i], self.ts)
+            out[:, i] = lfilter(b, a, E[:, i])
+            if res_mask[i]:
+                b, a = resonance_filter(e["freq_hz"], e["damping"], self.ts)
+                out[:, i] = lfilter(b, a, out[:, i])
+        return out
+
+    def output(self, P: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Output-side terms in the stage's order; ``t`` is the time since the start of the record."""
+        Y = P.copy()
+        idx = {a: i for i, a in enumerate(self.axes)}
+        e = self.effects.get("cross_coupling")
+        if e:
+            for key, c in e["coefficients_per_um"].items():
+                Y[:, idx[key[0]]] += c * P[:, idx[key[1]]] ** 2
+        e = self.effects.get("drift")
+        if e:
+            d = e["rate_um_per_s"] * t + e["exp_amplitude_um"] * -np.expm1(-t / e["tau_s"])
+            Y += self.mask("drift")[None, :] * d[:, None]
+        e = self.effects.get("sensor_nonlinearity")
+        if e:
+            m = self.mask("sensor_nonlinearity")
+            q2 = np.where(m, e["quadratic"] / e["range_um"], 0.0)
+            q3 = np.where(m, e["cubic"] / e["range_um"] ** 2, 0.0)
+            Y = Y + Y * Y * (q2 + q3 * Y)
+        Y = Y + self.offset
+        e = self.effects.get("periodic_disturbance")
+        if e:
+            tone = e["amplitude_um"] * np.sin(2 * np.pi * e["freq_hz"] * t + math.radians(e["phase_deg"]))
+            Y = Y + self.mask("periodic_disturbance")[None, :] * tone[:, None]
+        return Y
+
+    def simulate(self, U: np.ndarray, sts: list[States] | None = None) -> np.ndarray:
+        U = np.asarray(U, dtype=float)
+        sts = self.mpi_states(U) if sts is None else sts
+        t = np.arange(U.shape[0]) * self.ts
+        return self.output(self.linear(self.hysteresis(sts)), t)
+
+    # -- as a stage description --------------------------------------------------------------------------
+    def stage_dict(self, base: dict[str, Any]) -> dict[str, Any]:
+        """The simulated stage's YAML (as a dict) that runs this twin: ``base`` (a StageConfig.to_dict())
+        gives the amplifier and everything not identified; hysteresis becomes ``kind: twin``, noise and
+        quantisation are switched off so the twin is deterministic."""
+        d = copy.deepcopy(base)
+        d.setdefault("stage", {})["sample_rate_hz"] = 1.0 / self.ts
+        axes_out = {}
+        for i, a in enumerate(self.axes):
+            ax = copy.deepcopy(base.get("axes", {}).get(a, {}))
+            p = self.params[i]
+            ax.setdefault("hysteresis", {})
+            ax["hysteresis"] = {
+                "kind": "twin",
+                "mpi": {
+                    "r_h": p.r_h.tolist(), "w_h": p.w_h.tolist(), "r_s": p.r_s.tolist(), "w_s": p.w_s.tolist(),
+                    "r_k": p.r_k.tolist() or [0.0], "lam": p.lam.tolist() or [1.0],
+                    "w_k": p.w_k.tolist() if p.w_k.size else [[0.0]], "offset": p.offset, "x0": p.x0,
+                },
+            }
+            amp = dict(ax.get("amplifier", {}))
+            amp.update(gain_v_per_v=float(self.amp.gain[i]), offset_v=float(self.amp.offset[i]),
+                       v_out_min=float(self.amp.lo[i]), v_out_max=float(self.amp.hi[i]),
+                       slew_v_per_s=float(self.amp.slew[i]), u_center_v=float(self.amp.u_center[i]))
+            ax["amplifier"] = amp
+            ax["dynamics"] = {"freq_hz": float(self.modes[i][0]), "damping": float(self.modes[i][1])}
+            ax["sensor"] = {"noise_rms_um": 0.0, "resolution_um": 0.0, "offset_um": float(self.offset[i])}
+            axes_out[a] = ax
+        d["axes"] = axes_out
+        d["coupling"] = {
+            "gains": {self.axes[i] + self.axes[j]: float(g) for (i, j), g in self.couplings.items()},
+            "zero_hz": float(self.zero_hz), "pole_hz": float(self.pole_hz),
+        }
+        eff = {}
+        for name, e in self.effects.items():
+            e2 = {k: (list(v) if isinstance(v, tuple) else v) for k, v in e.items()}
+            e2["enabled"] = True
+            eff[name] = e2
+        d["effects"] = eff
+        return d
