@@ -86,3 +86,122 @@ def config_text(rate=2000, driver="sim", options=None, extra="", axes=("x", "y",
           options: {json.dumps(opts)}
         supervisor: {{watchdog_timeout_s: 5.0}}
         """) + extra
+
+
+# ---- a real daemon in a subprocess (spawned like systemd would), always cleaned up ------------------------
+import contextlib  # noqa: E402
+import os  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+TESTS_DIR = str(Path(__file__).resolve().parent)
+
+
+def daemon_env(extra=None):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = TESTS_DIR + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("NOTIFY_SOCKET", None)
+    env.update(extra or {})
+    return env
+
+
+class DaemonProc:
+    """``with DaemonProc(tmp_path, text) as d:`` runs ``pzctl daemon -c`` until the block ends."""
+
+    def __init__(self, tmp_path, text, name="test", env=None, wait_ready=True):
+        self.tmp = Path(tmp_path)
+        self.cfg = self.tmp / f"{name}.yaml"
+        self.cfg.write_text(text)
+        self.log = self.tmp / f"{name}.log"
+        self.env = env or {}
+        self.wait_ready = wait_ready
+        self.proc = None
+        self.sock = None
+
+    def __enter__(self):
+        from pzctl.commands.daemon import spawn_daemon
+        from pzctl.daemon.config import load_config
+
+        cfg = load_config(self.cfg, check_driver=False)
+        self.sock = str(cfg.socket_path())
+        if self.wait_ready:
+            old = dict(os.environ)
+            os.environ.update(daemon_env(self.env))
+            try:
+                self.proc, ready = spawn_daemon(str(self.cfg), self.log, 120.0)
+            finally:
+                os.environ.clear()
+                os.environ.update(old)
+            if not ready:
+                self.kill()
+                raise RuntimeError("daemon did not start:\n" + self.log_text())
+        else:
+            self.proc = subprocess.Popen([sys.executable, "-m", "pzctl", "daemon", "-c", str(self.cfg)],
+                                         stdout=open(self.log, "ab"), stderr=subprocess.STDOUT,
+                                         env=daemon_env(self.env), start_new_session=True)
+        return self
+
+    def client(self, timeout=30.0):
+        from pzctl.daemon.client import Client
+
+        return Client(self.sock, timeout)
+
+    def log_text(self):
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def wait(self, timeout=120.0):
+        return self.proc.wait(timeout)
+
+    def kill(self):
+        if self.proc is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(30)
+
+    def __exit__(self, *exc):
+        try:
+            if self.proc.poll() is None:
+                with contextlib.suppress(Exception), self.client(5.0) as c:
+                    c.stop()
+                deadline = time.monotonic() + 60
+                while self.proc.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.1)
+        finally:
+            self.kill()  # the whole process group: supervisor, loop, solver
+
+
+def pids_alive(pids):
+    alive = []
+    for p in pids:
+        if not p:
+            continue
+        try:
+            with open(f"/proc/{p}/stat") as fh:
+                if fh.read().split(")")[-1].split()[0] != "Z":
+                    alive.append(p)
+        except OSError:
+            pass
+    return alive
+
+
+def wait_for(pred, timeout=60.0, step=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError("condition not met in time")
+
+
+class BrokenDriver(LinearDriver):
+    """Activation fails (device missing)."""
+
+    def on_activate(self):
+        raise OSError("cannot open the stage: /dev/ttyPZ0 not found")

@@ -176,6 +176,7 @@ class Loop:
         paced = bool(getattr(drv, "paced", False)) and self.cfg.pacing != "software"
         comp = self.comp
         dec = self.dec
+        dec_corr = getattr(dec, "correction", None)
         ring_push = self.ring.push
         row = self.row
         r, u, y, e, vd, yd, uc, ul = self.r, self.u, self.y, self.e, self.vd, self.yd, self.uc, self.ul
@@ -268,8 +269,11 @@ class Loop:
             self.src.value(t - self.src_t0, r)
             wd = self.w_dec
             if dec is not None and wd > 0.0 and ok_read:
-                np_subtract(r, y, out=e)
-                dec.step(e, vd)
+                if dec_corr is not None:  # pzctl.control.Decoupler: y_d − r = C(G_a r − G_f y) − r
+                    dec_corr(r, y, vd)
+                else:  # a plain controller on the error
+                    np_subtract(r, y, out=e)
+                    dec.step(e, vd)
                 np_multiply(vd, wd, out=vd)
                 np_add(r, vd, out=yd)
             else:
@@ -329,7 +333,7 @@ class Loop:
             if self.mode == MODE_COMPDEC:
                 if wd < 1.0:
                     if wd == 0.0 and dec is not None:
-                        dec.reset()
+                        self._dec_reset()
                     self.w_dec = min(1.0, wd + self.dw)
             elif wd > 0.0:
                 self.w_dec = max(0.0, wd - self.dw)
@@ -348,6 +352,13 @@ class Loop:
                     self.pending_swap = False
                     self.swap_latency = max(deadline, clock()) * 1e-9 - self.pending_t_db
                     self.swap_event = True
+
+    def _dec_reset(self) -> None:
+        """Decoupler switched on: start in steady state at the current reference and position."""
+        try:
+            self.dec.reset(self.r.copy(), self.y.copy())
+        except TypeError:
+            self.dec.reset()
 
     # ---- idle-time work (not real time, but short: one task per call) ---------------------------------
     _hk_i = 0
@@ -507,6 +518,7 @@ class Loop:
         except Exception as exc:
             reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
         reply["id"] = msg.get("id") if isinstance(msg, dict) else None
+        self._hk_status(self.clock())  # status reflects the command before the reply arrives
         self._event(reply)
 
     def command(self, msg: dict) -> dict:

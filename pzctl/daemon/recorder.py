@@ -126,3 +126,22 @@ def read_f64(path: str) -> tuple[list[str], np.ndarray]:
     w = len(cols)
     n = len(raw) // (8 * w)
     return cols, np.frombuffer(raw[: n * 8 * w], dtype="<f8").reshape(n, w)
+
+
+def read_recording(path: str) -> dict[str, np.ndarray]:
+    """Read a recording (``.csv`` or ``.f64``) into {column name: array}, tolerating a cut-off last line
+    (a daemon killed mid-write)."""
+    path = str(path)
+    if path.endswith(".f64"):
+        cols, arr = read_f64(path)
+        return {c: arr[:, i] for i, c in enumerate(cols)}
+    with open(path) as fh:
+        lines = [ln for ln in fh.read().split("\n") if ln and not ln.startswith("#")]
+    if not lines:
+        raise ValueError(f"{path}: no header")
+    cols = lines[0].split(",")
+    rows = [ln.split(",") for ln in lines[1:]]
+    if rows and len(rows[-1]) != len(cols):
+        rows = rows[:-1]
+    arr = np.array(rows, dtype=float).reshape(-1, len(cols))
+    return {c: arr[:, i] for i, c in enumerate(cols)}
