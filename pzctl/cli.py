@@ -19,6 +19,7 @@ from pzctl.errors import PzctlError
 #: modules under pzctl.commands, each with register(subparsers)
 COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.fit",
+    "pzctl.commands.analyze",
     "pzctl.commands.bench",
     "pzctl.commands.sim",
     "pzctl.commands.daemon",

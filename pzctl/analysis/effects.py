@@ -74,7 +74,7 @@ class Context:
     @property
     def search_rows(self) -> slice:
         """Fit-part rows for the many identifications of a parameter search (every k-th sample)."""
-        return slice(0, self.split.n_fit, max(1, self.split.n_fit // 10000))
+        return slice(0, self.split.n_fit, max(1, -(-self.split.n_fit // 4000)))
 
     @property
     def resid(self) -> np.ndarray:
@@ -122,6 +122,12 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
     fs = 1.0 / ctx.ts
     d_max = d_max or int(max(10, min(100, round(0.025 * fs))))
     m0 = ctx.nominal
+    # the search runs with the stage description's structural mode: the nominal fit may have bent the
+    # mode (lower, overdamped) to imitate the latency it cannot represent
+    m_s = m0.copy()
+    modes = list(m_s.modes)
+    modes[i] = ctx.priors()[i]
+    m_s.modes = modes
     base_st = ctx.sts[i]
     yt = ctx.Y[:, i] - (ctx.Yh[:, i] - ctx.H[:, i])
     nf = ctx.split.n_fit
@@ -132,7 +138,7 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
         p = identify(st, m0.grids[i], yt, ctx.search_rows)
         if p is None:
             continue
-        m = m0.copy()
+        m = m_s.copy()
         m.params[i] = p
         sts = list(ctx.sts)
         sts[i] = st

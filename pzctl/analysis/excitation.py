@@ -13,8 +13,9 @@ from scipy.signal import butter, sosfilt
 
 
 def rich_excitation(n: int, ts: float, n_axes: int, rng: np.random.Generator, *, lo: float = 0.5,
-                    hi: float = 9.5, step_share: float = 0.45) -> np.ndarray:
-    """Inputs (n, n_axes) [V] within [lo, hi]."""
+                    hi: float = 9.5, step_share: float = 0.45, preamble_s: float = 1.0) -> np.ndarray:
+    """Inputs (n, n_axes) [V] within [lo, hi]. The first ``preamble_s`` is one full-range triangle
+    (centre → hi → lo → centre, a major loop) so that any fit part covers the whole input range."""
     t = np.arange(n) * ts
     out = np.empty((n, n_axes))
     sos = butter(2, min(25.0 * 2 * ts, 0.9), output="sos")
@@ -33,5 +34,10 @@ def rich_excitation(n: int, ts: float, n_axes: int, rng: np.random.Generator, *,
         noise /= np.max(np.abs(noise)) + 1e-12
         s = step_share * steps + (1 - step_share) * (0.75 * sines + 0.25 * noise)
         s /= np.max(np.abs(s)) + 1e-12
+        npre = min(int(preamble_s / ts), n)
+        if npre > 3:
+            tri = np.interp(np.linspace(0, 1, npre), [0, 0.25, 0.75, 1.0], [0.0, 1.0, -1.0, 0.0])
+            ramp = np.clip(np.arange(n - npre) / max(int(0.2 / ts), 1), 0, 1)  # blend into the rich part
+            s = np.concatenate((tri, s[npre:] * ramp))
         out[:, i] = 0.5 * (lo + hi) + 0.5 * (hi - lo) * s
     return out

@@ -279,7 +279,8 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
         yf = Y[rows, i]
         yr = 0.5 * (float(yf.min()) + float(yf.max()))
         y_ref.append(yr)
-        g = make_grids(ue[rows, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts)
+        # plays span the whole record's input (known, it drives the simulation); S⁻¹ the fit part's output
+        g = make_grids(ue[:, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts)
         st = states(ue[:, i], g)
         p = identify(st, g, Y[:, i] - yr, quiet[i])
         if p is None:
