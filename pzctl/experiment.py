@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from pzctl.control.decoupler import Decoupler
-from pzctl.control.loop import CompensatedLoop, IdentSettings, open_loop
+from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident, open_loop
 
 #: Table 1 of the paper: (row, axis) → (NRMSE, NRMSE_c, NRMSE_cd)
 PAPER: dict[tuple[str, str], tuple[float, float, float]] = {
@@ -58,12 +58,12 @@ class ExperimentSettings:
     warmup_periods: float = 2.0
     periods: float = 2.0
     ident: IdentSettings | None = None
+    decoupler_on_periods: float = 1.0  # cd: the decoupler's output is used from this many periods on
 
     def ident_settings(self) -> IdentSettings:
         if self.ident is not None:
             return self.ident
-        # database 0.5 s, window 6 s: the window spans a whole period of every trajectory (≤ 5 s)
-        return IdentSettings(n_k=round(0.5 * self.rate_hz), n_t=12)
+        return default_ident(self.rate_hz)
 
 
 def _nrmse(r: np.ndarray, y: np.ndarray) -> float | None:
@@ -92,7 +92,8 @@ def run_trajectory(stage, name: str, decoupler: Decoupler, s: ExperimentSettings
             loop = CompensatedLoop(stage, ident=s.ident_settings())
             if mode == "cd":
                 decoupler.reset()
-            res = loop.run(R, decoupler if mode == "cd" else None)
+            on = round(s.decoupler_on_periods * T / stage.ts)
+            res = loop.run(R, decoupler if mode == "cd" else None, decoupler_on=on)
             Y = res.Y
             info = {"swaps": res.swaps, "databases": int(res.counters.get("databases", 0)),
                     "solve_failures": int(res.counters.get("solve_failures", 0))}
@@ -125,7 +126,7 @@ def load_or_identify_decoupler(stage, decoupler: str | Path | Decoupler | None, 
 
     if log:
         log(f"no decoupler file {decoupler}: identifying one (multisine sweep)")
-    res = identify(stage)
+    res = identify(stage, ident=default_ident(1.0 / stage.ts))
     return res.decoupler, "identified in this run"
 
 

@@ -69,6 +69,11 @@ class DecouplerDesign:
     #: optional direct fits of the coupling ratios M_ij = G_ij/G_ii (i ≠ j; None on the diagonal): used for
     #: M̃ instead of the ratio of the element fits when given
     coupling: tuple[tuple[TF | None, ...], ...] | None = None
+    #: G_d normalised to unit DC gain in G_a = G_d⁻¹ + G_f: the online-identified compensator makes the
+    #: compensated plant the identity at DC (its model error is driven to zero), while a fitted k_ii carries
+    #: the small-signal gain of the frozen model used for the sweep; with a loop gain of 1, half of a gain
+    #: error 1/k_ii − 1 appears in the tracking error.
+    unit_dc: bool = True
 
     def __post_init__(self) -> None:
         n = len(self.axes)
@@ -85,7 +90,7 @@ class DecouplerDesign:
 
     def with_ts(self, ts: float) -> DecouplerDesign:
         return DecouplerDesign(self.axes, self.plant, ts, self.filter_order, self.cutoff_hz, self.method,
-                               self.prune_hz, dict(self.meta), self.coupling)
+                               self.prune_hz, dict(self.meta), self.coupling, self.unit_dc)
 
     def subset(self, axes: Sequence[str]) -> DecouplerDesign:
         idx = [self.axes.index(a) for a in axes]
@@ -94,7 +99,7 @@ class DecouplerDesign:
             return None if m is None else tuple(tuple(m[i][j] for j in idx) for i in idx)
 
         return DecouplerDesign(tuple(axes), pick(self.plant), self.ts, self.filter_order, self.cutoff_hz,
-                               self.method, self.prune_hz, dict(self.meta), pick(self.coupling))
+                               self.method, self.prune_hz, dict(self.meta), pick(self.coupling), self.unit_dc)
 
 
 # ---- building blocks (continuous) ------------------------------------------------------------------------
@@ -207,10 +212,12 @@ def design_blocks(d: DecouplerDesign) -> DecouplerBlocks:
     dinv = []
     for i in range(n):
         g = mp[i][i]
-        inv = TF(1.0 / g.k, g.den, g.num, 0.0, "inverse")
+        k = 1.0 if d.unit_dc else g.k
+        inv = TF(1.0 / k, g.den, g.num, 0.0, "inverse")
         if inv.num.size > inv.den.size or np.any(inv.poles.real >= 0):
-            inv = TF(1.0 / g.k, [1.0], [1.0], 0.0, "dc-inverse")
-            notes.append(f"G_d^-1[{d.axes[i]}]: improper or unstable, DC inverse 1/k used")
+            inv = TF(1.0 / k, [1.0], [1.0], 0.0, "dc-inverse")
+            notes.append(f"G_d^-1[{d.axes[i]}]: improper or unstable, DC inverse 1/k used" +
+                         (" (k normalised to 1)" if d.unit_dc else f" (k = {g.k:.4g})"))
         dinv.append(SS.from_tf(inv))
     Gdi = block_diag(*dinv)
     bf = bessel_lowpass(d.filter_order, d.cutoff_hz, ts if d.method == "tustin" else None)
@@ -321,6 +328,7 @@ class Decoupler:
             "filter": {"kind": "bessel", "order": int(d.filter_order), "cutoff_hz": float(d.cutoff_hz)},
             "discretisation": d.method,
             "prune_hz": d.prune_hz,
+            "unit_dc": bool(d.unit_dc),
             "plant": {a: {b: d.plant[i][j].to_dict() for j, b in enumerate(d.axes)} for i, a in enumerate(d.axes)},
             "coupling": None if d.coupling is None else
             {a: {b: d.coupling[i][j].to_dict() for j, b in enumerate(d.axes) if d.coupling[i][j] is not None}
@@ -354,7 +362,7 @@ class Decoupler:
         flt = d.get("filter") or {}
         design = DecouplerDesign(ax, plant, float(d["ts"]), int(flt.get("order", 2)),
                                  float(flt.get("cutoff_hz", 30.0)), str(d.get("discretisation", "tustin")),
-                                 d.get("prune_hz"), dict(d.get("meta") or {}), cpl)
+                                 d.get("prune_hz"), dict(d.get("meta") or {}), cpl, bool(d.get("unit_dc", True)))
         if axes is not None and tuple(axes) != ax:
             if not set(axes) <= set(ax):
                 raise ConfigError("axes", list(ax), f"the axes {list(axes)} of the loop", where)

@@ -29,7 +29,7 @@ import numpy as np
 from pzctl.control.decoupler import Decoupler, DecouplerDesign, plant_ss
 from pzctl.control.fit import fit_allpass, fit_error, fit_rational
 from pzctl.control.frf import FRF, frf_periodic, multisine, multisine_bins
-from pzctl.control.loop import CompensatedLoop, IdentSettings
+from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident
 
 
 @dataclass
@@ -42,7 +42,8 @@ class SweepSettings:
     skip: int = 1
     periods: int = 3
     pre_s: float = 20.0
-    fit_hi: float = 450.0
+    fit_hi: float = 450.0  # rational fits
+    fit_hi_allpass: float = 100.0  # the paper's all-pass: a low-frequency model (its band of interest 0-10 Hz)
     rational_order: tuple[int, int] = (1, 3)
 
     def to_dict(self) -> dict[str, Any]:
@@ -57,8 +58,7 @@ class IdentResult:
     fits_allpass: list[list[Any]]
     fits_rational: list[list[Any]]
     fits_coupling: list[list[Any]]
-    err_allpass: np.ndarray
-    err_rational: np.ndarray
+    errors: dict[str, dict[str, np.ndarray]]  # family → band ("low", "full") → (n, n) relative errors
     err_coupling: np.ndarray
     decoupler: Decoupler
     report: dict[str, Any] = field(default_factory=dict)
@@ -98,24 +98,31 @@ def sweep(loop: CompensatedLoop, s: SweepSettings, decoupler: Decoupler | None =
 
 
 def fit_all(fr: FRF, s: SweepSettings):
-    b = fr.band(s.f_lo * 0.99, s.fit_hi)
+    """All-pass fits on [f_lo, fit_hi_allpass], rational fits on [f_lo, fit_hi], coupling ratios on
+    [f_lo, 100 Hz]. Errors: every family on both bands, ``{"allpass": {"low": E, "full": E}, ...}``."""
+    lo = s.f_lo * 0.99
+    b_full = fr.band(lo, s.fit_hi)
+    b_low = fr.band(lo, s.fit_hi_allpass)
     n = fr.H.shape[1]
     nz, npl = s.rational_order
-    ap = [[fit_allpass(b.freqs, b.H[:, i, j]) for j in range(n)] for i in range(n)]
-    ra = [[fit_rational(b.freqs, b.H[:, i, j], n_num=nz, n_den=npl) for j in range(n)] for i in range(n)]
+    ap = [[fit_allpass(b_low.freqs, b_low.H[:, i, j]) for j in range(n)] for i in range(n)]
+    ra = [[fit_rational(b_full.freqs, b_full.H[:, i, j], n_num=nz, n_den=npl) for j in range(n)] for i in range(n)]
     cp: list[list[Any]] = [[None] * n for _ in range(n)]
     ecp = np.full((n, n), np.nan)
-    # coupling ratios fitted where they matter (the trajectories' band up to ~1/10 of the first mode)
-    bc = fr.band(s.f_lo * 0.99, min(s.fit_hi, 100.0))
+    bc = fr.band(lo, min(s.fit_hi, 100.0))
     for i in range(n):
         for j in range(n):
             if i != j:
                 m = bc.H[:, i, j] / bc.H[:, i, i]
                 cp[i][j] = fit_rational(bc.freqs, m, n_num=1, n_den=1)
                 ecp[i, j] = fit_error(m, cp[i][j](bc.freqs))
-    eap = np.array([[fit_error(b.H[:, i, j], ap[i][j](b.freqs)) for j in range(n)] for i in range(n)])
-    era = np.array([[fit_error(b.H[:, i, j], ra[i][j](b.freqs)) for j in range(n)] for i in range(n)])
-    return ap, ra, cp, eap, era, ecp
+
+    def errs(models, b):
+        return np.array([[fit_error(b.H[:, i, j], models[i][j](b.freqs)) for j in range(n)] for i in range(n)])
+
+    err = {"allpass": {"low": errs(ap, b_low), "full": errs(ap, b_full)},
+           "rational": {"low": errs(ra, b_low), "full": errs(ra, b_full)}}
+    return ap, ra, cp, err, ecp
 
 
 def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: SweepSettings | None = None,
@@ -123,7 +130,7 @@ def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: Sweep
              method: str = "tustin", keep_records: bool = False) -> IdentResult:
     """The whole procedure on a stage object (``pzctl.sim.stage.Stage`` or anything with its interface)."""
     t0 = time.perf_counter()
-    ident = ident or IdentSettings()
+    ident = ident or default_ident(1.0 / stage.ts)
     s = sweep_settings or SweepSettings()
     stage.reset()
     loop = CompensatedLoop(stage, ident=ident)
@@ -133,7 +140,7 @@ def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: Sweep
     loop.freeze()
     fr, rec = sweep(loop, s)
     t_sim = time.perf_counter() - t0
-    ap, ra, cp, eap, era, ecp = fit_all(fr, s)
+    ap, ra, cp, err, ecp = fit_all(fr, s)
     axes = tuple(stage.axes)
     plant = tuple(tuple(row) for row in (ra if model_kind == "rational" else ap))
     coupling = tuple(tuple(row) for row in cp) if model_kind == "rational" else None
@@ -152,9 +159,8 @@ def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: Sweep
         "pre_identification": {"seconds": s.pre_s, "databases": n_db, "swaps": swaps},
         "frf_lines": int(fr.freqs.size),
         "low_frequency_gain": low.tolist(),
-        "fit_band_hz": [s.f_lo, s.fit_hi],
-        "fit_error_allpass": eap.tolist(),
-        "fit_error_rational": era.tolist(),
+        "fit_bands_hz": {"low": [s.f_lo, s.fit_hi_allpass], "full": [s.f_lo, s.fit_hi]},
+        "fit_error": {fam: {b: v.tolist() for b, v in d.items()} for fam, d in err.items()},
         "fit_error_coupling_ratio": np.where(np.isnan(ecp), None, ecp).tolist(),
         "models_allpass": [[m.describe() for m in row] for row in ap],
         "models_rational": [[m.describe() for m in row] for row in ra],
@@ -165,5 +171,5 @@ def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: Sweep
         "seconds_simulation": t_sim,
         "seconds_total": time.perf_counter() - t0,
     }
-    res = IdentResult(fr, ap, ra, cp, eap, era, ecp, dec, report, rec if keep_records else {})
+    res = IdentResult(fr, ap, ra, cp, err, ecp, dec, report, rec if keep_records else {})
     return res

@@ -29,23 +29,33 @@ class IdentSettings:
     n_k: int = 500
     n_t: int = 8
     n_play: int = 10
+    n_sup: int = 3  # inverse-superposition thresholds on each side of 0
     delay: int = 0
     ridge: float = 1e-9  # QPSettings.ridge (relative, on the scaled Hessian)
     min_excitation: float = 0.02  # OnlineIdentifier.min_excitation
     first_swap_after: int = 0  # keep the initial model until this many databases are complete
 
     def to_dict(self) -> dict:
-        return {"n_k": self.n_k, "n_t": self.n_t, "n_play": self.n_play, "delay": self.delay, "ridge": self.ridge,
+        return {"n_k": self.n_k, "n_t": self.n_t, "n_play": self.n_play, "n_sup": self.n_sup, "delay": self.delay,
+                "ridge": self.ridge,
                 "min_excitation": self.min_excitation, "first_swap_after": self.first_swap_after}
 
 
-def stage_grids(stage, n_play: int = 10) -> list:
+def default_ident(rate_hz: float) -> IdentSettings:
+    """The experiment's identification settings at a loop rate: databases of 0.5 s, a window of 12 (6 s, longer
+    than the longest trajectory period, 5 s: a window always holds whole loops), 10 plays, 6 inverse-
+    superposition thresholds per side (spacing ≈ 13 µm on the ±94 µm stroke, finer than the smallest
+    trajectory amplitude, ±18.8 µm, so that S is not linear over a ±1 V trajectory), ridge 1e-9."""
+    return IdentSettings(n_k=round(0.5 * rate_hz), n_t=12, n_play=10, n_sup=6, ridge=1e-9)
+
+
+def stage_grids(stage, n_play: int = 10, n_sup: int = 3) -> list:
     """Operator grids from the amplifier input range, as the daemon builds them (pzctl.daemon.model)."""
     out = []
     for i in range(len(stage.axes)):
         vmin, vmax, uc, g = stage.v_min[i], stage.v_max[i], stage.u_center[i], stage.gain_um_per_v[i]
         out.append(grids_from_stroke((vmax - vmin) / 2.0, g * (vmin - uc), g * (vmax - uc), stage.ts,
-                                     x0=float(uc), n_play=n_play))
+                                     x0=float(uc), n_play=n_play, n_sup_pos=n_sup, n_sup_neg=n_sup))
     return out
 
 
@@ -71,7 +81,7 @@ class CompensatedLoop:
     def __init__(self, stage, model: ModelSet | None = None, ident: IdentSettings | None = None):
         self.stage = stage
         self.settings = ident
-        self.grids = stage_grids(stage, ident.n_play if ident else 10)
+        self.grids = stage_grids(stage, ident.n_play if ident else 10, ident.n_sup if ident else 3)
         self.model = model if model is not None else linear_model(stage, self.grids)
         self.comp = Compensator(self.model)
         self.ident = (OnlineIdentifier(self.grids, self.model, n_k=ident.n_k, n_t=ident.n_t, delay=ident.delay,
@@ -98,8 +108,10 @@ class CompensatedLoop:
         """Stop identifying (keep the current model)."""
         self.ident = None
 
-    def run(self, R: np.ndarray, decoupler=None) -> LoopResult:
-        """Run the reference R (N, n) [µm]; with a decoupler, y_d = decoupler.update(r_k, y_{k−1})."""
+    def run(self, R: np.ndarray, decoupler=None, decoupler_on: int = 0) -> LoopResult:
+        """Run the reference R (N, n) [µm]; with a decoupler, y_d = decoupler.update(r_k, y_{k−1}) from sample
+        ``decoupler_on`` on (before it the decoupler runs alongside, its output unused: y_d = r_k, so its
+        states are warm and the switch-on is bumpless)."""
         R = np.asarray(R, dtype=float)
         N, n = R.shape
         st = self.stage
@@ -130,6 +142,8 @@ class CompensatedLoop:
                 y_prev = self.y_prev
                 for k in range(pos, end):
                     dec_update(R[k], y_prev, yd)
+                    if k < decoupler_on:
+                        yd[:] = R[k]
                     comp_step(yd, u)
                     np.clip(u, vmin, vmax, out=u)
                     comp_commit(u)
