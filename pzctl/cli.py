@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.daemon",
     "pzctl.commands.control",
     "pzctl.commands.config",
+    "pzctl.commands.identify",
 )
 
 

@@ -55,7 +55,7 @@ def trajectory_for(row: str, axis: str) -> str:
 class ExperimentSettings:
     rate_hz: float = 2000.0
     seed: int = 0
-    warmup_periods: float = 2.0
+    warmup_periods: float = 3.0
     periods: float = 2.0
     ident: IdentSettings | None = None
     decoupler_on_periods: float = 1.0  # cd: the decoupler's output is used from this many periods on

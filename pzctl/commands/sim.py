@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import importlib
 
-SIM_MODULES: tuple[str, ...] = ("pzctl.commands.sim_serve",)
+SIM_MODULES: tuple[str, ...] = ("pzctl.commands.sim_serve", "pzctl.commands.sim_table1")
 
 
 def register(sub) -> None:

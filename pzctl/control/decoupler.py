@@ -243,6 +243,7 @@ class Decoupler:
         self._Ga = LTIFilter(self.blocks.Ga)
         self._Gf = LTIFilter(self.blocks.Gf)
         self._full = LTIFilter(self.blocks.full)
+        self._meas = LTIFilter(self.blocks.C)  # decouple(): C on the measurement, its own state
         self._ry = np.zeros(2 * self.n_axes)
         if check:
             p = self.closed_loop_poles()
@@ -253,9 +254,10 @@ class Decoupler:
     def reset(self, r0: np.ndarray | None = None, y0: np.ndarray | None = None) -> None:
         """Zero the states, or start in steady state for a held reference r0 and position y0."""
         if r0 is None and y0 is None:
-            for f in (self._C, self._Ga, self._Gf, self._full):
+            for f in (self._C, self._Ga, self._Gf, self._full, self._meas):
                 f.reset()
             return
+        self._meas.reset(y0)
         r0 = np.zeros(self.n_axes) if r0 is None else np.asarray(r0, dtype=float)
         y0 = np.zeros(self.n_axes) if y0 is None else np.asarray(y0, dtype=float)
         self._Ga.reset(r0)
@@ -287,6 +289,19 @@ class Decoupler:
     def filter(self, y: np.ndarray, out: np.ndarray) -> None:
         """Block G_f (Bessel filter on the measured position)."""
         self._Gf.step(y, out)
+
+    def decouple(self, Y: np.ndarray) -> np.ndarray:
+        """The actuators' own outputs behind the coupling, (I + M̃)⁻¹·y, for a block Y (N, n) of measurements
+        (not real time: for identification). Feeding these instead of y to the per-axis mPI identification
+        keeps the compensator a model of each actuator alone, so that it does not learn the linear coupling
+        as hysteresis (for a circle the coupling g·A sin ωt on y looks like a loop opening of y vs u_y) and
+        compensate it a second time."""
+        Y = np.asarray(Y, dtype=float)
+        out = np.empty_like(Y)
+        st = self._meas.step
+        for k in range(Y.shape[0]):
+            st(Y[k], out[k])
+        return out
 
     # ---- analysis -----------------------------------------------------------------------------------------
     def closed_loop_poles(self, plant: Sequence[Sequence[TF]] | SS | None = None) -> np.ndarray:

@@ -34,13 +34,13 @@ from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident
 
 @dataclass
 class SweepSettings:
-    n_period: int = 4096
-    f_lo: float = 0.5
+    n_period: int = 8192  # 4.1 s at 2 kHz: lines from 0.24 Hz
+    f_lo: float = 0.25
     f_hi: float = 450.0
-    n_lines: int = 48
+    n_lines: int = 56
     rms_um: float = 6.0
     skip: int = 1
-    periods: int = 3
+    periods: int = 2
     pre_s: float = 20.0
     fit_hi: float = 450.0  # rational fits
     fit_hi_allpass: float = 100.0  # the paper's all-pass: a low-frequency model (its band of interest 0-10 Hz)

@@ -93,10 +93,14 @@ class CompensatedLoop:
         self.swap_samples: list[int] = []
         self.k = 0
         self.y_prev = np.zeros(len(stage.axes))
+        #: with a decoupler, identify on its decoupled measurement (I + M̃)⁻¹ y (see Decoupler.decouple)
+        self.ident_decoupled = True
 
-    def _feed(self, U: np.ndarray, Y: np.ndarray) -> None:
+    def _feed(self, U: np.ndarray, Y: np.ndarray, decoupler=None) -> None:
         if self.ident is None:
             return
+        if decoupler is not None and self.ident_decoupled:
+            Y = decoupler.decouple(Y)
         for up in self.ident.push(U, Y):
             if up.model is not None and self.ident.counters["databases"] >= self._hold:
                 self.comp.swap(up.model)
@@ -153,7 +157,7 @@ class CompensatedLoop:
                     Y[k] = y
                     y_prev[:] = y
             self.k += end - pos
-            self._feed(U[pos:end], Y[pos:end])
+            self._feed(U[pos:end], Y[pos:end], decoupler)
             pos = end
         counters = dict(self.ident.counters) if self.ident is not None else {}
         return LoopResult(R, YD, U, Y, self.model, self.swaps, list(self.swap_samples), counters)

@@ -1,0 +1,109 @@
+"""``pzctl identify``: multisine identification of the compensated stage and the decoupler design.
+
+Runs on the simulated stage (``--config STAGE.yaml``); the procedure (pre-identification of the mPI
+compensator, one multisine experiment per axis, FRF, fits, decoupler, pole check) is
+:mod:`pzctl.control.identify` and works on any object with the stage interface (reset/step/simulate).
+``--fsm DIR`` instead estimates the 3 × 3 FRF of the measured FSM benchmark data (Floren et al.,
+CC BY 4.0) with the same estimator and fits.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from pzctl.errors import ConfigError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("identify", help="identify the compensated plant (multisine) and design the decoupler",
+                       description="Sweep each axis through the compensator, estimate G_ij(jω), fit all-pass and "
+                       "low-order models, design the decoupling controller (paper §3.3/§4.2), check its closed loop "
+                       "and save it as YAML for the daemon.")
+    p.add_argument("--config", default="config/xyz200m-sim.yaml", help="simulated stage YAML")
+    p.add_argument("--out", default=None, help="write the decoupler YAML here (e.g. config/decoupler-xyz200m.yaml)")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write Bode plots (Fig. 5) as PNG into DIR")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--rate", type=float, default=2000.0, help="simulation / loop rate [Hz] (default 2000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", choices=("rational", "allpass"), default="rational",
+                   help="plant model family for the design: rational+delay (default) or the paper's all-pass")
+    p.add_argument("--cutoff", type=float, default=30.0, help="Bessel feedback filter cut-off [Hz] (default 30)")
+    p.add_argument("--order", type=int, default=2, help="Bessel filter order (default 2)")
+    p.add_argument("--discretisation", choices=("tustin", "exact"), default="tustin")
+    p.add_argument("--fsm", default=None, metavar="DIR",
+                   help="instead: the FRF of the measured FSM data in DIR (../shared/data/fsm_mimo_piezo)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.fsm:
+        return _fsm(args)
+    from pzctl.control.identify import identify
+    from pzctl.sim.stage import load_stage
+
+    if args.rate <= 0:
+        raise ConfigError("--rate", args.rate, "a rate > 0 Hz")
+    stage = load_stage(args.config, seed=args.seed, ts=1.0 / args.rate)
+    res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
+                   method=args.discretisation)
+    rep = res.report
+    rep["config"] = str(args.config)
+    if args.out:
+        res.decoupler.design.meta["stage_config"] = str(args.config)
+        res.decoupler.design.meta["rate_hz"] = args.rate
+        res.decoupler.to_yaml(args.out)
+        rep["out"] = str(args.out)
+    if args.plots:
+        from pzctl.plots import bode_figure
+
+        rep["plots"] = bode_figure(res, Path(args.plots))
+    if args.json:
+        json.dump(rep, sys.stdout, indent=1, default=float)
+        print()
+        return 0
+    ax = rep["axes"]
+    print(f"identified {args.config} at {args.rate:g} Hz: {rep['frf_lines']} lines "
+          f"{rep['fit_bands_hz']['full'][0]:g}-{rep['fit_bands_hz']['full'][1]:g} Hz, "
+          f"{rep['seconds_total']:.1f} s")
+    print("low-frequency gain (≤ 2 Hz), rows = output, columns = input:")
+    for i, a in enumerate(ax):
+        print(f"  {a}: " + "  ".join(f"{v:+.4f}" for v in rep["low_frequency_gain"][i]))
+    for fam in ("allpass", "rational"):
+        for band in ("low", "full"):
+            e = rep["fit_error"][fam][band]
+            lo, hi = rep["fit_bands_hz"][band]
+            print(f"fit error {fam:8s} {lo:g}-{hi:g} Hz: " + "; ".join(
+                f"{ax[i]}{ax[j]} {e[i][j]:.3f}" for i in range(len(ax)) for j in range(len(ax))))
+    d = rep["decoupler"]
+    print(f"decoupler: {d['n_states']} states, closed-loop max |z| = {d['closed_loop_max_abs_pole']:.5f} "
+          f"(vs all-pass plant {rep['closed_loop_max_abs_pole_vs_allpass_plant']:.5f}, rational plant "
+          f"{rep['closed_loop_max_abs_pole_vs_rational_plant']:.5f}), sensitivity peak {d['sensitivity_peak']:.3f}")
+    for n in d["notes"]:
+        print(f"  note: {n}")
+    if args.out:
+        print(f"wrote {args.out}")
+    for p in rep.get("plots", []):
+        print(f"wrote {p}")
+    return 0
+
+
+def _fsm(args) -> int:
+    from pzctl.control.fsm import analyse_fsm
+
+    rep = analyse_fsm(args.fsm)
+    if args.json:
+        json.dump(rep, sys.stdout, indent=1)
+        print()
+        return 0
+    print(f"FSM benchmark ({rep['source']}), 3 × 3 FRF [µm/V] from the train files")
+    for lv, r in rep["levels"].items():
+        print(f"{lv} mV rms: low-frequency gain (≤ 10 Hz), rows = sensors, columns = actuators:")
+        for row in r["gain_um_per_v"]:
+            print("   " + "  ".join(f"{v:+7.3f}" for v in row))
+        lo, hi = r["fit_band_hz"]
+        for fam in ("allpass", "rational"):
+            e = r[f"err_{fam}"]
+            print(f"   fit error {fam} ({lo:g}-{hi:g} Hz): " + "  ".join(f"{v:.3f}" for row in e for v in row))
+    return 0

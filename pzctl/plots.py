@@ -1,0 +1,138 @@
+"""Figures (PNG, matplotlib with the Agg backend, imported lazily: the core never needs matplotlib).
+
+- ``bode_figure``: the identified FRF with the all-pass and rational fits (paper Fig. 5);
+- ``table1_figures``: Fig. 7 (x–y plane with close-ups and tracking error, three modes) and Fig. 6
+  (coupling suppression: the still axis of the sinusoid runs, three modes).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODE_STYLE = {"none": ("tab:green", "no compensation"), "c": ("tab:blue", "compensation"),
+              "cd": ("tab:red", "compensation + decoupling")}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def bode_figure(res, out_dir: Path) -> list[str]:
+    """Bode plots of the diagonal (a) and off-diagonal (b) elements with both fits."""
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fr = res.frf
+    ax_names = res.report["axes"]
+    n = len(ax_names)
+    f = fr.freqs
+    ff = np.geomspace(f.min(), f.max(), 400)
+    paths = []
+    for kind in ("diagonal", "offdiagonal"):
+        pairs = [(i, i) for i in range(n)] if kind == "diagonal" else \
+            [(i, j) for i in range(n) for j in range(n) if i != j]
+        fig, axs = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+        for k, (i, j) in enumerate(pairs):
+            c = f"C{k}"
+            h = fr.H[:, i, j]
+            lab = f"G_{ax_names[i]}{ax_names[j]}"
+            axs[0].loglog(f, np.abs(h), "o", ms=3, color=c, label=f"{lab} measured")
+            axs[1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), "o", ms=3, color=c)
+            for m, ls, nm in ((res.fits_allpass[i][j], "--", "all-pass"), (res.fits_rational[i][j], "-", "rational")):
+                g = m(ff)
+                axs[0].loglog(ff, np.abs(g), ls, lw=1, color=c, label=f"{lab} {nm}")
+                ph = np.degrees(np.unwrap(np.angle(g)))
+                # align the unwrapped branch with the data at the first line
+                ph += 360 * np.round((np.degrees(np.angle(h[0])) - ph[0]) / 360)
+                axs[1].semilogx(ff, ph, ls, lw=1, color=c)
+        axs[0].set_ylabel("|G| [µm/µm]")
+        axs[1].set_ylabel("phase [°]")
+        axs[1].set_xlabel("frequency [Hz]")
+        axs[0].legend(fontsize=6, ncol=2)
+        axs[0].set_title(f"compensated plant, {kind}: multisine (dots), all-pass fit (--), rational fit (—)",
+                         fontsize=9)
+        for a in axs:
+            a.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        p = out_dir / f"fig5_bode_{kind}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(str(p))
+    return paths
+
+
+def table1_figures(result: dict[str, Any], out_dir: Path) -> list[str]:
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = result["signals"]
+    paths = []
+    names = [n for n in ("circle", "rectangle", "lissajous1", "lissajous2") if n in runs]
+    if names:
+        fig, axs = plt.subplots(len(names), 3, figsize=(13, 3.3 * len(names)), squeeze=False)
+        for row, name in enumerate(names):
+            r = runs[name]
+            m = r["measured"]
+            t = r["t"][m]
+            R = r["R"][m]
+            a0, a1, a2 = axs[row]
+            for mode, (col, lab) in MODE_STYLE.items():
+                Y = r["modes"][mode]["Y"][m]
+                a0.plot(Y[:, 0], Y[:, 1], color=col, lw=0.8, label=lab)
+                a1.plot(Y[:, 0], Y[:, 1], color=col, lw=1.0)
+                e = np.hypot(R[:, 0] - Y[:, 0], R[:, 1] - Y[:, 1])
+                a2.plot(t - t[0], e, color=col, lw=0.7, label=lab)
+            a0.plot(R[:, 0], R[:, 1], "k:", lw=1, label="desired")
+            a1.plot(R[:, 0], R[:, 1], "k:", lw=1.2)
+            # close-up: the point of the desired path with the largest compensated (c) error
+            Yc = r["modes"]["c"]["Y"][m]
+            k = int(np.argmax(np.hypot(R[:, 0] - Yc[:, 0], R[:, 1] - Yc[:, 1])))
+            span = 0.06 * max(np.ptp(R[:, 0]), np.ptp(R[:, 1]))
+            a1.set_xlim(R[k, 0] - span, R[k, 0] + span)
+            a1.set_ylim(R[k, 1] - span, R[k, 1] + span)
+            a0.set_title(f"{name}: x–y plane [µm]")
+            a1.set_title("close-up")
+            a2.set_title("tracking error |r − y| [µm]")
+            a2.set_yscale("log")
+            a2.set_xlabel("t [s] (measured periods)")
+            for a in (a0, a1):
+                a.set_aspect("equal", adjustable="datalim")
+            if row == 0:
+                a0.legend(fontsize=7)
+        fig.tight_layout()
+        p = out_dir / "fig7_trajectories.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(str(p))
+    sins = [(n, still) for n, still in (("sinusoid_y", 0), ("sinusoid_x", 1)) if n in runs]
+    if sins:
+        fig, axs = plt.subplots(len(sins), 1, figsize=(9, 3.2 * len(sins)), squeeze=False)
+        for row, (name, still) in enumerate(sins):
+            r = runs[name]
+            m = r["measured"]
+            t = r["t"][m]
+            a = axs[row][0]
+            drive = 1 - still
+            a2 = a.twinx()
+            a2.plot(t - t[0], r["R"][m, drive], "k:", lw=1)
+            a2.set_ylabel(f"{'xy'[drive]} desired [µm]")
+            for mode, (col, lab) in MODE_STYLE.items():
+                y = r["modes"][mode]["Y"][m, still]
+                rms = float(np.sqrt(np.mean(y * y)))
+                a.plot(t - t[0], y, color=col, lw=0.8, label=f"{lab} (rms {rms:.3f} µm)")
+            a.set_ylabel(f"{'xy'[still]} (commanded 0) [µm]")
+            a.set_xlabel("t [s]")
+            a.set_title(f"{name}: coupling onto the still {'xy'[still]} axis")
+            a.legend(fontsize=7, loc="upper left")
+        fig.tight_layout()
+        p = out_dir / "fig6_coupling.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(str(p))
+    return paths
