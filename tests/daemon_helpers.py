@@ -34,6 +34,9 @@ class LinearDriver(Driver):
         self.nan_count = o.get("nan_count", self.nan_count)
         self.fault_after = o.get("fault_after", self.fault_after)
         self.error_every = o.get("error_every", self.error_every)
+        self.stall_after = o.get("stall_after")
+        self.stall_s = o.get("stall_s", 0.0)
+        self.marker = o.get("marker")
         n = spec.n_axes
         self.gain = self.gain[:n]
         self.uc = self.uc[:n]
@@ -47,6 +50,14 @@ class LinearDriver(Driver):
 
     def read(self, out):
         self.reads += 1
+        if self.stall_after is not None and self.reads == self.stall_after:
+            import time as _t
+
+            t0 = _t.monotonic()
+            _t.sleep(self.stall_s)  # the loop hangs here: its heartbeat stops
+            if self.marker:
+                with open(self.marker, "w") as fh:
+                    fh.write(f"{t0} {_t.monotonic()}\n")
         if self.fault_after is not None and self.reads == self.fault_after + 1:
             raise DriverFault("scripted fault")
         if self.error_every and self.reads % self.error_every == 0:

@@ -379,6 +379,7 @@ class Supervisor:
             hb = int(self.beats.cells[1])
             if wd and hb != last_hb and now - last_wd >= wd / 2:
                 self.notifier.watchdog()  # only while the loop's heartbeat advances
+                self.log.debug("watchdog fed", hb=hb, last_hb=last_hb)
                 last_wd = now
                 last_hb = hb
             elif not wd:
