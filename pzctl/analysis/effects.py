@@ -39,7 +39,7 @@ from pzctl.analysis.nominal import (
     mode_prior,
     nrmse,
 )
-from pzctl.analysis.twin import States, TwinModel, identify, input_chain, mpi_forward, rate_scale, shifted, states
+from pzctl.analysis.twin import States, TwinModel, identify, input_chain, rate_increment, shifted, states
 
 CAUSES = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling", "sensor_nonlinearity",
           "periodic_disturbance", "saturation")
@@ -74,7 +74,7 @@ class Context:
     @property
     def search_rows(self) -> slice:
         """Fit-part rows for the many identifications of a parameter search (every k-th sample)."""
-        return slice(0, self.split.n_fit, max(1, -(-self.split.n_fit // 4000)))
+        return slice(self.split.burn, self.split.n_fit, max(1, -(-self.split.n_fit // 4000)))
 
     @property
     def resid(self) -> np.ndarray:
@@ -160,14 +160,14 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
 # ---- input-side searches (saturation, rate dependence) --------------------------------------------------
 
 
-def _eval_input(ctx: Context, m: TwinModel, i: int, scale_fn=None) -> tuple[float, list[States]]:
+def _eval_input(ctx: Context, m: TwinModel, i: int, add_fn=None) -> tuple[float, list[States]]:
     """Fit-part error of axis i after recomputing its states under m's input chain (fit part only)."""
     nf = ctx.split.n_fit
     amp = m.amplifier()
     ue = input_chain(ctx.U[:nf], amp, ctx.ts, m.delays())
     g = m.grids[i]
-    scale = scale_fn(ue[:, i] - g.x0) if scale_fn else None
-    st = states(ue[:, i], g, scale)
+    add = add_fn(ue[:, i] - g.x0) if add_fn else None
+    st = states(ue[:, i], g, add)
     yt = ctx.Y[:nf, i] - (ctx.Yh[:nf, i] - ctx.H[:nf, i])
     p = identify(st, g, yt, ctx.search_rows)
     if p is None:
@@ -257,34 +257,30 @@ def fit_saturation(ctx: Context, i: int) -> Candidate:
 
 
 def fit_rate(ctx: Context, i: int) -> Candidate:
+    """Rate-dependent thresholds r_i + threshold_v·ρ/rate_ref (the stage's form): grid over τ, golden
+    refinement of threshold_v, the mPI re-identified for every candidate."""
     m0 = ctx.nominal
     rd0 = ctx.base.get("effects", {}).get("rate_dependence", {}) or {}
     ref = float(rd0.get("rate_ref_v_per_s", 200.0))
     gain = float(m0.amp.gain[i])
-    nf = ctx.split.n_fit
-    x = input_chain(ctx.U[:nf], m0.amp, ctx.ts)[:, i] - m0.grids[i].x0
-    rho_scale = float(np.median(rate_scale(x, ctx.ts, gain, 1.0, 0.05) - 1.0)) or 1.0
-    best = (np.inf, 0.0, 0.05)
     e0 = _eval_input(ctx, m0.copy(), i)[0]
+    best = (np.inf, 0.0, 0.05)
     for tau in (0.01, 0.05, 0.2):
-        def err(k: float, tau: float = tau) -> float:
-            m = m0.copy()
-            return _eval_input(ctx, m, i, lambda xx: rate_scale(xx, ctx.ts, gain, k, tau))[0]
+        def err(thr: float, tau: float = tau) -> float:
+            return _eval_input(ctx, m0.copy(), i, lambda xx: rate_increment(xx, ctx.ts, gain, thr / ref, tau))[0]
 
-        grid = [f / rho_scale for f in (0.03, 0.1, 0.3, 1.0, 3.0)]
-        k, e = _refine(err, grid, log=True, iters=5)
+        thr, e = _refine(err, [0.1, 0.3, 1.0, 3.0, 10.0], log=True, iters=5)
         if e < best[0]:
-            best = (e, k, tau)
-    e, k, tau = best
+            best = (e, thr, tau)
+    e, thr, tau = best
     m = m0.copy()
-    m.effects["rate_dependence"] = {"coeff": float(k * ref), "rate_ref_v_per_s": ref, "tau_s": float(tau),
+    m.effects["rate_dependence"] = {"threshold_v": float(thr), "rate_ref_v_per_s": ref, "tau_s": float(tau),
                                     "axes": [m0.axes[i]]}
     sts = list(ctx.sts)
     sts[i] = m.mpi_states(ctx.U, only=i)[i]
     m = _finish_mpi(ctx, m, sts, i)
-    ev = {"sse_nominal": e0, "sse_rate": e, "median_rate_v_per_s": rho_scale,
-          "threshold_scale_at_median_rate": 1.0 + k * rho_scale}
-    return Candidate("rate_dependence", (m0.axes[i],), {"coeff": float(k * ref), "rate_ref_v_per_s": ref,
+    ev = {"sse_nominal": e0, "sse_rate": e}
+    return Candidate("rate_dependence", (m0.axes[i],), {"threshold_v": float(thr), "rate_ref_v_per_s": ref,
                                                         "tau_s": float(tau)}, m, sts, ev)
 
 
@@ -292,36 +288,48 @@ def fit_rate(ctx: Context, i: int) -> Candidate:
 
 
 def fit_drift(ctx: Context, i: int) -> Candidate:
+    """Drift jointly with the mPI (extra regressors t and 1 − e^{−t/τ} in the identification, so the
+    mPI cannot absorb the trend), τ by fit-part output error, then refined by output-error least squares."""
+    from pzctl.analysis.twin import identify_extra
+
     m0 = ctx.nominal
     nf = ctx.split.n_fit
     t = ctx.t
     T = nf * ctx.ts
     sts = list(ctx.sts)
-
-    def ls(resid: np.ndarray) -> tuple[float, float, float, float]:
-        best = None
-        for tau in np.geomspace(0.05 * T, 20 * T, 16):
-            A = np.column_stack([t[:nf], -np.expm1(-t[:nf] / tau), np.ones(nf)])
-            coef, *_ = np.linalg.lstsq(A, resid[:nf], rcond=None)
-            sse = float(np.sum((A @ coef - resid[:nf]) ** 2))
-            if best is None or sse < best[0]:
-                best = (sse, float(coef[0]), float(coef[1]), float(tau))
-        return best[1], best[2], best[3], best[0]
-
-    m = m0.copy()
-    sse0 = float(np.sum(ctx.resid[:nf, i] ** 2))
+    b0 = ctx.split.burn
+    tt = t[b0:nf]
+    yt = ctx.Y[:, i] - (ctx.Yh[:, i] - ctx.H[:, i]) + m0.offset[i] - m0.offset[i]
+    best = None
+    for tau in np.geomspace(max(0.25 * T, 1.0), 20 * T, 12):
+        E = np.column_stack([t, -np.expm1(-t / tau)])
+        out = identify_extra(sts[i], m0.grids[i], yt, ctx.search_rows, E)
+        if out is None:
+            continue
+        p, c, w0 = out
+        m = m0.copy()
+        m.params[i] = p
+        m.effects["drift"] = {"rate_um_per_s": float(c[0] / w0), "exp_amplitude_um": float(c[1] / w0),
+                              "tau_s": float(tau), "axes": [m0.axes[i]]}
+        err = ctx.fit_error(m, sts, i)
+        if best is None or err < best[0]:
+            best = (err, m)
+    sse0 = float(np.sum(ctx.resid[b0:nf, i] ** 2))
+    m = best[1] if best is not None else m0.copy()
+    tau = m.effects.get("drift", {}).get("tau_s", T)
     for _ in range(2):
         m.effects.pop("drift", None)
         Yh_nd = m.simulate(ctx.U, sts)
         r = ctx.Y[:, i] - Yh_nd[:, i]
-        rate, amp_, tau, sse = ls(r)
-        m.effects["drift"] = {"rate_um_per_s": rate, "exp_amplitude_um": amp_, "tau_s": tau, "axes": [m0.axes[i]]}
-        # offset: the constant of the LS fit goes into the sensor offset
-        d = rate * t[:nf] + amp_ * -np.expm1(-t[:nf] / tau)
-        m.offset[i] += float(np.mean(r[:nf] - d))
-        m = _finish_mpi(ctx, m, sts, i)
+        A = np.column_stack([tt, -np.expm1(-tt / tau), np.ones(tt.size)])
+        coef, *_ = np.linalg.lstsq(A, r[b0:nf], rcond=None)
+        m.effects["drift"] = {"rate_um_per_s": float(coef[0]), "exp_amplitude_um": float(coef[1]),
+                              "tau_s": float(tau), "axes": [m0.axes[i]]}
+        m.offset[i] += float(coef[2])
+        m = _finish_mpi(ctx, m, sts, i, passes=2)
     e = m.effects["drift"]
-    ev = {"residual_slope_um_per_s": float(np.polyfit(t[:nf], ctx.resid[:nf, i], 1)[0]), "sse_nominal": sse0,
+    sse = float(np.sum((ctx.Y[b0:nf, i] - m.simulate(ctx.U, sts)[b0:nf, i]) ** 2))
+    ev = {"residual_slope_um_per_s": float(np.polyfit(tt, ctx.resid[b0:nf, i], 1)[0]), "sse_nominal": sse0,
           "sse_drift": sse, "drift_over_record_um": float(e["rate_um_per_s"] * t[-1]
                                                           + e["exp_amplitude_um"] * -math.expm1(-t[-1] / e["tau_s"]))}
     return Candidate("drift", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m, sts, ev)
@@ -331,7 +339,7 @@ def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float) -> tuple[float, flo
     """Frequency of the most prominent narrow line (power over the running median of the spectrum)."""
     n = r.size
     w = np.hanning(n)
-    nfft = 1 << int(math.ceil(math.log2(4 * n)))
+    nfft = 1 << math.ceil(math.log2(4 * n))
     spec = np.abs(np.fft.rfft((r - r.mean()) * w, nfft)) ** 2
     f = np.fft.rfftfreq(nfft, ts)
     from scipy.ndimage import median_filter
@@ -353,8 +361,8 @@ def _tone_ls(r: np.ndarray, t: np.ndarray, f: float) -> tuple[float, float, floa
 def fit_periodic(ctx: Context, i: int) -> Candidate:
     m0 = ctx.nominal
     nf = ctx.split.n_fit
-    t = ctx.t[:nf]
-    r = ctx.resid[:nf, i]
+    t = ctx.t[ctx.split.burn : nf]
+    r = ctx.resid[ctx.split.burn : nf, i]
     T = nf * ctx.ts
     f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T))
     df = 1.0 / T
@@ -413,7 +421,8 @@ def fit_resonance(ctx: Context, i: int) -> Candidate:
     prior = ctx.priors()[i]
     ax = m0.axes[i]
     T = linear_target(m0, ctx.H, ctx.Y)[:, i]
-    arx = _arx_mode(T[:nf] - T[:nf].mean(), ctx.P[:nf, i] - ctx.P[:nf, i].mean(), ctx.ts)
+    b0 = ctx.split.burn
+    arx = _arx_mode(T[b0:nf] - T[b0:nf].mean(), ctx.P[b0:nf, i] - ctx.P[b0:nf, i].mean(), ctx.ts)
     starts = ([arx] if arx and 5.0 <= arx[0] <= 0.45 * fs else []) + [(f, 0.03) for f, _ in peaks]
     decim = max(1, nf // 8000)
     f_m, z_m = m0.modes[i]
@@ -440,14 +449,15 @@ def fit_cross_coupling(ctx: Context, i: int) -> Candidate | None:
     if m0.n < 2:
         return None
     nf = ctx.split.n_fit
+    b0 = ctx.split.burn
     best = None
     for j in range(m0.n):
         if j == i:
             continue
-        x = ctx.P[:nf, j] ** 2
-        A = np.column_stack([x, np.ones(nf)])
-        c, *_ = np.linalg.lstsq(A, ctx.resid[:nf, i], rcond=None)
-        sse = float(np.sum((A @ c - ctx.resid[:nf, i]) ** 2))
+        x = ctx.P[b0:nf, j] ** 2
+        A = np.column_stack([x, np.ones(x.size)])
+        c, *_ = np.linalg.lstsq(A, ctx.resid[b0:nf, i], rcond=None)
+        sse = float(np.sum((A @ c - ctx.resid[b0:nf, i]) ** 2))
         if best is None or sse < best[0]:
             best = (sse, j, float(c[0]), float(c[1]))
     _, j, c, off = best
@@ -467,7 +477,7 @@ def fit_cross_coupling(ctx: Context, i: int) -> Candidate | None:
     m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, np.array([c]),
                              (np.array([-0.01]), np.array([0.01])), axes_idx=[i])
     c = m.effects["cross_coupling"]["coefficients_per_um"][key]
-    corr = float(np.corrcoef(ctx.P[:nf, j] ** 2, ctx.resid[:nf, i])[0, 1])
+    corr = float(np.corrcoef(ctx.P[b0:nf, j] ** 2, ctx.resid[b0:nf, i])[0, 1])
     ev = {"from_axis": m0.axes[j], "corr_residual_vs_other_position_sq": corr}
     return Candidate("cross_coupling", (m0.axes[i],), {"coefficients_per_um": {key: c}}, m, sts, ev)
 

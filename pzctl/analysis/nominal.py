@@ -36,10 +36,11 @@ class Split:
 
     n: int
     n_fit: int
+    burn: int = 0  # samples at the start that drive the states but enter no fit (start-up transient)
 
     @property
     def fit(self) -> slice:
-        return slice(0, self.n_fit)
+        return slice(self.burn, self.n_fit)
 
     @property
     def hold(self) -> slice:
@@ -141,10 +142,13 @@ def fit_output_params(
     return m, float(np.sum(((Y[rows] - Yh)[:, idx] / scale) ** 2))
 
 
+Bounds2 = tuple[tuple[float, float], tuple[float, float]]
+
+
 def fit_axis_linear(
     model: TwinModel, i: int, H: np.ndarray, target: np.ndarray, rows: slice, prior: tuple[float, float],
-    resonance: tuple[float, float] | None = None, res_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
-    decim: int = 1, mode_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    resonance: tuple[float, float] | None = None, res_bounds: Bounds2 | None = None,
+    decim: int = 1, mode_bounds: Bounds2 | None = None,
 ) -> tuple[TwinModel, float]:
     """Axis i's structural mode (and an extra resonance, if given) by output-error least squares; the
     coupling gains onto axis i and a constant are linear given the modes and solved in closed form
@@ -272,8 +276,9 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
         du = np.abs(np.diff(ue[: split.n_fit, i], prepend=ue[0, i]))
         jump = du > 0.02 * max(np.ptp(ue[: split.n_fit, i]), 1e-12)
         bad = np.convolve(jump.astype(float), np.ones(w + 1))[: split.n_fit] > 0
+        bad[: split.burn] = True
         keep = np.flatnonzero(~bad)
-        quiet.append(keep if keep.size > 0.4 * split.n_fit else np.arange(split.n_fit))
+        quiet.append(keep if keep.size > 0.4 * split.n_fit else np.arange(split.burn, split.n_fit))
     grids, params, sts, y_ref = [], [], [], []
     for i, a in enumerate(axes):
         yf = Y[rows, i]

@@ -181,8 +181,9 @@ def write_report(res, out_dir: str | Path) -> Path:
             f"{axes[i]}←{axes[j]} {g:+.4f}" for (i, j), g in ctx.nominal.couplings.items()))
     lines += ["", "## All candidates", "", "| cause | axis | gain | significant | parameters |", "|---|---|---|---|---|"]
     for r in d["ranked"]:
-        lines.append(f"| {r['cause']} | {','.join(r['axis'])} | {r['gain']:.1%} | {'yes' if r['significant'] else 'no'}"
-                     f" | `{json.dumps(r['params'])[:200]}` |")
+        sig = "yes" if r["significant"] else "no"
+        lines.append(f"| {r['cause']} | {','.join(r['axis'])} | {r['gain']:.1%} | {sig} | "
+                     f"`{json.dumps(r['params'])[:200]}` |")
     lines += ["", "## Figures", ""]
     for name, cap in figs:
         lines += [f"![{cap}]({name})", "", f"*{cap}*", ""]

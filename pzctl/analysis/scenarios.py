@@ -60,22 +60,24 @@ def draw_effect(cause: str, rng: np.random.Generator, axes: tuple[str, ...]) -> 
     if cause == "delay":
         p = {"samples": int(rng.integers(3, 21)), "output_samples": 0}
     elif cause == "rate_dependence":
-        p = {"coeff": float(rng.uniform(0.3, 1.0)), "rate_ref_v_per_s": 200.0, "tau_s": float(rng.uniform(0.02, 0.1))}
+        p = {"threshold_v": float(rng.uniform(2.0, 6.0)), "rate_ref_v_per_s": 200.0,
+             "tau_s": float(rng.uniform(0.02, 0.1))}
     elif cause == "drift":
-        p = {"rate_um_per_s": sgn() * float(rng.uniform(0.03, 0.1)),
-             "exp_amplitude_um": sgn() * float(rng.uniform(0.5, 2.0)), "tau_s": float(rng.uniform(3.0, 20.0))}
+        s = sgn()  # a warming amplifier: the exponential settling and the slow trend go the same way
+        p = {"rate_um_per_s": s * float(rng.uniform(0.08, 0.2)),
+             "exp_amplitude_um": s * float(rng.uniform(1.0, 3.0)), "tau_s": float(rng.uniform(3.0, 20.0))}
     elif cause == "resonance":
         p = {"freq_hz": float(rng.uniform(60.0, 200.0)), "damping": float(rng.uniform(0.01, 0.05))}
     elif cause == "cross_coupling":
         b = str(rng.choice([x for x in axes if x != a]))
-        c = sgn() * float(rng.uniform(3e-4, 1e-3))
+        c = sgn() * float(rng.uniform(6e-4, 1.5e-3))
         return ({"cross_coupling": {"enabled": True, "coefficients_per_um": {a + b: c}}},
                 {"axis": a, "from": b, "coefficients_per_um": {a + b: c}})
     elif cause == "sensor_nonlinearity":
         p = {"quadratic": sgn() * float(rng.uniform(0.01, 0.03)), "cubic": sgn() * float(rng.uniform(0.01, 0.03)),
              "range_um": 100.0}
     elif cause == "periodic_disturbance":
-        p = {"freq_hz": float(rng.uniform(20.0, 300.0)), "amplitude_um": float(rng.uniform(0.3, 1.0)),
+        p = {"freq_hz": float(rng.uniform(20.0, 300.0)), "amplitude_um": float(rng.uniform(0.8, 2.0)),
              "phase_deg": float(rng.uniform(0.0, 360.0))}
     elif cause == "saturation":
         p = {"v_out_min": float(rng.uniform(10.0, 25.0)), "v_out_max": float(rng.uniform(115.0, 135.0)),
@@ -86,14 +88,14 @@ def draw_effect(cause: str, rng: np.random.Generator, axes: tuple[str, ...]) -> 
     return eff, dict(p, axis=a)
 
 
-def make_record(effects: dict[str, Any] | None, seed: int, *, seconds: float = 15.0, fs: float = 2000.0,
+def make_record(effects: dict[str, Any] | None, seed: int, *, seconds: float = 12.0, fs: float = 1000.0,
                 axes: tuple[str, ...] = ("x", "y")) -> tuple[Record, Any]:
     """Simulate the rich stage on a rich excitation; returns (record, the stage's config without effects)."""
     from pzctl.sim.stage import Stage
 
     cfg = stage_config(axes, effects)
     stage = Stage(cfg, seed=seed, ts=1.0 / fs)
-    n = int(round(seconds * fs))
+    n = round(seconds * fs)
     rng = np.random.default_rng(10_000 + seed)
     lo = float(max(stage.v_min.max(), 0.0)) + 0.05 * float(np.min(stage.v_max - stage.v_min))
     hi = float(stage.v_max.min()) - 0.05 * float(np.min(stage.v_max - stage.v_min))

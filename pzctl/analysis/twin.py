@@ -110,13 +110,15 @@ class States:
     ZK: np.ndarray
 
 
-def rate_scale(x: np.ndarray, ts: float, gain: float, k_per_v_s: float, tau_s: float) -> np.ndarray:
-    """The stage's rate-dependence threshold multiplier 1 + k·ρ, ρ = low-pass(|dv/dt|) [V/s], v = gain·x."""
+def rate_increment(x: np.ndarray, ts: float, gain: float, k_per_s: float, tau_s: float) -> np.ndarray:
+    """The stage's rate-dependent threshold increment, in input units [V]: every play threshold grows by
+    threshold_v·ρ/rate_ref [V_amp] (k = threshold_v/rate_ref [s]), ρ = low-pass(|dv/dt|) [V_amp/s] with
+    v = gain·x, i.e. by k·ρ/gain in input units."""
     a = math.exp(-ts / tau_s)
     b = -math.expm1(-ts / tau_s)
     dx = np.abs(np.diff(np.concatenate(([0.0], x)))) * (abs(gain) * b / ts)
     rho = lfilter([1.0], [1.0, -a], dx)
-    return 1.0 + k_per_v_s * rho
+    return k_per_s * rho / abs(gain)
 
 
 def clamp_scan(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -154,15 +156,15 @@ def clamp_scan(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return out.reshape(nb * b, m)[:n]
 
 
-def play_bank_fast(x: np.ndarray, r: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
-    """Plays with thresholds r (scaled by scale(k) at sample k, if given) from zero states: (N, n)."""
-    rs = r[None, :] if scale is None else scale[:, None] * r[None, :]
+def play_bank_fast(x: np.ndarray, r: np.ndarray, add: np.ndarray | None = None) -> np.ndarray:
+    """Plays with thresholds r (plus add(k) at sample k, if given) from zero states: (N, n)."""
+    rs = r[None, :] if add is None else r[None, :] + add[:, None]
     return clamp_scan(x[:, None] - rs, x[:, None] + rs)
 
 
-def states(u_eff: np.ndarray, g: Grids, scale: np.ndarray | None = None) -> States:
+def states(u_eff: np.ndarray, g: Grids, add: np.ndarray | None = None) -> States:
     x = np.asarray(u_eff, dtype=float) - g.x0
-    zh = play_bank_fast(x, g.r_h, scale)
+    zh = play_bank_fast(x, g.r_h, add)
     if g.n_c:
         zk = creep_bank(x, g.r_k, g.lam, g.ts).reshape(x.size, -1)
     else:
@@ -196,8 +198,11 @@ EPS_SUP = 0.2
 
 
 def identify(st: States, g: Grids, y: np.ndarray, rows: slice | np.ndarray) -> AxisParams | None:
-    """Kuhnen's error model on samples ``rows``: S⁻¹[y] = H[x] + K[x] + offset (y already centred)."""
-    zh, zk, x = st.ZH[rows], st.ZK[rows], st.x[rows]
+    """Kuhnen's error model on samples ``rows``: S⁻¹[y] = H[x] + K[x] + offset (y already centred).
+
+    The target is the first play's output, which is x itself unless its threshold is rate dependent."""
+    zh, zk = st.ZH[rows], st.ZK[rows]
+    x = zh[:, 0]
     phi = np.empty((x.size, g.n_params))
     b = g.blocks()
     phi[:, b["play"]] = zh[:, 1:]
@@ -210,12 +215,65 @@ def identify(st: States, g: Grids, y: np.ndarray, rows: slice | np.ndarray) -> A
     return res.params if res.ok else None
 
 
+def identify_extra(st: States, g: Grids, y: np.ndarray, rows: slice | np.ndarray,
+                   extra: np.ndarray) -> tuple[AxisParams, np.ndarray, float] | None:
+    """Kuhnen's error model with additional free regressors (output-side terms such as drift or another
+    axis's p²), solved jointly with the mPI weights under the same constraints (PIQP).
+
+    The equation is x + wᵀΦ + cᵀe = 0 with Φ the mPI regressor; the extra terms enter S⁻¹[y] where y
+    does (x = −Φw − eᵀc), so in output units they are d ≈ (eᵀc)/w'₀ with w'₀ the central inverse-superposition
+    weight (the inverse gain). Returns (params, c, w'₀) or None."""
+    import piqp
+
+    from pzctl.ident.qp import constraint_matrix, params_from_weights
+
+    zh, zk, x = st.ZH[rows], st.ZK[rows], st.x[rows]
+    E = np.atleast_2d(np.asarray(extra, dtype=float)[rows].T).T
+    n0 = g.n_params
+    phi = np.empty((x.size, n0 + E.shape[1]))
+    b = g.blocks()
+    phi[:, b["play"]] = zh[:, 1:]
+    phi[:, b["sup"]] = -superposition_elements(y[rows], g.r_s_inv)
+    phi[:, b["creep"]] = zk
+    phi[:, b["offset"]] = 1.0
+    phi[:, n0:] = E
+    A = phi.T @ phi
+    bv = phi.T @ x
+    dg = np.diag(A).copy()
+    dg[dg <= 0] = 1.0
+    d = 1.0 / np.sqrt(dg)
+    P = A * d[:, None] * d[None, :]
+    P[np.diag_indices_from(P)] += 1e-9
+    G0, xl0, _ = constraint_matrix(g)
+    G = np.hstack([G0, np.zeros((G0.shape[0], E.shape[1]))]) * d
+    eps_scale = (g.r_h[-1] if g.n_h > 1 else 1.0) / max(float(np.abs(g.r_s_inv).max()), 1e-12)
+    h = np.full(G.shape[0], EPS_SUP * eps_scale)
+    xl = np.concatenate([xl0, np.full(E.shape[1], -np.inf)]) / d
+    s = piqp.DenseSolver()
+    s.settings.verbose = False
+    s.settings.eps_abs = 1e-10
+    s.settings.eps_rel = 1e-10
+    s.setup(np.asfortranarray(P), bv * d, None, None, np.asfortranarray(G), h, np.full(h.size, np.inf),
+            xl, np.full(xl.size, np.inf))
+    if s.solve() != piqp.PIQP_SOLVED:
+        return None
+    w = s.result.x * d
+    try:
+        p = params_from_weights(g, w[:n0])
+        p.validate()
+    except Exception:
+        return None
+    w0 = float(w[b["sup"]][g.i0])
+    return p, w[n0:], w0
+
+
 def make_grids(x: np.ndarray, y: np.ndarray, ts: float, x0: float, duration: float) -> Grids:
     """Threshold grids from the fit part's input and (centred) output ranges."""
     half = max(float(np.max(np.abs(x - x0))), 1e-9) * 1.001
     ylo, yhi = float(np.min(y)), float(np.max(y))
     span = max(yhi - ylo, 1e-9)
-    taus = [t for t in (0.01, 0.1, 1.0, 10.0) if t <= 2 * duration and t >= 2 * ts]
+    # creep lags no slower than a third of the fit part: slower ones would absorb any drift in it
+    taus = [t for t in (0.01, 0.1, 1.0, 10.0) if t <= duration / 3 and t >= 2 * ts]
     return grids_from_stroke(
         half, min(ylo, -0.05 * span) * 1.001, max(yhi, 0.05 * span) * 1.001, ts, x0=x0,
         n_play=12, n_sup_pos=3, n_sup_neg=3, creep_r_frac=(0.0,) if taus else (), creep_taus=taus,
@@ -352,11 +410,12 @@ class TwinModel:
             if only is not None and i != only:
                 out.append(None)
                 continue
-            scale = None
+            add = None
             if rd and self.mask("rate_dependence")[i]:
                 x = ue[:, i] - self.grids[i].x0
-                scale = rate_scale(x, self.ts, float(amp.gain[i]), rd["coeff"] / rd["rate_ref_v_per_s"], rd["tau_s"])
-            out.append(states(ue[:, i], self.grids[i], scale))
+                add = rate_increment(x, self.ts, float(amp.gain[i]), rd["threshold_v"] / rd["rate_ref_v_per_s"],
+                                     rd["tau_s"])
+            out.append(states(ue[:, i], self.grids[i], add))
         return out
 
     def hysteresis(self, sts: list[States]) -> np.ndarray:

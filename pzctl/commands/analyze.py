@@ -71,7 +71,7 @@ def run(args) -> int:
 def summary(res) -> str:
     lines = [f"{res.record.source}: {len(res.record.axes)} axes, {res.record.n} samples at "
              f"{1 / res.record.ts:g} Hz; held out {res.holdout[0]:.2f}–{res.holdout[1]:.2f} s",
-             f"nominal held-out NRMSE per axis: "
+             "nominal held-out NRMSE per axis: "
              + ", ".join(f"{a} {v:.4f}" for a, v in res.nominal_nrmse_per_axis.items())]
     if res.cause == "none":
         lines.append(f"cause: none (no extension gains >= {res.to_dict()['gain_min']:.0%} on held-out data)")

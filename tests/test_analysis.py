@@ -1,0 +1,280 @@
+"""Model-discrepancy analysis (pzctl analyze): hidden effects in data from the rich simulated stage.
+
+The data come from the rich stage (Preisach hysteresis with centre-dependent density, log(t) creep,
+lead-lag coupling, structural modes, noise, quantisation), not from the nominal twin, so every test faces
+a real structural mismatch. Each hidden effect's parameters and axis are drawn from a seeded generator
+(``pzctl.analysis.scenarios.draw_effect``); tolerances are stated in ``TOL`` and in docs/analysis.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+import yaml
+
+from pzctl.analysis.diagnose import GAIN_MIN, analyze
+from pzctl.analysis.scenarios import draw_effect, make_record
+from pzctl.cli import main
+from pzctl.data import write_csv
+
+AXES = ("x", "y")
+SEEDS = (0, 1)
+
+
+def _rng(cause: str, seed: int) -> np.random.Generator:
+    return np.random.default_rng([seed, sum(map(ord, cause))])
+
+
+@cache
+def scenario(cause: str, seed: int):
+    eff, truth = ({}, {}) if cause == "none" else draw_effect(cause, _rng(cause, seed), AXES)
+    rec, cfg = make_record(eff, seed)
+    return rec, cfg, truth, eff
+
+
+@cache
+def analysed(cause: str, seed: int):
+    rec, cfg, truth, _ = scenario(cause, seed)
+    return analyze(rec, cfg), truth
+
+
+def drift_curve(p: dict, t: np.ndarray) -> np.ndarray:
+    return p["rate_um_per_s"] * t + p["exp_amplitude_um"] * -np.expm1(-t / p["tau_s"])
+
+
+def check_params(cause: str, truth: dict, got: dict, rec) -> str | None:
+    """None if the fitted parameters match the hidden ones within the stated tolerance, else why not."""
+    if cause == "delay":
+        ok = abs(got["samples"] - truth["samples"]) <= 1
+    elif cause == "resonance":
+        ok = abs(got["freq_hz"] / truth["freq_hz"] - 1) <= 0.05 and 0.5 <= got["damping"] / truth["damping"] <= 2
+    elif cause == "periodic_disturbance":
+        ok = (abs(got["freq_hz"] - truth["freq_hz"]) <= 0.2
+              and abs(got["amplitude_um"] / truth["amplitude_um"] - 1) <= 0.2)
+    elif cause == "cross_coupling":
+        (k, c), = truth["coefficients_per_um"].items()
+        ok = k in got["coefficients_per_um"] and abs(got["coefficients_per_um"][k] / c - 1) <= 0.3
+    elif cause == "saturation":
+        ok = abs(got["v_out_max"] - truth["v_out_max"]) <= 5 and abs(got["v_out_min"] - truth["v_out_min"]) <= 5
+    elif cause == "rate_dependence":
+        ok = 0.5 <= got["threshold_v"] / truth["threshold_v"] <= 2
+    elif cause == "drift":
+        t = rec.t - rec.t[0]
+        d_true, d_got = drift_curve(truth, t), drift_curve(got, t)
+        d_true, d_got = d_true - d_true.mean(), d_got - d_got.mean()
+        ok = np.sqrt(np.mean((d_got - d_true) ** 2)) <= 0.35 * np.sqrt(np.mean(d_true**2))
+    elif cause == "sensor_nonlinearity":
+        p = np.linspace(-100, 100, 201)
+
+        def err(q):
+            return q["quadratic"] * p**2 / q["range_um"] + q["cubic"] * p**3 / q["range_um"] ** 2
+
+        e_t, e_g = err(truth), err(got)
+        ok = np.sqrt(np.mean((e_g - e_t) ** 2)) <= 0.35 * np.sqrt(np.mean(e_t**2))
+    else:
+        raise AssertionError(cause)
+    return None if ok else f"{cause}: fitted {got} vs hidden {truth}"
+
+
+DETECTABLE = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling", "periodic_disturbance",
+              "saturation")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("cause", DETECTABLE)
+def test_hidden_effect_is_named_with_its_parameters_and_gain(cause, seed):
+    res, truth = analysed(cause, seed)
+    rec = scenario(cause, seed)[0]
+    ranking = [(r.cause, r.axis, round(r.gain, 3)) for r in res.ranked]
+    assert res.cause == cause, f"named {res.cause}, ranking {ranking}, truth {truth}"
+    assert res.axis == (truth["axis"],), ranking
+    assert res.gain >= 0.20, ranking
+    why = check_params(cause, truth, res.params, rec)
+    assert why is None, why
+    # the JSON is self-consistent
+    d = res.to_dict()
+    assert math.isclose(d["gain"], 1 - d["nrmse_extended"] / d["nrmse_nominal"], rel_tol=1e-9)
+    assert d["holdout"]["from_s"] < d["holdout"]["to_s"]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(seed):
+    """Documented limitation: a static gauge nonlinearity on one axis's position is absorbed by the mPI's
+    superposition operator S (y = f(S[H[x]]) is again an mPI), so the nominal twin already explains it
+    and no extension can gain on it. The test states that the analysis does not *misattribute* it: the
+    nominal twin stays accurate and no other cause is named with a large gain."""
+    res, truth = analysed("sensor_nonlinearity", seed)
+    assert res.nominal_nrmse_per_axis[truth["axis"]] < 0.05
+    if res.cause not in ("none", "sensor_nonlinearity"):
+        assert res.gain < 0.5, [(r.cause, r.gain) for r in res.ranked]
+
+
+@pytest.mark.parametrize("seed", (0, 1, 2))
+def test_no_hidden_effect_gives_none(seed):
+    res, _ = analysed("none", seed)
+    ranking = [(r.cause, r.axis, round(r.gain, 3)) for r in res.ranked]
+    assert res.cause == "none", ranking
+    assert all(r.gain < GAIN_MIN for r in res.ranked)
+    assert res.gain == 0.0 and res.nrmse_extended == res.nrmse_nominal
+
+
+def test_two_effects_dominant_first_second_in_ranking():
+    rng = np.random.default_rng(5)
+    eff = {"delay": {"enabled": True, "samples": 12, "axes": ["x"]},
+           "periodic_disturbance": {"enabled": True, "freq_hz": float(rng.uniform(60, 200)), "amplitude_um": 1.5,
+                                    "phase_deg": 30.0, "axes": ["y"]}}
+    rec, cfg = make_record(eff, 3)
+    res = analyze(rec, cfg)
+    names = [r.cause for r in res.ranked]
+    assert res.cause == "delay", names
+    sig = [r.cause for r in res.ranked if r.significant]
+    assert "periodic_disturbance" in sig, [(r.cause, r.axis, r.gain) for r in res.ranked]
+    pd = next(r for r in res.ranked if r.cause == "periodic_disturbance")
+    assert pd.axis == ("y",)
+    assert abs(pd.params["freq_hz"] - eff["periodic_disturbance"]["freq_hz"]) < 0.2
+
+
+@pytest.mark.parametrize("cause", ("delay", "resonance", "periodic_disturbance", "cross_coupling"))
+def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
+    """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
+    inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
+    from pzctl.sim.stage import Stage
+    from pzctl.sim.stage_config import StageConfig
+
+    res, _ = analysed(cause, 0)
+    rec = scenario(cause, 0)[0]
+    out = tmp_path / "ext.yaml"
+    out.write_text(yaml.safe_dump(res.stage_config(), sort_keys=False))
+    ext = StageConfig.from_dict(yaml.safe_load(out.read_text()), where=str(out))
+    nom = StageConfig.from_dict(res.nominal_stage_config(), where="<nominal>")
+    assert getattr(ext.effects, cause).enabled
+
+    U = rec.U()
+    h = slice(res.ctx.split.n_fit, None)
+    idx = [rec.axes.index(a) for a in res.axis]
+
+    def nrmse_stage(cfg) -> float:
+        Y = Stage(cfg, seed=0, ts=rec.ts).simulate(U)
+        y, yh = rec.Y()[h][:, idx], Y[h][:, idx]
+        return float(np.sqrt(np.sum((y - yh) ** 2) / np.sum((y - y.mean(axis=0)) ** 2)))
+
+    n_nom, n_ext = nrmse_stage(nom), nrmse_stage(ext)
+    assert n_nom == pytest.approx(res.nrmse_nominal, rel=0.02)
+    assert n_ext == pytest.approx(res.nrmse_extended, rel=0.02)
+    assert 1 - n_ext / n_nom == pytest.approx(res.gain, abs=0.02)
+
+
+def test_cli_json_report_and_write_config(tmp_path, capsys):
+    rec = scenario("resonance", 1)[0]
+    path = tmp_path / "rec.csv"
+    cols = {f"u_{a}": rec.u[a] for a in rec.axes} | {f"y_{a}": rec.y[a] for a in rec.axes}
+    write_csv(path, rec.t, cols)
+    cfg = tmp_path / "stage.yaml"
+    cfg.write_text(scenario("resonance", 1)[1].to_yaml())
+    rc = main(["analyze", str(path), "--config", str(cfg), "--json", "-q", "--report", str(tmp_path / "rep"),
+               "--write-config", str(tmp_path / "out.yaml")])
+    assert rc == 0
+    d = json.loads(capsys.readouterr().out)
+    for k in ("cause", "axis", "params", "nrmse_nominal", "nrmse_extended", "gain", "holdout", "ranked"):
+        assert k in d
+    assert d["cause"] == "resonance"
+    assert {r["cause"] for r in d["ranked"]} == {"delay", "rate_dependence", "drift", "resonance", "cross_coupling",
+                                                   "sensor_nonlinearity", "periodic_disturbance", "saturation"}
+    for r in d["ranked"]:
+        assert set(r) >= {"cause", "gain", "params", "evidence"}
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "resonance" in md and "![" in md
+    for png in ("time.png", "loops.png", "residuals.png", "ranking.png", "evidence.png"):
+        assert (tmp_path / "rep" / png).stat().st_size > 1000
+    from pzctl.sim.stage_config import load_config
+
+    assert load_config(tmp_path / "out.yaml").effects.resonance.enabled
+
+
+def _write(tmp_path, name, t, u, y):
+    p = tmp_path / name
+    write_csv(p, t, {"u_x": u, "y_x": y})
+    return p
+
+
+def test_bad_data_gives_clear_errors(tmp_path, capsys):
+    t = np.arange(4000) * 1e-3
+    u = 5 + np.sin(2 * np.pi * t)
+    y = 20 * (u - 5)
+    # too short
+    p = _write(tmp_path, "short.csv", t[:500], u[:500], y[:500])
+    assert main(["analyze", str(p), "-q"]) == 2
+    assert "too short" in capsys.readouterr().err
+    # constant input
+    p = _write(tmp_path, "const.csv", t, np.full_like(u, 5.0), y)
+    assert main(["analyze", str(p), "-q"]) == 2
+    assert "constant" in capsys.readouterr().err
+    # NaN cell: an error naming the line, or dropped with --drop-nan
+    text = _write(tmp_path, "nan.csv", t, u, y).read_text().splitlines()
+    text[100] = text[100].rsplit(",", 1)[0] + ",nan"
+    p = tmp_path / "nan.csv"
+    p.write_text("\n".join(text) + "\n")
+    assert main(["analyze", str(p), "-q"]) == 2
+    assert "NaN" in capsys.readouterr().err
+    # irregular sampling
+    t2 = t.copy()
+    t2[2000:] += 0.0004
+    p = _write(tmp_path, "irr.csv", t2, u, y)
+    assert main(["analyze", str(p), "-q"]) == 2
+    assert "irregular" in capsys.readouterr().err
+    # header-less without --columns: a clear header error
+    p = tmp_path / "nohdr.csv"
+    p.write_text("\n".join(f",{a},{b},{c}" for a, b, c in zip(t, y, u, strict=True)))
+    assert main(["analyze", str(p), "-q"]) == 2
+    assert "header" in capsys.readouterr().err
+
+
+def test_twin_simulation_is_the_stage_twin():
+    """The analysis's twin (with every runnable extension) and the simulated stage running its YAML
+    agree sample by sample (noise/quantisation off): the extensions are the stage's own effects."""
+    from pzctl.sim.stage import Stage
+    from pzctl.sim.stage_config import StageConfig
+
+    res, _ = analysed("none", 0)
+    rec = scenario("none", 0)[0]
+    m = res.ctx.nominal.copy()
+    m.effects = {
+        "delay": {"samples": 3, "output_samples": 0, "axes": ["x"]},
+        "resonance": {"freq_hz": 120.0, "damping": 0.03, "axes": ["y"]},
+        "drift": {"rate_um_per_s": 0.05, "exp_amplitude_um": 1.0, "tau_s": 5.0, "axes": ["x"]},
+        "cross_coupling": {"coefficients_per_um": {"yx": 5e-4}},
+        "sensor_nonlinearity": {"quadratic": 0.01, "cubic": -0.01, "range_um": 100.0, "axes": ["y"]},
+        "periodic_disturbance": {"freq_hz": 50.0, "amplitude_um": 0.5, "phase_deg": 10.0, "axes": ["x"]},
+        "saturation": {"v_out_min": 20.0, "v_out_max": 120.0, "slew_v_per_s": 3000.0, "axes": ["y"]},
+    }
+    U = rec.U()
+    Y_twin = m.simulate(U)
+    cfg = StageConfig.from_dict(m.stage_dict(res.base), where="<twin>")
+    Y_stage = Stage(cfg, seed=0, ts=rec.ts).simulate(U)
+    assert np.max(np.abs(Y_twin - Y_stage)) < 1e-6 * np.ptp(Y_stage)
+
+
+def _real_path():
+    from pzctl.analysis.io import shared_data_dir
+
+    return shared_data_dir() / "smarthysteresis_piezo" / "hysteresis_v_150_1hz.csv"
+
+
+@pytest.mark.skipif(not _real_path().exists(), reason="measured record ../shared/data/smarthysteresis_piezo absent")
+def test_real_record_runs_and_is_consistent():
+    """Chandra et al. 2023 (MIT): no answer key; the analysis must run, fit the nominal twin well, and
+    report a self-consistent result (the finding itself is in docs/analysis.md)."""
+    from pzctl.analysis.io import load_smarthysteresis
+
+    rec = load_smarthysteresis(_real_path())
+    res = analyze(rec, None)
+    d = res.to_dict()
+    assert d["nrmse_nominal"] < 0.1
+    assert d["cause"] in ("none", "delay", "rate_dependence", "drift", "resonance", "cross_coupling",
+                          "sensor_nonlinearity", "periodic_disturbance", "saturation")
+    assert math.isclose(d["gain"], 0.0 if d["cause"] == "none" else 1 - d["nrmse_extended"] / d["nrmse_nominal"],
+                        abs_tol=1e-12)
