@@ -101,8 +101,8 @@ def table1_figures(result: dict[str, Any], out_dir: Path) -> list[str]:
             a2.set_title("tracking error |r − y| [µm]")
             a2.set_yscale("log")
             a2.set_xlabel("t [s] (measured periods)")
-            for a in (a0, a1):
-                a.set_aspect("equal", adjustable="datalim")
+            a0.set_aspect("equal", adjustable="datalim")
+            a1.set_aspect("equal", adjustable="box")
             if row == 0:
                 a0.legend(fontsize=7)
         fig.tight_layout()

@@ -19,17 +19,30 @@ def register(simsub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--warmup", type=float, default=3.0, help="warm-up periods before measuring (default 3)")
     p.add_argument("--periods", type=float, default=2.0, help="measured periods (default 2)")
+    p.add_argument("--rows", default=None, help="comma-separated subset of rows (sinusoid, circle, rectangle, "
+                   "lissajous1, lissajous2), for a quick run")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write Fig. 6 and Fig. 7 as PNG into DIR")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from pzctl.experiment import ExperimentSettings, format_table, run_table1, targets
+    from pzctl.errors import ConfigError
+    from pzctl.experiment import ROW_ORDER, ExperimentSettings, format_table, run_table1, targets
 
+    rows = ROW_ORDER
+    if args.rows:
+        rows = tuple(r.strip() for r in args.rows.split(",") if r.strip())
+        bad = [r for r in rows if r not in ROW_ORDER]
+        if bad or not rows:
+            raise ConfigError("--rows", args.rows, f"a comma-separated subset of {', '.join(ROW_ORDER)}")
+    if args.rate <= 0 or args.warmup < 0 or args.periods <= 0:
+        raise ConfigError("--rate/--warmup/--periods", (args.rate, args.warmup, args.periods),
+                          "rate > 0, warm-up >= 0, periods > 0")
     s = ExperimentSettings(rate_hz=args.rate, seed=args.seed, warmup_periods=args.warmup, periods=args.periods)
     log = None if args.json else (lambda m: print(m, file=sys.stderr))
-    res = run_table1(args.config, decoupler=args.decoupler, settings=s, keep_signals=bool(args.plots), log=log)
+    res = run_table1(args.config, decoupler=args.decoupler, settings=s, rows=rows, keep_signals=bool(args.plots),
+                     log=log)
     if args.plots:
         from pzctl.plots import table1_figures
 

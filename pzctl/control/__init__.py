@@ -1,1 +1,37 @@
-"""control"""
+"""Linear decoupling (paper §3.3, §4.2): FRF estimation, low-order fits, the decoupling controller.
+
+- :mod:`pzctl.control.frf`: multisine / sweep excitation and FRF estimators (MIMO least squares);
+- :mod:`pzctl.control.fit`: the paper's first-order all-pass and rational+delay fits;
+- :mod:`pzctl.control.lti`: state-space toolkit (combine, invert, discretise, poles, per-tick filter);
+- :mod:`pzctl.control.decoupler`: design, the per-tick ``Decoupler`` and its YAML form;
+- :mod:`pzctl.control.identify`: the identification procedure (``pzctl identify``);
+- :mod:`pzctl.control.loop`: deterministic simulation loops of the compensated stage;
+- :mod:`pzctl.control.fsm`: the measured FSM benchmark's FRF.
+
+For the daemon: ``load_decoupler(path, axes=..., ts=...)`` → ``Decoupler`` with ``reset(r0, y0)``,
+``update(r, y, out)`` / ``correction(r, y, out)`` per tick.
+"""
+
+from pzctl.control.decoupler import Decoupler, DecouplerDesign, design_blocks, load_decoupler
+from pzctl.control.fit import TF, fit_allpass, fit_error, fit_rational
+from pzctl.control.frf import FRF, frf_periodic, frf_sweep, log_sweep, multisine, multisine_bins
+from pzctl.control.lti import SS, LTIFilter
+
+__all__ = [
+    "FRF",
+    "SS",
+    "TF",
+    "Decoupler",
+    "DecouplerDesign",
+    "LTIFilter",
+    "design_blocks",
+    "fit_allpass",
+    "fit_error",
+    "fit_rational",
+    "frf_periodic",
+    "frf_sweep",
+    "load_decoupler",
+    "log_sweep",
+    "multisine",
+    "multisine_bins",
+]

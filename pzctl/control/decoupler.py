@@ -110,6 +110,16 @@ def _tf_ratio(a: TF, b: TF) -> TF:
     num = np.polymul(a.num[::-1], b.den[::-1])[::-1]
     den = np.polymul(a.den[::-1], b.num[::-1])[::-1]
     r = TF(a.k / b.k, num / num[0], den / den[0], 0.0, "ratio")
+    # cancel coinciding pole/zero pairs (e.g. the structural mode common to G_ij and G_ii)
+    z, p = list(r.zeros), list(r.poles)
+    for zz in list(z):
+        if p:
+            d = [abs(zz - pp) for pp in p]
+            k = int(np.argmin(d))
+            if d[k] <= 1e-6 * max(abs(zz), 1.0):
+                z.remove(zz)
+                p.pop(k)
+    r = TF(r.k, _unit_dc(np.array(z)), _unit_dc(np.array(p)), 0.0, "ratio")
     if r.num.size > r.den.size:
         z = r.zeros
         z = z[np.argsort(np.abs(z))][: r.den.size - 1]
@@ -202,7 +212,7 @@ def design_blocks(d: DecouplerDesign) -> DecouplerBlocks:
                              "(non-causal advance dropped)")
             row.append(s)
         elems.append(row)
-    M = SS.from_elements(elems).minimal()
+    M = SS.from_elements(elems)
     IM = SS(M.A, M.B, M.C, M.D + np.eye(n))
     Cc = IM.inv()
     if not Cc.stable():

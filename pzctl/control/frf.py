@@ -138,8 +138,9 @@ def frf_periodic(u: np.ndarray, y: np.ndarray, fs: float, n_period: int, *, bins
 
     The first ``skip_periods`` periods are dropped (transient), the rest are DFT'd per period and
     averaged; ``bins``: the excited lines (default: every bin where some input has more than
-    ``min_rel_power`` of the peak line power). ``detrend`` removes a linear trend per experiment and
-    channel before the DFT (slow drift leaks into the low lines otherwise). The std of H is estimated
+    ``min_rel_power`` of the peak line power). ``detrend`` removes a linear drift per experiment and
+    channel, estimated from the last-minus-first period difference (slow drift, e.g. creep, leaks into the
+    low lines otherwise). The std of H is estimated
     from the per-period estimates (NaN with one period).
     """
     U, Y = _as3(u), _as3(y)
@@ -151,12 +152,13 @@ def frf_periodic(u: np.ndarray, y: np.ndarray, fs: float, n_period: int, *, bins
         raise ValueError(f"{N} samples hold {N // n_period} periods of {n_period}; need > skip_periods")
     sl = slice(skip_periods * n_period, (skip_periods + P) * n_period)
     U, Y = U[:, sl], Y[:, sl]
-    if detrend:
-        t = np.arange(U.shape[1], dtype=float)
-        t -= t.mean()
-        Y = Y - Y.mean(axis=1, keepdims=True)
-        Y = Y - t[None, :, None] * (np.einsum("n,enc->ec", t, Y) / (t @ t))[:, None, :]
-        U = U - U.mean(axis=1, keepdims=True)
+    if detrend and P > 1:
+        # slow drift: slope from the difference of the last and first periods (the periodic response cancels
+        # exactly there, so the trend estimate does not leak the excitation into the low lines)
+        d = Y[:, (P - 1) * n_period :] - Y[:, :n_period]
+        slope = d.mean(axis=1, keepdims=True) / ((P - 1) * n_period)
+        t = np.arange(U.shape[1], dtype=float)[None, :, None]
+        Y = Y - slope * (t - t.mean())
     Uf = np.fft.rfft(U.reshape(n_exp, P, n_period, -1), axis=2)  # (e, p, k, c)
     Yf = np.fft.rfft(Y.reshape(n_exp, P, n_period, -1), axis=2)
     if bins is None:

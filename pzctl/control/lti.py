@@ -180,30 +180,6 @@ class SS:
         one = np.eye(self.n) if self.ts is not None else 0.0
         return self.C @ np.linalg.solve(one - self.A, self.B) + self.D
 
-    def minimal(self, tol: float = 1e-10) -> SS:
-        """Drop uncontrollable/unobservable states (Kalman decomposition by SVD; keeps the response)."""
-        if self.n == 0:
-            return self
-        sys = self
-        for _ in range(2):
-            # controllable subspace
-            n = sys.n
-            K = np.hstack([np.linalg.matrix_power(sys.A, i) @ sys.B for i in range(n)])
-            U, s, _ = np.linalg.svd(K)
-            r = int(np.sum(s > tol * max(s.max(), 1.0)))
-            T = U[:, :r]
-            sys = SS(T.T @ sys.A @ T, T.T @ sys.B, sys.C @ T, sys.D, sys.ts)
-            # observable subspace (dual)
-            n = sys.n
-            if n == 0:
-                break
-            O = np.vstack([sys.C @ np.linalg.matrix_power(sys.A, i) for i in range(n)])
-            _, s, Vt = np.linalg.svd(O)
-            r = int(np.sum(s > tol * max(s.max(), 1.0)))
-            T = Vt[:r].T
-            sys = SS(T.T @ sys.A @ T, T.T @ sys.B, sys.C @ T, sys.D, sys.ts)
-        return sys
-
     def to_dict(self) -> dict:
         return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "D": self.D.tolist(),
                 "ts": self.ts}
