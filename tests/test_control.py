@@ -304,3 +304,36 @@ def test_closed_loop_run_suppresses_cross_axis_error_by_5x():
     # and the driven axis is not made worse
     y = {mo: r["modes"][mo]["axes"]["y"]["nrmse"] for mo in ("c", "cd")}
     assert y["cd"] < y["c"]
+
+
+def test_driver_stage_adapter_matches_the_stage_through_the_sim_driver():
+    """``pzctl identify --daemon-config``: any driver seen as a stage; through the in-process sim driver the
+    samples are those of the simulated stage itself (same tick semantics: write, then read that sample)."""
+    from pzctl.control.hwstage import DriverStage
+    from pzctl.daemon.config import load_config
+    from pzctl.daemon.loop import driver_spec
+    from pzctl.hw.base import load_driver
+    from pzctl.sim.stage import load_stage
+
+    cfg = load_config(ROOT / "config" / "pzctl-sim.yaml")
+    drv = load_driver(cfg.driver_name)()
+    drv.configure(driver_spec(cfg))
+    drv.activate()
+    try:
+        ds = DriverStage(drv, cfg, pace=False)
+        ds.reset()  # ramp from the safe value to u_center at the slew limit
+        assert np.allclose(ds._u, ds.u_center)
+        n_ramp = drv.stats()["steps"]
+        st = load_stage(ROOT / "config" / "xyz200m-sim.yaml", seed=0, ts=1.0 / cfg.rate_hz)
+        st.reset()
+        st.step(np.array([a.safe_v for a in cfg.axes]))  # what activate() applied
+        u = ds.u_center.copy()
+        prev = np.array([a.safe_v for a in cfg.axes])
+        for _ in range(n_ramp - 1):  # the same ramp, clipped at the same slew
+            prev = np.clip(u, prev - ds._dv, prev + ds._dv)
+            st.step(prev)
+        U = ds.u_center + 0.5 * np.sin(np.arange(200)[:, None] * 0.05 + np.arange(3))
+        assert np.allclose(ds.simulate(U), st.simulate(U))
+    finally:
+        drv.deactivate()
+        drv.shutdown()

@@ -32,6 +32,11 @@ def register(sub) -> None:
     p.add_argument("--cutoff", type=float, default=30.0, help="Bessel feedback filter cut-off [Hz] (default 30)")
     p.add_argument("--order", type=int, default=2, help="Bessel filter order (default 2)")
     p.add_argument("--discretisation", choices=("tustin", "exact"), default="tustin")
+    p.add_argument("--daemon-config", default=None, metavar="PZCTL.yaml",
+                   help="instead of --config: identify through the driver of this daemon config (any driver: "
+                   "serial, Modbus, NI, sim), at its loop rate; the daemon must not be running")
+    p.add_argument("--no-pace", action="store_true", help="with --daemon-config: do not pace a non-paced driver "
+                   "in software (only sensible for simulated drivers)")
     p.add_argument("--fsm", default=None, metavar="DIR",
                    help="instead: the FRF of the measured FSM data in DIR (../shared/data/fsm_mimo_piezo)")
     p.set_defaults(func=run)
@@ -45,13 +50,34 @@ def run(args) -> int:
 
     if args.rate <= 0:
         raise ConfigError("--rate", args.rate, "a rate > 0 Hz")
-    stage = load_stage(args.config, seed=args.seed, ts=1.0 / args.rate)
-    res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
-                   method=args.discretisation)
+    drv = None
+    if args.daemon_config:
+        from pzctl.control.hwstage import DriverStage
+        from pzctl.daemon.config import load_config
+        from pzctl.daemon.loop import driver_spec
+        from pzctl.hw.base import load_driver
+
+        cfg = load_config(args.daemon_config)
+        drv = load_driver(cfg.driver_name)()
+        drv.configure(driver_spec(cfg))
+        drv.activate()
+        stage = DriverStage(drv, cfg, pace=False if args.no_pace else None)
+        args.rate = cfg.rate_hz
+        source = f"{args.daemon_config} (driver {cfg.driver_name})"
+    else:
+        stage = load_stage(args.config, seed=args.seed, ts=1.0 / args.rate)
+        source = str(args.config)
+    try:
+        res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
+                       method=args.discretisation)
+    finally:
+        if drv is not None:
+            drv.deactivate()
+            drv.shutdown()
     rep = res.report
-    rep["config"] = str(args.config)
+    rep["config"] = source
     if args.out:
-        res.decoupler.design.meta["stage_config"] = str(args.config)
+        res.decoupler.design.meta["stage_config"] = source
         res.decoupler.design.meta["rate_hz"] = args.rate
         res.decoupler.to_yaml(args.out)
         rep["out"] = str(args.out)
@@ -64,7 +90,7 @@ def run(args) -> int:
         print()
         return 0
     ax = rep["axes"]
-    print(f"identified {args.config} at {args.rate:g} Hz: {rep['frf_lines']} lines "
+    print(f"identified {source} at {args.rate:g} Hz: {rep['frf_lines']} lines "
           f"{rep['fit_bands_hz']['full'][0]:g}-{rep['fit_bands_hz']['full'][1]:g} Hz, "
           f"{rep['seconds_total']:.1f} s")
     print("low-frequency gain (≤ 2 Hz), rows = output, columns = input:")

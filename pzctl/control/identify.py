@@ -34,7 +34,7 @@ from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident
 
 @dataclass
 class SweepSettings:
-    n_period: int = 8192  # 4.1 s at 2 kHz: lines from 0.24 Hz
+    n_period: int | None = None  # None: the power of two nearest 4.1 s (8192 at 2 kHz: lines from 0.24 Hz)
     f_lo: float = 0.25
     f_hi: float = 450.0
     n_lines: int = 56
@@ -65,6 +65,10 @@ class IdentResult:
     records: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+def period_samples(ts: float, seconds: float = 4.096) -> int:
+    return int(2 ** round(np.log2(seconds / ts)))
+
+
 def pre_excitation(stage, seconds: float) -> np.ndarray:
     n = round(seconds / stage.ts)
     t = np.arange(n) * stage.ts
@@ -81,6 +85,8 @@ def sweep(loop: CompensatedLoop, s: SweepSettings, decoupler: Decoupler | None =
     """One multisine experiment per axis through the (frozen) compensator; FRF y_d → y_{k−1}."""
     st = loop.stage
     n = len(st.axes)
+    if s.n_period is None:
+        s.n_period = period_samples(st.ts)
     bins = multisine_bins(s.n_period, 1.0 / st.ts, s.f_lo, s.f_hi, s.n_lines)
     ms = multisine(s.n_period, 1.0 / st.ts, bins, rms=s.rms_um)
     N = (s.skip + s.periods) * s.n_period
