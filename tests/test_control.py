@@ -309,11 +309,12 @@ def test_closed_loop_run_suppresses_cross_axis_error_by_5x():
 def test_driver_stage_adapter_matches_the_stage_through_the_sim_driver():
     """``pzctl identify --daemon-config``: any driver seen as a stage; through the in-process sim driver the
     samples are those of the simulated stage itself (same tick semantics: write, then read that sample)."""
+    from pzctl.hw.base import load_driver
+    from pzctl.sim.stage import load_stage
+
     from pzctl.control.hwstage import DriverStage
     from pzctl.daemon.config import load_config
     from pzctl.daemon.loop import driver_spec
-    from pzctl.hw.base import load_driver
-    from pzctl.sim.stage import load_stage
 
     cfg = load_config(ROOT / "config" / "pzctl-sim.yaml")
     drv = load_driver(cfg.driver_name)()
