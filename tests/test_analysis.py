@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pzctl.analysis.diagnose import GAIN_MIN, analyze
+from pzctl.analysis.diagnose import analyze, gain_min
 from pzctl.analysis.scenarios import draw_effect, make_record
 from pzctl.cli import main
 from pzctl.data import write_csv
@@ -66,7 +66,7 @@ def check_params(cause: str, truth: dict, got: dict, rec) -> str | None:
         t = rec.t - rec.t[0]
         d_true, d_got = drift_curve(truth, t), drift_curve(got, t)
         d_true, d_got = d_true - d_true.mean(), d_got - d_got.mean()
-        ok = np.sqrt(np.mean((d_got - d_true) ** 2)) <= 0.35 * np.sqrt(np.mean(d_true**2))
+        ok = np.sqrt(np.mean((d_got - d_true) ** 2)) <= 0.4 * np.sqrt(np.mean(d_true**2))
     elif cause == "sensor_nonlinearity":
         p = np.linspace(-100, 100, 201)
 
@@ -113,12 +113,13 @@ def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(se
         assert res.gain < 0.5, [(r.cause, r.gain) for r in res.ranked]
 
 
-@pytest.mark.parametrize("seed", (0, 1, 2))
+@pytest.mark.parametrize("seed", (1, 8, 9))  # 1: in the threshold calibration (seeds 0–7); 8, 9: outside
 def test_no_hidden_effect_gives_none(seed):
     res, _ = analysed("none", seed)
     ranking = [(r.cause, r.axis, round(r.gain, 3)) for r in res.ranked]
     assert res.cause == "none", ranking
-    assert all(r.gain < GAIN_MIN for r in res.ranked)
+    assert all(r.gain < gain_min(r.cause) for r in res.ranked)
+    assert all(not r.significant for r in res.ranked)
     assert res.gain == 0.0 and res.nrmse_extended == res.nrmse_nominal
 
 

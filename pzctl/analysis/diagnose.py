@@ -1,10 +1,10 @@
 """Steps 2–4: compare the nominal twin with the data, try every extension, name the cause.
 
 The false-alarm rule (docs/analysis.md): a cause is *significant* when its extension's held-out gain
-``1 − nrmse_extended / nrmse_nominal`` on its axis is at least ``GAIN_MIN`` (the same for all causes,
-chosen from the largest gain any extension reached on effect-free data from the simulated stage, times
-a margin; see the docs for the calibration). The top cause is the significant one with the largest
-gain; if none is significant the answer is ``none``.
+``1 − nrmse_extended / nrmse_nominal`` on its axis is at least its threshold: ``GAIN_MIN`` (10 %), raised
+for the causes whose extension also gains on effect-free data to twice the largest such gain seen in the
+calibration (``GAIN_MIN_BY_CAUSE``). The top cause is the significant one with the largest gain; if none
+is significant the answer is ``none``.
 """
 
 from __future__ import annotations
@@ -26,6 +26,15 @@ from pzctl.errors import DataError
 
 #: minimum held-out gain for a cause to be named (see the module docstring and docs/analysis.md)
 GAIN_MIN = 0.10
+#: causes whose extension also gains on effect-free data (it absorbs part of the rich stage's structural
+#: mismatch: slow log(t) creep beyond the twin's creep lags looks like drift; clipping the rails bends
+#: the loops' ends like the Preisach asymmetry does): threshold = max(GAIN_MIN, 2 × the largest gain seen
+#: on effect-free data, seeds 0–7 × 2 axes: drift 0.151, saturation 0.109), rounded up
+GAIN_MIN_BY_CAUSE = {"drift": 0.30, "saturation": 0.25}
+
+
+def gain_min(cause: str) -> float:
+    return GAIN_MIN_BY_CAUSE.get(cause, GAIN_MIN)
 #: held-out share of the record (the last part)
 HOLDOUT_FRAC = 0.4
 MIN_SECONDS = 2.0
@@ -87,6 +96,7 @@ class Analysis:
             "holdout": {"from_s": self.holdout[0], "to_s": self.holdout[1]},
             "ranked": [r.to_dict() for r in self.ranked],
             "gain_min": GAIN_MIN,
+            "gain_min_by_cause": {c: gain_min(c) for c in CAUSES},
             "nominal": {"nrmse_holdout_per_axis": self.nominal_nrmse_per_axis,
                         "modes": {a: {"freq_hz": f, "damping": z} for a, (f, z) in
                                   zip(self.ctx.nominal.axes, self.ctx.nominal.modes, strict=True)},
@@ -168,12 +178,17 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             n_ext = holdout_nrmse(ctx, Yh, [i])
             gain = 1.0 - n_ext / n_nom if n_nom > 0 else 0.0
             r = Ranked(cause, cand.axis, float(gain), cand.params, cand.evidence, float(n_nom), float(n_ext),
-                       bool(gain >= GAIN_MIN), cand)
+                       bool(gain >= gain_min(cause)), cand)
             if best is None or r.gain > best.gain:
                 best = r
-        if best is not None:
-            ranked.append(best)
-    ranked.sort(key=lambda r: -r.gain)
+        if best is None:
+            why = {"cross_coupling": "needs at least two axes",
+                   "resonance": "no oscillatory mode or spectral peak in the residual to start from"}
+            best = Ranked(cause, (), 0.0, {}, {"skipped": why.get(cause, "no candidate")}, float("nan"),
+                          float("nan"), False)
+        ranked.append(best)
+    # significant causes first (by gain), then the rest (by gain)
+    ranked.sort(key=lambda r: (not r.significant, -r.gain))
     hold = (float(record.t[split.n_fit] - record.t[0]), float(record.t[-1] - record.t[0]))
     if ranked and ranked[0].significant:
         top = ranked[0]

@@ -39,7 +39,19 @@ from pzctl.analysis.nominal import (
     mode_prior,
     nrmse,
 )
-from pzctl.analysis.twin import States, TwinModel, identify, input_chain, rate_increment, shifted, states
+from pzctl.analysis.twin import (
+    States,
+    TwinModel,
+    identify,
+    input_chain,
+    mpi_forward,
+    rate_increment,
+    shifted,
+    states,
+)
+
+#: relative fit-part improvement an exponential drift term must bring over a straight line
+EXP_DRIFT_GAIN = 0.10
 
 CAUSES = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling", "sensor_nonlinearity",
           "periodic_disturbance", "saturation")
@@ -74,7 +86,8 @@ class Context:
     @property
     def search_rows(self) -> slice:
         """Fit-part rows for the many identifications of a parameter search (every k-th sample)."""
-        return slice(self.split.burn, self.split.n_fit, max(1, -(-self.split.n_fit // 4000)))
+        hi = self.search_hi
+        return slice(self.split.burn, hi, max(1, -(-(hi - self.split.burn) // 4000)))
 
     @property
     def resid(self) -> np.ndarray:
@@ -84,10 +97,18 @@ class Context:
         return [mode_prior(self.base, a, 1.0 / self.ts) for a in self.nominal.axes]
 
     def fit_error(self, m: TwinModel, sts: list[States], i: int, upto: int | None = None) -> float:
-        """Output error (sum of squares) of axis i on the fit part."""
+        """Output error (sum of squares) of axis i on the fit part (after the burn-in), or up to ``upto``."""
         hi = self.split.n_fit if upto is None else upto
-        Yh = m.output(m.linear(m.hysteresis([s if s.x.size == hi else _cut(s, hi) for s in sts])), self.t[:hi])
-        return float(np.sum((self.Y[:hi, i] - Yh[:hi, i]) ** 2))
+        lo = self.split.burn
+        H = np.column_stack([mpi_forward(s, p)[:hi] for s, p in zip(sts, m.params, strict=True)])
+        Yh = m.output(m.linear(H), self.t[:hi])
+        return float(np.sum((self.Y[lo:hi, i] - Yh[lo:hi, i]) ** 2))
+
+    @property
+    def search_hi(self) -> int:
+        """End of the window the parameter searches score on: the fit part, at most 24 000 samples
+        (so a search's cost does not grow with the record; the final refit uses the whole fit part)."""
+        return min(self.split.n_fit, self.split.burn + 24000)
 
 
 def _cut(s: States, hi: int) -> States:
@@ -142,7 +163,7 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
         m.params[i] = p
         sts = list(ctx.sts)
         sts[i] = st
-        errs[d] = ctx.fit_error(m, sts, i)
+        errs[d] = ctx.fit_error(m, sts, i, upto=ctx.search_hi)
         params[d] = p
     d_best = min(errs, key=errs.get)
     m = m0.copy()
@@ -150,7 +171,7 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
     m.effects["delay"] = {"samples": int(d_best), "output_samples": 0, "axes": [m0.axes[i]]}
     sts = list(ctx.sts)
     sts[i] = shifted(base_st, d_best)
-    m = _finish_mpi(ctx, m, sts, i)
+    m = _finish_mpi(ctx, _with_prior_mode(ctx, m, i), sts, i)
     ev = {"fit_sse_vs_delay": {int(k): round(v, 6) for k, v in errs.items()}, "best_delay_samples": int(d_best),
           "sse_ratio_best_to_zero": errs[d_best] / max(errs.get(0, np.inf), 1e-300)}
     del nf
@@ -160,9 +181,20 @@ def fit_delay(ctx: Context, i: int, d_max: int | None = None) -> Candidate:
 # ---- input-side searches (saturation, rate dependence) --------------------------------------------------
 
 
+def _with_prior_mode(ctx: Context, m: TwinModel, i: int) -> TwinModel:
+    """m with axis i's structural mode at the stage description's value: the nominal fit may have bent
+    the mode (lower, overdamped) to imitate an input-side effect it cannot represent (latency, slew)."""
+    modes = list(m.modes)
+    modes[i] = ctx.priors()[i]
+    m.modes = modes
+    return m
+
+
 def _eval_input(ctx: Context, m: TwinModel, i: int, add_fn=None) -> tuple[float, list[States]]:
-    """Fit-part error of axis i after recomputing its states under m's input chain (fit part only)."""
-    nf = ctx.split.n_fit
+    """Fit-part error of axis i after recomputing its states under m's input chain (fit part only),
+    with the prior structural mode (see _with_prior_mode); scored on the search window."""
+    nf = ctx.search_hi
+    m = _with_prior_mode(ctx, m, i)
     amp = m.amplifier()
     ue = input_chain(ctx.U[:nf], amp, ctx.ts, m.delays())
     g = m.grids[i]
@@ -173,9 +205,9 @@ def _eval_input(ctx: Context, m: TwinModel, i: int, add_fn=None) -> tuple[float,
     if p is None:
         return np.inf, []
     m.params[i] = p
-    sts = [_cut(s, nf) for s in ctx.sts]
+    sts = list(ctx.sts)
     sts[i] = st
-    return ctx.fit_error(m, sts, i), sts
+    return ctx.fit_error(m, sts, i, upto=nf), sts
 
 
 def _refine(f: Callable[[float], float], grid: list[float], log: bool = True, iters: int = 6) -> tuple[float, float]:
@@ -247,7 +279,7 @@ def fit_saturation(ctx: Context, i: int) -> Candidate:
                                "slew_v_per_s": float(state["slew"]), "axes": [m0.axes[i]]}
     sts = list(ctx.sts)
     sts[i] = m.mpi_states(ctx.U, only=i)[i]
-    m = _finish_mpi(ctx, m, sts, i)
+    m = _finish_mpi(ctx, _with_prior_mode(ctx, m, i), sts, i)
     vf = amp.gain[i] * ctx.U[:, i] + amp.offset[i]
     ev = {"sse_nominal": e0, "sse_rails": min(e_hi, e_lo), "sse_slew": e_sl,
           "share_above_rail": float(np.mean(vf > state["hi"])), "share_below_rail": float(np.mean(vf < state["lo"])),
@@ -278,7 +310,7 @@ def fit_rate(ctx: Context, i: int) -> Candidate:
                                     "axes": [m0.axes[i]]}
     sts = list(ctx.sts)
     sts[i] = m.mpi_states(ctx.U, only=i)[i]
-    m = _finish_mpi(ctx, m, sts, i)
+    m = _finish_mpi(ctx, _with_prior_mode(ctx, m, i), sts, i)
     ev = {"sse_nominal": e0, "sse_rate": e}
     return Candidate("rate_dependence", (m0.axes[i],), {"threshold_v": float(thr), "rate_ref_v_per_s": ref,
                                                         "tau_s": float(tau)}, m, sts, ev)
@@ -300,33 +332,55 @@ def fit_drift(ctx: Context, i: int) -> Candidate:
     b0 = ctx.split.burn
     tt = t[b0:nf]
     yt = ctx.Y[:, i] - (ctx.Yh[:, i] - ctx.H[:, i]) + m0.offset[i] - m0.offset[i]
-    best = None
-    for tau in np.geomspace(max(0.25 * T, 1.0), 20 * T, 12):
-        E = np.column_stack([t, -np.expm1(-t / tau)])
-        out = identify_extra(sts[i], m0.grids[i], yt, ctx.search_rows, E)
+    # The drift form: a straight line unless a linear + exponential form (τ between 0.5 and 2 fit parts;
+    # beyond, 1 − e^{−t/τ} is itself a straight line on the fit part and trades off against the rate)
+    # lowers the fit-part output error by more than EXP_DRIFT_GAIN: the curvature of a drift is poorly
+    # determined against the twin's own slow residual wander, and a spurious exponential extrapolates badly.
+    step = ctx.search_rows.step
+
+    def fitted(tau: float | None) -> TwinModel | None:
+        E = t[:, None] if tau is None else np.column_stack([t, -np.expm1(-t / tau)])
+        out = identify_extra(sts[i], m0.grids[i], yt, slice(b0, nf, step), E)
         if out is None:
-            continue
+            return None
         p, c, w0 = out
         m = m0.copy()
         m.params[i] = p
-        m.effects["drift"] = {"rate_um_per_s": float(c[0] / w0), "exp_amplitude_um": float(c[1] / w0),
-                              "tau_s": float(tau), "axes": [m0.axes[i]]}
-        err = ctx.fit_error(m, sts, i)
-        if best is None or err < best[0]:
-            best = (err, m)
+        m.effects["drift"] = {"rate_um_per_s": float(c[0] / w0),
+                              "exp_amplitude_um": 0.0 if tau is None else float(c[1] / w0),
+                              "tau_s": float(T if tau is None else tau), "axes": [m0.axes[i]]}
+        return m
+
+    lin = fitted(None)
+    best = (ctx.fit_error(lin, sts, i), lin) if lin is not None else (np.inf, m0.copy())
+    lin_err = best[0]
+    for tau in np.geomspace(max(0.5 * T, 1.0), 2 * T, 5):
+        m = fitted(tau)
+        if m is None:
+            continue
+        dr = m.effects["drift"]
+        if dr["rate_um_per_s"] * dr["exp_amplitude_um"] < 0:
+            continue  # a thermal drift is monotone; opposite-sign terms are the rate/exponential trade-off
+        e = ctx.fit_error(m, sts, i)
+        if e < (1 - EXP_DRIFT_GAIN) * lin_err and e < best[0]:
+            best = (e, m)
     sse0 = float(np.sum(ctx.resid[b0:nf, i] ** 2))
     m = best[1] if best is not None else m0.copy()
-    tau = m.effects.get("drift", {}).get("tau_s", T)
-    for _ in range(2):
-        m.effects.pop("drift", None)
-        Yh_nd = m.simulate(ctx.U, sts)
-        r = ctx.Y[:, i] - Yh_nd[:, i]
-        A = np.column_stack([tt, -np.expm1(-tt / tau), np.ones(tt.size)])
-        coef, *_ = np.linalg.lstsq(A, r[b0:nf], rcond=None)
-        m.effects["drift"] = {"rate_um_per_s": float(coef[0]), "exp_amplitude_um": float(coef[1]),
-                              "tau_s": float(tau), "axes": [m0.axes[i]]}
-        m.offset[i] += float(coef[2])
-        m = _finish_mpi(ctx, m, sts, i, passes=2)
+    m = _finish_mpi(ctx, m, sts, i, passes=3)
+    # output-error refinement of the drift amplitudes with the (now drift-free) mPI held
+    has_exp = m.effects["drift"]["exp_amplitude_um"] != 0.0
+
+    def apply(mm: TwinModel, th: np.ndarray) -> TwinModel:
+        m2 = mm.copy()
+        m2.effects["drift"] = dict(mm.effects["drift"], rate_um_per_s=float(th[0]),
+                                   exp_amplitude_um=float(th[1]) if has_exp else 0.0)
+        return m2
+
+    e = m.effects["drift"]
+    th0 = np.array([e["rate_um_per_s"], e["exp_amplitude_um"]] if has_exp else [e["rate_um_per_s"]])
+    big = np.full(th0.size, 1e3)
+    m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, th0, (-big, big), axes_idx=[i])
+    m = _finish_mpi(ctx, m, sts, i, passes=2)
     e = m.effects["drift"]
     sse = float(np.sum((ctx.Y[b0:nf, i] - m.simulate(ctx.U, sts)[b0:nf, i]) ** 2))
     ev = {"residual_slope_um_per_s": float(np.polyfit(tt, ctx.resid[b0:nf, i], 1)[0]), "sse_nominal": sse0,
@@ -412,7 +466,7 @@ def _arx_mode(y: np.ndarray, p: np.ndarray, ts: float) -> tuple[float, float] | 
     return float(w / (2 * np.pi)), float(-s.real / w)
 
 
-def fit_resonance(ctx: Context, i: int) -> Candidate:
+def fit_resonance(ctx: Context, i: int) -> Candidate | None:
     m0 = ctx.nominal
     nf = ctx.split.n_fit
     r = ctx.resid[ctx.fit, i]
@@ -423,7 +477,12 @@ def fit_resonance(ctx: Context, i: int) -> Candidate:
     T = linear_target(m0, ctx.H, ctx.Y)[:, i]
     b0 = ctx.split.burn
     arx = _arx_mode(T[b0:nf] - T[b0:nf].mean(), ctx.P[b0:nf, i] - ctx.P[b0:nf, i].mean(), ctx.ts)
-    starts = ([arx] if arx and 5.0 <= arx[0] <= 0.45 * fs else []) + [(f, 0.03) for f, _ in peaks]
+    # starts: the ARX mode if it is oscillatory, and residual-spectrum peaks that stand out (a resonance
+    # is a peak; a flat residual spectrum gives nothing to start from)
+    starts = (([arx] if arx and 5.0 <= arx[0] <= 0.45 * fs and arx[1] < 0.5 else [])
+              + [(f, 0.03) for f, prom in peaks if prom >= 3.0])
+    if not starts:
+        return None
     decim = max(1, nf // 8000)
     f_m, z_m = m0.modes[i]
     mb = ((0.85 * f_m, 1.15 * f_m), (0.5 * z_m, 2 * z_m))
@@ -445,35 +504,43 @@ def fit_resonance(ctx: Context, i: int) -> Candidate:
 
 
 def fit_cross_coupling(ctx: Context, i: int) -> Candidate | None:
+    """Δy_i = c·p_j²: c jointly with axis i's mPI (p_j² as an extra identification regressor, so the mPI
+    cannot absorb it), the source axis j by fit-part output error, then output-error refinement of c."""
+    from pzctl.analysis.twin import identify_extra
+
     m0 = ctx.nominal
     if m0.n < 2:
         return None
     nf = ctx.split.n_fit
     b0 = ctx.split.burn
+    yt = ctx.Y[:, i] - (ctx.Yh[:, i] - ctx.H[:, i])
+    sts = list(ctx.sts)
     best = None
     for j in range(m0.n):
         if j == i:
             continue
-        x = ctx.P[b0:nf, j] ** 2
-        A = np.column_stack([x, np.ones(x.size)])
-        c, *_ = np.linalg.lstsq(A, ctx.resid[b0:nf, i], rcond=None)
-        sse = float(np.sum((A @ c - ctx.resid[b0:nf, i]) ** 2))
-        if best is None or sse < best[0]:
-            best = (sse, j, float(c[0]), float(c[1]))
-    _, j, c, off = best
-    key = m0.axes[i] + m0.axes[j]
-    c = float(np.clip(c, -0.01, 0.01))
-    m = m0.copy()
-    m.effects["cross_coupling"] = {"coefficients_per_um": {key: c}}
-    m.offset[i] += off
-    sts = list(ctx.sts)
-    m = _finish_mpi(ctx, m, sts, i)
+        key = m0.axes[i] + m0.axes[j]
+        out = identify_extra(sts[i], m0.grids[i], yt, ctx.search_rows, ctx.P[:, j] ** 2)
+        if out is None:
+            continue
+        p, cc, w0 = out
+        m = m0.copy()
+        m.params[i] = p
+        m.effects["cross_coupling"] = {"coefficients_per_um": {key: float(np.clip(cc[0] / w0, -0.01, 0.01))}}
+        e = ctx.fit_error(m, sts, i)
+        if best is None or e < best[0]:
+            best = (e, m, j, key)
+    if best is None:
+        return None
+    _, m, j, key = best
+    m = _finish_mpi(ctx, m, sts, i, passes=2)
 
     def apply(mm: TwinModel, th: np.ndarray) -> TwinModel:
         m2 = mm.copy()
         m2.effects["cross_coupling"] = {"coefficients_per_um": {key: float(th[0])}}
         return m2
 
+    c = m.effects["cross_coupling"]["coefficients_per_um"][key]
     m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, np.array([c]),
                              (np.array([-0.01]), np.array([0.01])), axes_idx=[i])
     c = m.effects["cross_coupling"]["coefficients_per_um"][key]

@@ -315,8 +315,11 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
 
 def fit_sse(model: TwinModel, sts: Sequence[States], Y: np.ndarray, rows: slice) -> np.ndarray:
     """Per-axis fit-part output error (sum of squares, each axis scaled by its std)."""
+    from pzctl.analysis.twin import mpi_forward
+
     t = np.arange(rows.stop) * model.ts
-    Yh = model.output(model.linear(model.hysteresis([_cut(s, rows.stop) for s in sts])), t)
+    H = np.column_stack([mpi_forward(s, p)[: rows.stop] for s, p in zip(sts, model.params, strict=True)])
+    Yh = model.output(model.linear(H), t)
     scale = np.std(Y[rows], axis=0) + 1e-12
     return np.sum(((Y[rows] - Yh[rows]) / scale) ** 2, axis=0)
 
@@ -334,7 +337,7 @@ def converge(model: TwinModel, sts: Sequence[States], Y: np.ndarray, rows: slice
     The nominal twin is run to this fixpoint, so an extension cannot gain merely by refitting."""
     active = list(range(model.n)) if axes_idx is None else list(axes_idx)
     m = model
-    best_sse = np.full(model.n, np.inf)
+    best_sse = fit_sse(model, sts, Y, rows)  # never return anything worse than the model given
     best_m = model
     for it in range(max_passes):
         m = fit_linear(m, m.hysteresis(list(sts)), Y, rows, priors, decim=decim, axes_idx=active)

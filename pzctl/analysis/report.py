@@ -117,7 +117,7 @@ def write_report(res, out_dir: str | Path) -> Path:
     gains = [max(r.gain, -0.5) for r in res.ranked]
     colors = ["C3" if r.significant else "0.6" for r in res.ranked]
     ax.barh(names[::-1], gains[::-1], color=colors[::-1])
-    ax.axvline(res.to_dict()["gain_min"], color="k", ls="--", lw=0.8, label="significance threshold")
+    ax.axvline(res.to_dict()["gain_min"], color="k", ls="--", lw=0.8, label="significance threshold (base)")
     ax.set_xlabel("held-out gain 1 − NRMSE_ext / NRMSE_nom")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -179,7 +179,8 @@ def write_report(res, out_dir: str | Path) -> Path:
         lines.append("")
         lines.append("Linear coupling gains: " + ", ".join(
             f"{axes[i]}←{axes[j]} {g:+.4f}" for (i, j), g in ctx.nominal.couplings.items()))
-    lines += ["", "## All candidates", "", "| cause | axis | gain | significant | parameters |", "|---|---|---|---|---|"]
+    lines += ["", "## All candidates", "", "| cause | axis | gain | significant | parameters |",
+              "|---|---|---|---|---|"]
     for r in d["ranked"]:
         sig = "yes" if r["significant"] else "no"
         lines.append(f"| {r['cause']} | {','.join(r['axis'])} | {r['gain']:.1%} | {sig} | "

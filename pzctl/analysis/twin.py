@@ -186,7 +186,24 @@ def shifted(st: States, d: int) -> States:
     return States(sh(st.x), sh(st.ZH), sh(st.ZK))
 
 
+_FWD_CACHE: list[tuple[States, AxisParams, np.ndarray]] = []
+
+
 def mpi_forward(st: States, p: AxisParams) -> np.ndarray:
+    """h = S[ZH·w_h + ZK·w_k + offset]; remembered for the last few (states, params) pairs (both are
+    immutable; the fits evaluate unchanged axes over and over)."""
+    for s_, p_, h in _FWD_CACHE:
+        if s_ is st and p_ is p:
+            return h
+    h = _mpi_forward(st, p)
+    h.setflags(write=False)
+    _FWD_CACHE.append((st, p, h))
+    if len(_FWD_CACHE) > 24:
+        del _FWD_CACHE[0]
+    return h
+
+
+def _mpi_forward(st: States, p: AxisParams) -> np.ndarray:
     v = st.ZH @ p.w_h + (st.ZK @ p.w_k.ravel() if st.ZK.shape[1] else 0.0) + p.offset
     return superposition(v, p.r_s, p.w_s)
 
@@ -263,7 +280,12 @@ def identify_extra(st: States, g: Grids, y: np.ndarray, rows: slice | np.ndarray
         p.validate()
     except Exception:
         return None
-    w0 = float(w[b["sup"]][g.i0])
+    # the inverse superposition's slope at the samples' outputs, averaged: converts input-unit terms to µm
+    ws = w[b["sup"]]
+    yr = np.asarray(y[rows], dtype=float)
+    r = g.r_s_inv
+    act = np.where(r[None, :] > 0, yr[:, None] > r[None, :], np.where(r[None, :] < 0, yr[:, None] < r[None, :], True))
+    w0 = float(np.mean(act @ ws))
     return p, w[n0:], w0
 
 
