@@ -7,6 +7,7 @@ from pzctl.ident import (
     Database,
     IdentQP,
     OnlineIdentifier,
+    QPSettings,
     grids_from_stroke,
     params_from_weights,
     regressor,
@@ -58,16 +59,19 @@ def test_recursive_databases_equal_batch_qp():
     rng = np.random.default_rng(0)
     y = forward_axis(p, u)[0] + rng.normal(0, 0.05, u.size)  # noisy, so the optimum is not trivially w
     phi, _ = regressor(u - g.x0, y, g)
-    batch = IdentQP(g).solve(Database.from_regressor(phi[-12000:], u[-12000:] - g.x0))
     model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
-    oi = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0)
+    exact = QPSettings(ridge=1e-12)
+    oi = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0, settings=exact)
     ups = oi.push(u[:, None], y[:, None])
     assert len(ups) == 12
     last = ups[-1].per_axis["x"]
+    # the same QP in one batch over the last 6 windows' samples, with the same prior (previous solution)
+    batch = IdentQP(g, exact).solve(Database.from_regressor(phi[-12000:], u[-12000:] - g.x0),
+                                    prior=ups[-2].per_axis["x"].w)
     assert last.ok and batch.ok
     np.testing.assert_allclose(last.w, batch.w, rtol=1e-6, atol=1e-8 * np.abs(batch.w).max())
     # chunking does not matter: push sample blocks of odd sizes
-    oi2 = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0)
+    oi2 = OnlineIdentifier([g], model0, n_k=2000, n_t=6, min_excitation=0.0, settings=exact)
     ups2 = []
     for a, b in zip(range(0, u.size, 777), range(777, u.size + 777, 777), strict=True):
         ups2 += oi2.push(u[a:b, None], y[a:b, None])
@@ -82,7 +86,8 @@ def test_delay_alignment_pairs_x_k_minus_d_with_y_k():
     model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
     errs = {}
     for delay in (0, d):
-        oi = OnlineIdentifier([g], model0, n_k=4000, n_t=4, delay=delay, min_excitation=0.0)
+        oi = OnlineIdentifier([g], model0, n_k=4000, n_t=4, delay=delay, min_excitation=0.0,
+                              settings=QPSettings(ridge=1e-12))
         ups = oi.push(u[:, None], y[:, None])
         errs[delay] = ups[-1].per_axis["x"].cost
     assert errs[d] < 1e-6 * errs[0]
@@ -109,7 +114,7 @@ def test_failed_solve_never_reaches_the_model():
     y[1500] = np.nan  # a bad sensor sample
     model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
     oi = OnlineIdentifier([g], model0, n_k=2000, n_t=3, min_excitation=0.0)
-    ups = oi.push(u[:, None], y[:, None])
+    ups = oi.push(u[:2000, None], y[:2000, None])
     assert ups[0].model is None and not ups[0].ok
     assert oi.model is model0 and oi.counters["rejected_nonfinite"] == 1
     g2 = grids_from_stroke(5.0, -100, 100, TS, x0=5.0)
@@ -146,3 +151,32 @@ def test_online_identification_then_compensation_linearises_the_plant():
     y_plant, _ = forward_axis(p, x)
     nrmse = np.linalg.norm(y_plant - yd) / np.linalg.norm(yd)
     assert nrmse < 2e-3
+
+
+def test_weights_params_round_trip_and_linear_start_is_the_prior():
+    g, w, p = true_model(9)
+    from pzctl.ident import weights_from_params
+
+    np.testing.assert_allclose(weights_from_params(g, p), w, rtol=1e-12, atol=1e-15)
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    w0 = weights_from_params(g, model0["x"])
+    assert w0[g.blocks()["sup"]][g.i0] == pytest.approx(1 / 20.0)
+
+
+def test_small_motion_keeps_unexcited_weights_at_the_prior_instead_of_failing():
+    """A ±15 % motion on a full-stroke grid leaves the large plays unexcited: the online solve must
+    still succeed (the ridge is a prior), and must not invent hysteresis in directions it never saw."""
+    g, w, p = true_model(10)
+    t = np.arange(12000) * TS
+    u = 5 + 0.75 * np.sin(2 * np.pi * 0.7 * t) + 0.1 * np.sin(2 * np.pi * 3.3 * t)
+    y, _ = forward_axis(p, u)
+    model0 = ModelSet.linear(("x",), [20.0], [g.x0], [g], ts=TS)
+    oi = OnlineIdentifier([g], model0, n_k=3000, n_t=4)
+    ups = oi.push(u[:, None], y[:, None])
+    assert all(up.ok for up in ups), [up.reason for up in ups]
+    # the large plays (threshold above the motion amplitude) stay at the prior's zero
+    big = g.r_h[1:] > 1.0
+    assert np.abs(ups[-1].per_axis["x"].w[g.blocks()["play"]][big]).max() < 1e-3
+    # and the identified model predicts this motion well
+    y_hat, _ = forward_axis(oi.model["x"], u)
+    assert np.linalg.norm(y_hat - y) / np.linalg.norm(y - y.mean()) < 0.01

@@ -18,9 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pzctl.errors import ModelError
 from pzctl.ident.database import Database, DatabaseWindow
 from pzctl.ident.grids import Grids
-from pzctl.ident.qp import IdentQP, QPSettings, SolveResult
+from pzctl.ident.qp import IdentQP, QPSettings, SolveResult, weights_from_params
 from pzctl.ident.regressor import RegressorState, regressor
 from pzctl.mpi.params import ModelSet
 
@@ -50,6 +51,7 @@ class _AxisIdent:
         self.ybuf = np.empty(n_k)
         self.fill = 0
         self.last_x_ptp = 0.0
+        self.prior: np.ndarray | None = None  # last accepted weights: the ridge pulls towards them
 
 
 class OnlineIdentifier:
@@ -72,14 +74,22 @@ class OnlineIdentifier:
         self.min_excitation = min_excitation
         self.counters: Counter[str] = Counter()
         self.samples = 0
-        st = settings or QPSettings()
+        # online, the ridge is a prior: directions the recent windows do not excite (large plays during
+        # small motions) keep what earlier windows or the start model said, instead of making the
+        # problem ill-conditioned and every solve fail
+        st = settings or QPSettings(ridge=1e-9)
         self._axes = []
         for g, p in zip(grids, model.params, strict=True):
             # S⁻¹ slope floor ε in units of V/µm: scale by the grid's input/output ranges
             eps_scale = (g.r_h[-1] if g.n_h > 1 else 1.0) / max(abs(g.r_s_inv).max(), 1e-12)
-            self._axes.append(_AxisIdent(g, n_k, n_t, delay, st, eps_scale))
+            ax = _AxisIdent(g, n_k, n_t, delay, st, eps_scale)
             if p.x0 != g.x0:
                 raise ValueError(f"model x0 {p.x0} differs from grid x0 {g.x0}")
+            try:
+                ax.prior = weights_from_params(g, p)
+            except ModelError:
+                ax.prior = None  # a start model on another grid: pull towards zero
+            self._axes.append(ax)
 
     @property
     def n_k(self) -> int:
@@ -138,11 +148,12 @@ class OnlineIdentifier:
                 per_axis[a] = f"rejected: input moved {db.x_ptp:.3g} V < {self.min_excitation:g} of range"
                 continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
             ax.window.push(db)
-            res = ax.qp.solve(ax.window.total(), delay=ax.delay)
+            res = ax.qp.solve(ax.window.total(), delay=ax.delay, prior=ax.prior)
             solve_s += res.solve_s
             self.counters["solves"] += 1
             per_axis[a] = res
             if res.ok:
+                ax.prior = res.w
                 model = model.replace_axis(a, res.params, version=model.version)
                 accepted += 1
             else:

@@ -30,7 +30,7 @@ from pzctl.mpi.params import AxisParams, superposition_inverse
 @dataclass(frozen=True)
 class QPSettings:
     eps_sup: float = 1e-6  # ε for the S⁻¹ partial sums, relative to (x range / y range)
-    ridge: float = 1e-12  # relative to the unit diagonal of the scaled Hessian
+    ridge: float = 1e-12  # relative to the unit diagonal of the scaled Hessian (towards the prior)
     max_cond: float = 1e13
     eps_abs: float = 1e-11
     eps_rel: float = 1e-11
@@ -68,6 +68,22 @@ def constraint_matrix(g: Grids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     x_l[b["play"]] = 0.0
     x_l[b["creep"]] = 0.0
     return G, x_l, np.full(n, np.inf)
+
+
+def weights_from_params(g: Grids, p: AxisParams) -> np.ndarray:
+    """The identification weight vector of a parameter set on grid ``g`` (inverse of params_from_weights)."""
+    if not np.array_equal(p.r_h, g.r_h) or p.w_h[0] != 1.0:
+        raise ModelError("parameter set is not on this grid (play thresholds differ or w_h[0] != 1)")
+    r_si, w_si = superposition_inverse(p.r_s, p.w_s)
+    if not np.allclose(r_si, g.r_s_inv, rtol=1e-9, atol=1e-9 * max(1.0, float(np.abs(g.r_s_inv).max()))):
+        raise ModelError("parameter set is not on this grid (inverse superposition thresholds differ)")
+    w = np.empty(g.n_params)
+    b = g.blocks()
+    w[b["play"]] = p.w_h[1:]
+    w[b["sup"]] = w_si
+    w[b["creep"]] = p.w_k.ravel()[: g.n_c]
+    w[b["offset"]] = p.offset
+    return w
 
 
 def params_from_weights(g: Grids, w: np.ndarray, *, delay: int = 0) -> AxisParams:
@@ -127,23 +143,30 @@ class IdentQP:
         ha = self._h[act] - Gs[act][:, at_bound] @ xb[at_bound]
         k = Ga.shape[0]
         kkt = np.block([[Pf, Ga.T], [Ga, np.zeros((k, k))]])
+        rhs_all = np.concatenate((rhs, ha))
         try:
-            sol = np.linalg.solve(kkt, np.concatenate((rhs, ha)))
+            sol = np.linalg.solve(kkt, rhs_all)
         except np.linalg.LinAlgError:
+            return x
+        # an ill-conditioned KKT system gives garbage: keep the polish only if it really solves it
+        if np.linalg.norm(kkt @ sol - rhs_all) > 1e-9 * max(1.0, float(np.linalg.norm(rhs_all))):
             return x
         xp = xb.copy()
         xp[free] = sol[: free.sum()]
         feasible = (xp - lb >= -tol).all() and (Gs @ xp - self._h >= -tol).all()
         if k and (sol[free.sum():] > tol).any():  # a multiplier of the wrong sign: wrong active set
             feasible = False
-        # a polish is a small correction; a large move means the KKT system was too ill-conditioned
-        if not feasible or not np.isfinite(xp).all() or np.abs(xp - x).max() > 1e-2 * max(1.0, np.abs(x).max()):
+        if not feasible or not np.isfinite(xp).all():
             return x
+
         def cost(v: np.ndarray) -> float:
             return float(0.5 * v @ P @ v + c @ v)
         return xp if cost(xp) <= cost(x) + 1e-12 * (1 + abs(cost(x))) else x
 
-    def solve(self, db: Database, *, delay: int = 0, validate: bool = True) -> SolveResult:
+    def solve(self, db: Database, *, delay: int = 0, validate: bool = True,
+              prior: np.ndarray | None = None) -> SolveResult:
+        """Solve over one (summed) database. ``prior``: weights the ridge pulls towards (default 0), so
+        directions the data do not excite keep their earlier values instead of collapsing."""
         t0 = time.perf_counter()
         A, bvec = db.A, db.b
         if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
@@ -154,6 +177,8 @@ class IdentQP:
         P = A * d[:, None] * d[None, :]
         P[np.diag_indices_from(P)] += self.settings.ridge
         c = bvec * d
+        if prior is not None:
+            c = c - self.settings.ridge * (np.asarray(prior, dtype=float) / d)
         cond = float(np.linalg.cond(P))
         if not np.isfinite(cond) or cond > self.settings.max_cond:
             return SolveResult(False, f"ill-conditioned (cond {cond:.3g} > {self.settings.max_cond:.3g})",
