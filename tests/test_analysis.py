@@ -134,6 +134,7 @@ def test_two_effects_dominant_first_second_in_ranking():
     assert res.cause == "delay", names
     sig = [r.cause for r in res.ranked if r.significant]
     assert "periodic_disturbance" in sig, [(r.cause, r.axis, r.gain) for r in res.ranked]
+    assert names[1] == "periodic_disturbance", names
     pd = next(r for r in res.ranked if r.cause == "periodic_disturbance")
     assert pd.axis == ("y",)
     assert abs(pd.params["freq_hz"] - eff["periodic_disturbance"]["freq_hz"]) < 0.2
@@ -279,3 +280,20 @@ def test_real_record_runs_and_is_consistent():
                           "sensor_nonlinearity", "periodic_disturbance", "saturation")
     assert math.isclose(d["gain"], 0.0 if d["cause"] == "none" else 1 - d["nrmse_extended"] / d["nrmse_nominal"],
                         abs_tol=1e-12)
+
+
+def test_progress_on_a_terminal_only():
+    import io
+
+    from pzctl.analysis.diagnose import terminal_progress
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    assert terminal_progress(io.StringIO()) is None
+    s = Tty()
+    say = terminal_progress(s)
+    say("extension delay on axis x")
+    say("done in 1.0 s: delay")
+    assert "extension delay" in s.getvalue() and s.getvalue().endswith("\n")
