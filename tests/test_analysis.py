@@ -123,21 +123,32 @@ def test_no_hidden_effect_gives_none(seed):
     assert res.gain == 0.0 and res.nrmse_extended == res.nrmse_nominal
 
 
-def test_two_effects_dominant_first_second_in_ranking():
-    rng = np.random.default_rng(5)
-    eff = {"delay": {"enabled": True, "samples": 12, "axes": ["x"]},
-           "periodic_disturbance": {"enabled": True, "freq_hz": float(rng.uniform(60, 200)), "amplitude_um": 1.5,
-                                    "phase_deg": 30.0, "axes": ["y"]}}
-    rec, cfg = make_record(eff, 3)
+TWO_EFFECTS = {
+    # different axes: a latency on x dominates, a tone on y
+    "delay+tone": ({"delay": {"enabled": True, "samples": 12, "axes": ["x"]},
+                    "periodic_disturbance": {"enabled": True, "freq_hz": 172.7, "amplitude_um": 1.5,
+                                             "phase_deg": 30.0, "axes": ["y"]}}, 3, "delay", "periodic_disturbance"),
+    # same axis: a resonance hides a tone under its residual until it is modelled
+    "resonance+tone": ({"resonance": {"enabled": True, "freq_hz": 110.0, "damping": 0.02, "axes": ["x"]},
+                        "periodic_disturbance": {"enabled": True, "freq_hz": 47.3, "amplitude_um": 1.5,
+                                                 "phase_deg": 0.0, "axes": ["x"]}}, 4, "resonance",
+                       "periodic_disturbance"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TWO_EFFECTS))
+def test_two_effects_dominant_first_second_in_ranking(case):
+    eff, seed, first, second = TWO_EFFECTS[case]
+    rec, cfg = make_record(eff, seed)
     res = analyze(rec, cfg)
-    names = [r.cause for r in res.ranked]
-    assert res.cause == "delay", names
-    sig = [r.cause for r in res.ranked if r.significant]
-    assert "periodic_disturbance" in sig, [(r.cause, r.axis, r.gain) for r in res.ranked]
-    assert names[1] == "periodic_disturbance", names
-    pd = next(r for r in res.ranked if r.cause == "periodic_disturbance")
-    assert pd.axis == ("y",)
-    assert abs(pd.params["freq_hz"] - eff["periodic_disturbance"]["freq_hz"]) < 0.2
+    table = [(r.cause, r.axis, round(r.gain, 3), r.gain_given_top, r.significant) for r in res.ranked]
+    assert res.cause == first, table
+    assert res.ranked[1].cause == second and res.ranked[1].significant, table
+    assert res.ranked[1].axis == tuple(eff[second]["axes"])
+    assert abs(res.ranked[1].params["freq_hz"] - eff[second]["freq_hz"]) < 0.2
+    assert abs(res.ranked[1].params["amplitude_um"] / eff[second]["amplitude_um"] - 1) < 0.2
+    # nothing else survives being refitted on top of the dominant cause
+    assert [r.cause for r in res.ranked if r.significant] == [first, second], table
 
 
 @pytest.mark.parametrize("cause", ("delay", "resonance", "periodic_disturbance", "cross_coupling"))

@@ -52,11 +52,14 @@ class Ranked:
     nrmse_extended: float
     significant: bool
     candidate: Candidate | None = field(default=None, repr=False)
+    #: held-out gain of this extension on top of the named cause's extended twin (None for the top cause)
+    gain_given_top: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"cause": self.cause, "axis": list(self.axis), "gain": self.gain, "params": _plain(self.params),
                 "evidence": _plain(self.evidence), "nrmse_nominal": self.nrmse_nominal,
-                "nrmse_extended": self.nrmse_extended, "significant": self.significant}
+                "nrmse_extended": self.nrmse_extended, "significant": self.significant,
+                "gain_given_top": _plain(self.gain_given_top)}
 
 
 @dataclass
@@ -189,6 +192,7 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
         ranked.append(best)
     # significant causes first (by gain), then the rest (by gain)
     ranked.sort(key=lambda r: (not r.significant, -r.gain))
+    explain_away(ctx, ranked, say)
     hold = (float(record.t[split.n_fit] - record.t[0]), float(record.t[-1] - record.t[0]))
     if ranked and ranked[0].significant:
         top = ranked[0]
@@ -201,6 +205,57 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
     res.elapsed_s = time.perf_counter() - t0
     say(f"done in {res.elapsed_s:.1f} s: {res.cause}")
     return res
+
+
+def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None]) -> None:
+    """Every other cause is refitted on top of the named (top) cause's extended twin — on the top cause's
+    axis, and on its own axis if it was significant alone — and is significant only if it still gains
+    its threshold there (``gain_given_top``, also in its evidence). A candidate that merely imitates the
+    top cause (a rate-dependent loop width imitating a latency) is so explained away, and a second
+    effect hidden under the dominant one's residual on the same axis becomes visible. Re-sorts ``ranked``:
+    the top cause, then by ``gain_given_top``."""
+    if not ranked or not ranked[0].significant or ranked[0].candidate is None:
+        return
+    from pzctl.analysis.nominal import converge
+
+    top = ranked[0]
+    sts = list(top.candidate.sts)
+    # the extended twin is run to the same fixpoint as the nominal one, so that refitting alone gains nothing
+    say(f"refitting the twin with {top.cause} to its fixpoint")
+    ext, _ = converge(top.candidate.model, sts, ctx.Y, ctx.fit, ctx.priors(), max(1, ctx.split.n_fit // 8000))
+    ctx2 = Context(ctx.U, ctx.Y, ctx.ts, ctx.split, ext, sts, ctx.base)
+    top_axes = [ext.axes.index(a) for a in top.axis]
+    for r in ranked[1:]:
+        if r.cause in ext.effects:
+            continue
+        axes = set(top_axes)
+        if r.significant and r.axis:
+            axes.add(ext.axes.index(r.axis[0]))
+        best: tuple[float, Candidate | None, int] | None = None
+        for i in sorted(axes):
+            say(f"extension {r.cause} on axis {ext.axes[i]} on top of {top.cause}")
+            cand = FITTERS[r.cause](ctx2, i)
+            if cand is None:
+                continue
+            n_top = holdout_nrmse(ctx2, ctx2.Yh, [i])
+            n2 = holdout_nrmse(ctx2, cand.model.simulate(ctx2.U, cand.sts), [i])
+            g2 = 1.0 - n2 / n_top if n_top > 0 else 0.0
+            if best is None or g2 > best[0]:
+                best = (g2, cand, i)
+        if best is None:
+            r.gain_given_top = 0.0
+            r.significant = False
+            continue
+        g2, cand, i = best
+        r.gain_given_top = float(g2)
+        r.evidence = dict(r.evidence, gain_given_top=float(g2), top_cause=top.cause)
+        r.significant = bool(g2 >= gain_min(r.cause))
+        if r.significant:
+            # report the fit made on top of the named cause (possibly on another axis than alone)
+            r.axis, r.params, r.candidate = cand.axis, cand.params, cand
+            r.evidence = dict(cand.evidence, gain_given_top=float(g2), top_cause=top.cause)
+    ranked.sort(key=lambda r: (r is not top, not r.significant,
+                               -(r.gain_given_top if r.gain_given_top is not None else r.gain)))
 
 
 def terminal_progress(stream=sys.stderr) -> Callable[[str], None] | None:
