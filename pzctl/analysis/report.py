@@ -179,11 +179,14 @@ def write_report(res, out_dir: str | Path) -> Path:
         lines.append("")
         lines.append("Linear coupling gains: " + ", ".join(
             f"{axes[i]}←{axes[j]} {g:+.4f}" for (i, j), g in ctx.nominal.couplings.items()))
-    lines += ["", "## All candidates", "", "| cause | axis | gain | significant | parameters |",
-              "|---|---|---|---|---|"]
+    lines += ["", "## All candidates", "",
+              "Gain: alone against the nominal twin; *given top*: refitted on top of the named cause "
+              "(what decides significance for all but the top one).", "",
+              "| cause | axis | gain | given top | significant | parameters |", "|---|---|---|---|---|---|"]
     for r in d["ranked"]:
         sig = "yes" if r["significant"] else "no"
-        lines.append(f"| {r['cause']} | {','.join(r['axis'])} | {r['gain']:.1%} | {sig} | "
+        g2 = "" if r.get("gain_given_top") is None else f"{r['gain_given_top']:.1%}"
+        lines.append(f"| {r['cause']} | {','.join(r['axis'])} | {r['gain']:.1%} | {g2} | {sig} | "
                      f"`{json.dumps(r['params'])[:200]}` |")
     lines += ["", "## Figures", ""]
     for name, cap in figs:

@@ -79,9 +79,11 @@ def summary(res) -> str:
         lines.append(f"cause: {res.cause} on axis {','.join(res.axis)}: NRMSE {res.nrmse_nominal:.4f} -> "
                      f"{res.nrmse_extended:.4f} (gain {res.gain:.1%})")
         lines.append("  params: " + json.dumps(res.to_dict()["params"]))
-    lines.append(f"{'cause':22s} {'axis':5s} {'gain':>8s}  significant")
+    top = res.ranked[0].cause if res.cause != "none" else None
+    lines.append(f"{'cause':22s} {'axis':5s} {'gain':>8s} {'on top of ' + top if top else '':>24s}  significant")
     for r in res.ranked:
-        lines.append(f"{r.cause:22s} {','.join(r.axis):5s} {r.gain:8.1%}  {'yes' if r.significant else 'no'}")
+        g2 = "" if r.gain_given_top is None else f"{r.gain_given_top:.1%}"
+        lines.append(f"{r.cause:22s} {','.join(r.axis):5s} {r.gain:8.1%} {g2:>24s}  {'yes' if r.significant else 'no'}")
     lines.append(f"({res.elapsed_s:.1f} s)")
     return "\n".join(lines)
 
