@@ -151,7 +151,8 @@ def test_two_effects_dominant_first_second_in_ranking(case):
     assert [r.cause for r in res.ranked if r.significant] == [first, second], table
 
 
-@pytest.mark.parametrize("cause", ("delay", "resonance", "periodic_disturbance", "cross_coupling"))
+@pytest.mark.parametrize("cause", ("delay", "resonance", "periodic_disturbance", "cross_coupling", "drift",
+                                   "saturation"))
 def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
     """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
     inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
@@ -308,3 +309,36 @@ def test_progress_on_a_terminal_only():
     say("extension delay on axis x")
     say("done in 1.0 s: delay")
     assert "extension delay" in s.getvalue() and s.getvalue().endswith("\n")
+
+
+@pytest.mark.xfail(strict=True, reason="the simulated stage applies rate_dependence to kind: preisach axes only "
+                   "(Stage._hyst_mixed), so the twin YAML's rate term does not run; XPASS = fixed in the stage")
+def test_twin_stage_runs_the_rate_dependence_term():
+    from pzctl.sim.stage import Stage
+    from pzctl.sim.stage_config import StageConfig
+
+    res, _ = analysed("rate_dependence", 0)
+    rec = scenario("rate_dependence", 0)[0]
+    d = res.stage_config()
+    assert "rate_dependence" in d["effects"]
+    Y_ext = Stage(StageConfig.from_dict(d), ts=rec.ts).simulate(rec.U())
+    d["effects"] = {}
+    Y_nom = Stage(StageConfig.from_dict(d), ts=rec.ts).simulate(rec.U())
+    # the analysis's own replica does apply it
+    assert np.max(np.abs(res.model.simulate(rec.U()) - res.ctx.nominal.simulate(rec.U()))) > 0.1
+    assert np.max(np.abs(Y_ext - Y_nom)) > 0.1
+
+
+def test_recorder_f64_file_is_read(tmp_path):
+    from pzctl.analysis.io import load_record
+
+    t = np.arange(3000) * 1e-3
+    u = 5 + np.sin(2 * np.pi * 2 * t)
+    y = 20 * (u - 5)
+    p = tmp_path / "rec.f64"
+    with open(p, "wb") as fh:
+        fh.write(b"# pzctl recording v1\n# columns: t,r_x,u_x,y_x,k\n# end\n")
+        fh.write(np.column_stack([t, y, u, y, np.arange(t.size)]).astype("<f8").tobytes())
+    rec = load_record(p)
+    assert rec.axes == ("x",) and rec.n == t.size
+    assert np.allclose(rec.u["x"], u) and np.allclose(rec.y["x"], y)
