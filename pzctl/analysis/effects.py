@@ -493,7 +493,21 @@ def fit_resonance(ctx: Context, i: int) -> Candidate | None:
                                   res_bounds=bounds, decim=decim, mode_bounds=mb)
         if best is None or cost < best[1]:
             best = (m, cost, f0)
-    m, _, f0 = best
+    m, cost, f0 = best
+    # two modes in series commute: call "resonance" the one farther from the stage description's mode
+    e = m.effects["resonance"]
+    f_m, z_m = m.modes[i]
+    if abs(math.log(e["freq_hz"] / prior[0])) < abs(math.log(f_m / prior[0])):
+        sw = m.copy()
+        modes = list(sw.modes)
+        modes[i] = (e["freq_hz"], e["damping"])
+        sw.modes = modes
+        sw.effects["resonance"] = {"freq_hz": f_m, "damping": z_m, "axes": [ax]}
+        sw, c2 = fit_axis_linear(sw, i, ctx.H, T, ctx.fit, prior, resonance=(f_m, z_m),
+                                 res_bounds=((max(0.8 * f_m, 5.0), min(1.2 * f_m, 0.45 * fs)), (0.002, 0.5)),
+                                 decim=decim)
+        if c2 <= 1.05 * cost:
+            m = sw
     sts = list(ctx.sts)
     m = _finish_mpi(ctx, m, sts, i, passes=2)
     e = m.effects["resonance"]

@@ -1,7 +1,7 @@
 """Step 1: fit the nominal twin (per-axis mPI + structural modes + linear coupling) to the fit part.
 
 Order: (1) per-axis mPI by the identification core's QP (Kuhnen's error model, ``pzctl.ident``) on the
-amplifier-limited input; (2) structural mode of each axis (frequency within ±40 % of the stage
+amplifier-limited input; (2) structural mode of each axis (frequency within ±25 % of the stage
 description's, damping free) and the linear coupling gains g_ij, by output-error least squares on the
 simulated output; (3) the mPI is re-identified on the output with the fitted dynamics/coupling
 contribution removed, and (2) repeated. The sensor offset of each axis is the closed-form mean residual.
@@ -144,6 +144,10 @@ def fit_output_params(
 
 Bounds2 = tuple[tuple[float, float], tuple[float, float]]
 
+#: the structural mode's frequency stays within this band around the stage description's (a datasheet
+#: value is good to ±20 % or so): wider, and the nominal mode can walk off to absorb another resonance
+MODE_BAND = (0.75, 1.25)
+
 
 def fit_axis_linear(
     model: TwinModel, i: int, H: np.ndarray, target: np.ndarray, rows: slice, prior: tuple[float, float],
@@ -182,7 +186,8 @@ def fit_axis_linear(
         coef[:-1] = np.clip(coef[:-1], -0.5, 0.5)
         return coef, rhs - C[:, 1:] @ coef
 
-    f_lo, f_hi = max(0.6 * prior[0], 1e-3), max(min(1.4 * prior[0], 0.45 * fs), max(0.6 * prior[0], 1e-3) * 1.001)
+    f_lo = max(MODE_BAND[0] * prior[0], 1e-3)
+    f_hi = max(min(MODE_BAND[1] * prior[0], 0.45 * fs), f_lo * 1.001)
     lo = [f_lo, 0.003]
     up = [f_hi, 3.0]
     if mode_bounds is not None:
@@ -222,7 +227,7 @@ def linear_target(model: TwinModel, H: np.ndarray, Y: np.ndarray) -> np.ndarray:
 def fit_linear(model: TwinModel, H: np.ndarray, Y: np.ndarray, rows: slice,
                priors: Sequence[tuple[float, float]], decim: int = 1,
                axes_idx: Sequence[int] | None = None) -> TwinModel:
-    """Structural mode per axis (f within ±40 % of the prior, below 0.45·fs) and coupling gains."""
+    """Structural mode per axis (f within MODE_BAND of the prior, below 0.45·fs) and coupling gains."""
     T = linear_target(model, H, Y)
     m = model
     for i in (range(model.n) if axes_idx is None else axes_idx):
