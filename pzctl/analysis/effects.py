@@ -266,6 +266,12 @@ def fit_saturation(ctx: Context, i: int) -> Candidate:
     vmax_rate = float(min(np.max(dv) if dv.size else sl0, sl0))
     sl_grid = [vmax_rate * f for f in (1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.005)]
     state["slew"], e_sl = _refine(lambda x: err(slew=x), sl_grid, log=True)
+    # second coordinate pass on the rails, now with the slew limit in place
+    d = 0.04 * span
+    if state["hi"] < vmax - 1e-6 * span:
+        state["hi"], e_hi = _refine(lambda x: err(hi=x), [state["hi"] - d, state["hi"], state["hi"] + d], log=False)
+    if state["lo"] > vmin + 1e-6 * span:
+        state["lo"], e_lo = _refine(lambda x: err(lo=x), [state["lo"] - d, state["lo"], state["lo"] + d], log=False)
     # a rail at (or beyond) the recorded extreme, or a slew above the fastest command, changes nothing:
     # write the amplifier's own value
     if state["hi"] >= vmax - 1e-6 * span:
@@ -549,14 +555,19 @@ def fit_cross_coupling(ctx: Context, i: int) -> Candidate | None:
     _, m, j, key = best
     m = _finish_mpi(ctx, m, sts, i, passes=2)
 
+    # c jointly with the linear coupling gain g_ij: p_j² correlates with p_j (its mean, its skew), and
+    # the nominal linear gain has absorbed that part
     def apply(mm: TwinModel, th: np.ndarray) -> TwinModel:
         m2 = mm.copy()
         m2.effects["cross_coupling"] = {"coefficients_per_um": {key: float(th[0])}}
+        m2.couplings[(i, j)] = float(th[1])
         return m2
 
     c = m.effects["cross_coupling"]["coefficients_per_um"][key]
-    m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, np.array([c]),
-                             (np.array([-0.01]), np.array([0.01])), axes_idx=[i])
+    th0 = np.array([c, m.couplings.get((i, j), 0.0)])
+    m, _ = fit_output_params(m, m.hysteresis(sts), ctx.Y, ctx.fit, apply, th0,
+                             (np.array([-0.01, -0.5]), np.array([0.01, 0.5])), axes_idx=[i])
+    m = _finish_mpi(ctx, m, sts, i, passes=2)
     c = m.effects["cross_coupling"]["coefficients_per_um"][key]
     corr = float(np.corrcoef(ctx.P[b0:nf, j] ** 2, ctx.resid[b0:nf, i])[0, 1])
     ev = {"from_axis": m0.axes[j], "corr_residual_vs_other_position_sq": corr}

@@ -14,8 +14,10 @@ from scipy.signal import butter, sosfilt
 
 def rich_excitation(n: int, ts: float, n_axes: int, rng: np.random.Generator, *, lo: float = 0.5,
                     hi: float = 9.5, step_share: float = 0.45, preamble_s: float = 1.0) -> np.ndarray:
-    """Inputs (n, n_axes) [V] within [lo, hi]. The first ``preamble_s`` is one full-range triangle
-    (centre → hi → lo → centre, a major loop) so that any fit part covers the whole input range."""
+    """Inputs (n, n_axes) [V] within [lo, hi]. Each axis starts with one full-range triangle of
+    ``preamble_s`` (centre → hi → lo → centre, a major loop) so that any fit part covers the whole input
+    range; the axes take turns (axis i in slot i, the others at the centre meanwhile), so no two inputs
+    are ever correlated, which a cross-axis term would otherwise hide in the other axis's hysteresis."""
     t = np.arange(n) * ts
     out = np.empty((n, n_axes))
     sos = butter(2, min(25.0 * 2 * ts, 0.9), output="sos")
@@ -34,10 +36,13 @@ def rich_excitation(n: int, ts: float, n_axes: int, rng: np.random.Generator, *,
         noise /= np.max(np.abs(noise)) + 1e-12
         s = step_share * steps + (1 - step_share) * (0.75 * sines + 0.25 * noise)
         s /= np.max(np.abs(s)) + 1e-12
-        npre = min(int(preamble_s / ts), n)
+        npre = min(int(preamble_s / ts), n // (2 * n_axes))
         if npre > 3:
             tri = np.interp(np.linspace(0, 1, npre), [0, 0.25, 0.75, 1.0], [0.0, 1.0, -1.0, 0.0])
-            ramp = np.clip(np.arange(n - npre) / max(int(0.2 / ts), 1), 0, 1)  # blend into the rich part
-            s = np.concatenate((tri, s[npre:] * ramp))
+            start = n_axes * npre
+            ramp = np.clip(np.arange(n - start) / max(int(0.2 / ts), 1), 0, 1)  # blend into the rich part
+            pre = np.zeros(start)
+            pre[i * npre : (i + 1) * npre] = tri
+            s = np.concatenate((pre, s[start:] * ramp))
         out[:, i] = 0.5 * (lo + hi) + 0.5 * (hi - lo) * s
     return out
