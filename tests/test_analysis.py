@@ -113,7 +113,7 @@ def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(se
         assert res.gain < 0.5, [(r.cause, r.gain) for r in res.ranked]
 
 
-@pytest.mark.parametrize("seed", (1, 8, 9))  # 1: in the threshold calibration (seeds 0–7); 8, 9: outside
+@pytest.mark.parametrize("seed", (8, 13, 14))  # 8: the worst seed of the threshold calibration (0–12); 13, 14: outside
 def test_no_hidden_effect_gives_none(seed):
     res, _ = analysed("none", seed)
     ranking = [(r.cause, r.axis, round(r.gain, 3)) for r in res.ranked]

@@ -3,7 +3,8 @@
 The false-alarm rule (docs/analysis.md): a cause is *significant* when its extension's held-out gain
 ``1 − nrmse_extended / nrmse_nominal`` on its axis is at least its threshold: ``GAIN_MIN`` (10 %), raised
 for the causes whose extension also gains on effect-free data to twice the largest such gain seen in the
-calibration (``GAIN_MIN_BY_CAUSE``). The top cause is the significant one with the largest gain; if none
+calibration (``GAIN_MIN_BY_CAUSE``); for all but the top cause, the gain on top of the top cause's
+extended twin decides (explain-away). The top cause is the significant one with the largest gain; if none
 is significant the answer is ``none``.
 """
 
@@ -29,8 +30,9 @@ GAIN_MIN = 0.10
 #: causes whose extension also gains on effect-free data (it absorbs part of the rich stage's structural
 #: mismatch: slow log(t) creep beyond the twin's creep lags looks like drift; clipping the rails bends
 #: the loops' ends like the Preisach asymmetry does): threshold = max(GAIN_MIN, 2 × the largest gain seen
-#: on effect-free data, seeds 0–7 × 2 axes: drift 0.151, saturation 0.109), rounded up
-GAIN_MIN_BY_CAUSE = {"drift": 0.30, "saturation": 0.25}
+#: on effect-free data, rich stage, seeds 0–12 × 2 axes), rounded up: drift 0.161, saturation 0.072,
+#: rate_dependence 0.062, cross_coupling 0.051 (sensor_nonlinearity 0.040, delay 0.028: GAIN_MIN holds)
+GAIN_MIN_BY_CAUSE = {"drift": 0.33, "saturation": 0.15, "rate_dependence": 0.13, "cross_coupling": 0.11}
 
 
 def gain_min(cause: str) -> float:
