@@ -9,10 +9,12 @@ runtime_dir: null           # null: $PZCTL_RUNTIME_DIR, $RUNTIME_DIRECTORY (syst
 loop:
   rate_hz: 5000             # tick rate [Hz]
   pacing: auto              # auto (hardware if the driver has a sample clock) | software | hardware
-  spin_us: 150              # software pacing: sleep until deadline - spin_us, then spin
+  spin_us: null             # software pacing: sleep until deadline - spin_us, then spin
+                            #   (null: 60 µs under SCHED_FIFO, 150 µs otherwise)
   cpu: 1                    # pin the loop process to this CPU (null: no pinning); the solver avoids it
-  sched_fifo: false         # SCHED_FIFO for the tick (needs LimitRTPRIO; see docs/daemon.md)
-  priority: 50
+  sched_fifo: false         # SCHED_FIFO for the tick: on a lab PC with an isolated CPU (see docs/daemon.md);
+  priority: 50              #   off here: a FIFO spinner on a shared 2-vCPU VM starves kernel threads
+  nice: -10                 # the loop process's nice value (matters when FIFO is off or refused)
   max_consecutive_missed: 50   # fault after this many missed ticks in a row
   max_driver_errors: 10        # fault after this many consecutive driver errors
   transition_s: 0.05           # mode switches blend over this time (bumpless)
@@ -21,11 +23,11 @@ loop:
 # fault or stop), linear gain and centre (initial model, trajectories), valid sensor range (a reading
 # outside it, or NaN, is a fault). Positions are µm relative to the operating point (u_center).
 axes:
-  - {name: x, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+  - {name: x, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 18.78, slew_v_per_s: 2000.0,
      safe_v: 0.0, stroke_um: [-150.0, 150.0]}
-  - {name: y, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+  - {name: y, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 18.78, slew_v_per_s: 2000.0,
      safe_v: 0.0, stroke_um: [-150.0, 150.0]}
-  - {name: z, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 20.0, slew_v_per_s: 2000.0,
+  - {name: z, v_min: 0.0, v_max: 10.0, u_center: 5.0, gain_um_per_v: 18.78, slew_v_per_s: 2000.0,
      safe_v: 0.0, stroke_um: [-150.0, 150.0]}
 
 control:

@@ -76,7 +76,7 @@ class DaemonConfig:
     axes: tuple[AxisConfig, ...]
     rate_hz: float
     pacing: str
-    spin_us: float
+    spin_us: float | None  # None: 60 µs under SCHED_FIFO, else 150 µs
     cpu: int | None
     sched_fifo: bool
     priority: int
@@ -247,7 +247,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
                                          "max_consecutive_missed", "max_driver_errors", "transition_s"})
     rate = v.num(loop, "rate_hz", "loop", 5000.0, lo=1.0, hi=100_000.0)
     pacing = v.choice(loop, "pacing", "loop", PACING, "auto")
-    spin_us = v.num(loop, "spin_us", "loop", 150.0, lo=0.0, hi=10_000.0)
+    spin_us = v.num(loop, "spin_us", "loop", None, lo=0.0, hi=10_000.0, allow_none=True)
     ncpu = os.cpu_count() or 1
     cpu = v.num(loop, "cpu", "loop", None, lo=0, hi=ncpu - 1, integer=True, allow_none=True)
     sched_fifo = v.boolean(loop, "sched_fifo", "loop", False)

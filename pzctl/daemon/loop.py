@@ -88,7 +88,7 @@ class Loop:
         self.n = n
         self.period_ns = round(1e9 / cfg.rate_hz)
         self.ts = self.period_ns * 1e-9
-        self.spin_ns = int(cfg.spin_us * 1000)
+        self.spin_ns = int((cfg.spin_us if cfg.spin_us is not None else 150.0) * 1000)
         ax = cfg.axes
         self.vmin = np.array([a.v_min for a in ax])
         self.vmax = np.array([a.v_max for a in ax])
@@ -694,6 +694,12 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
 
     signal.signal(signal.SIGTERM, on_term)
     rt = setup_realtime(cfg.cpu, cfg.sched_fifo, cfg.priority, cfg.nice)
+    if cfg.spin_us is None:
+        # under SCHED_FIFO a wake-up is prompt, and the loop must stay idle > 5 % of the time or the
+        # kernel's RT throttling freezes it for ~50 ms a second; without FIFO, spin longer
+        fifo_ok = isinstance(rt.get("sched_fifo"), int)
+        loop.spin_ns = 60_000 if fifo_ok else 150_000
+    rt["spin_us"] = loop.spin_ns // 1000
     log.info("loop ready", driver=cfg.driver_name, identity=getattr(info, "identity", "?"),
              paced=bool(getattr(drv, "paced", False)), rate_hz=cfg.rate_hz, realtime=rt)
     conn.send({"event": "ready", "identity": getattr(info, "identity", "?"), "paced": bool(drv.paced),

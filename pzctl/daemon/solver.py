@@ -52,14 +52,15 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         return 1
     outq.put({"kind": "ready", "pid": os.getpid(), "n_k": n_k, "n_t": n_t})
     version = int(plumb.model.version)
+    ppid = os.getppid()
     runs = failures = 0
     samples = 0
     while True:
         try:
             msg = inq.get(timeout=1.0)
         except queue.Empty:
-            if os.getppid() == 1:
-                break  # orphaned
+            if os.getppid() != ppid:
+                break  # orphaned: the supervisor is gone
             continue
         except (EOFError, OSError):
             break

@@ -78,8 +78,8 @@ class InstanceLock:
 class LatencyStats:
     """Lateness/compute-time histograms over the whole run (0.25 µs bins) and a 10 s window."""
 
-    BIN = 0.25
-    NBINS = 80_000  # up to 20 ms
+    BIN = 0.5
+    NBINS = 20_000  # up to 10 ms (the max is kept exactly)
 
     def __init__(self, window_rows: int):
         self.h_late = np.zeros(self.NBINS, dtype=np.int64)
@@ -193,6 +193,11 @@ class Supervisor:
         from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
 
         self.plumb = build_initial(cfg)  # validates the model before anything touches hardware
+        if cfg.cpu is not None:  # the supervisor (and its threads) stay off the loop's CPU
+            others = set(range(os.cpu_count() or 1)) - {cfg.cpu}
+            if others:
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(0, others)
         n = self.n
         cap = int(max(16384, cfg.rate_hz * 4))
         self.ring = SampleRing(cap, L.row_width(n), create=True)
