@@ -18,6 +18,7 @@ from pzctl.errors import PzctlError
 
 #: modules under pzctl.commands, each with register(subparsers)
 COMMAND_MODULES: tuple[str, ...] = (
+    "pzctl.commands.demo",
     "pzctl.commands.fit",
     "pzctl.commands.analyze",
     "pzctl.commands.bench",
