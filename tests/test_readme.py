@@ -1,0 +1,17 @@
+"""The README's quickstart stays true: two commands, and CI runs the test one verbatim."""
+
+import re
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_quickstart_has_two_commands_and_ci_runs_the_test_command():
+    readme = (REPO / "README.md").read_text()
+    quick = readme.split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```\n(.*?)\n```", quick, flags=re.S)
+    assert len(blocks) == 2 and all("\n" not in b for b in blocks)
+    main_job, tests = blocks
+    assert "pzctl demo" in main_job and "pytest" in tests
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
+    assert tests in ci, "the README's test command must appear verbatim in .ci/run"
