@@ -122,7 +122,7 @@ class Wild:
         self.ts = ts
 
     def value(self, t, out):
-        i = int(round(t / self.ts)) % self.vals.shape[0]
+        i = round(t / self.ts) % self.vals.shape[0]
         out[:] = self.vals[i]
 
 

@@ -202,7 +202,8 @@ def format_status(s: dict) -> str:
         f"lateness   p50 {_f(late.get('p50'))}  p99 {_f(late.get('p99'))}  max {_f(late.get('max'))} µs "
         f"(last 10 s); tick compute p50 {_f(comp.get('p50'))} p99 {_f(comp.get('p99'))} µs",
         f"solver     {'on' if so.get('adapting') else 'off'}: {so.get('runs', 0)} databases, "
-        f"{so.get('solves', 0)} solves, {so.get('failures', 0)} failures, last QP {_f(so.get('last_solve_ms'), '{:.2f}')} ms"
+        f"{so.get('solves', 0)} solves, {so.get('failures', 0)} failures, "
+        f"last QP {_f(so.get('last_solve_ms'), '{:.2f}')} ms"
         + (f" ({so.get('last_reason')})" if so.get("last_reason") not in (None, "ok") else ""),
         f"weights    v{w.get('version')}  swaps {w.get('swaps')}  age {_f(w.get('age_s'))} s  "
         f"last swap latency {_f(w.get('last_swap_latency_ms'), '{:.2f}')} ms",

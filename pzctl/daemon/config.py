@@ -277,7 +277,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
         uc = v.num(a, "u_center", p, (vmin + vmax) / 2, lo=vmin, hi=vmax)
         gain = v.num(a, "gain_um_per_v", p, lo=0.0, lo_open=True)
         slew = v.num(a, "slew_v_per_s", p, lo=0.0, lo_open=True)
-        safe = v.num(a, "safe_v", p, vmin if vmin <= 0 <= vmax else vmin, lo=vmin, hi=vmax)
+        safe = v.num(a, "safe_v", p, 0.0 if vmin <= 0 <= vmax else vmin, lo=vmin, hi=vmax)
         if "stroke_um" in a:
             s = a["stroke_um"]
             if (not isinstance(s, list) or len(s) != 2

@@ -44,7 +44,7 @@ class Recorder:
         self.columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
                         + ["k", "late_us", "state", "flags"])
         # ring row -> file column order
-        self.src_cols = ([ROW_T] + list(range(ROW_FIXED, ROW_FIXED + 3 * n)) + [ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS])
+        self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
         self.rows = 0
         self.t0: float | None = None
