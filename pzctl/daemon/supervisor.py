@@ -313,6 +313,7 @@ class Supervisor:
         ycols = slice(L.ROW_FIXED + 2 * n, L.ROW_FIXED + 3 * n)
         ts = 1.0 / cfg.rate_hz
         period = cfg.feed_period_s
+        u_prev = None
         while True:
             stopping = self.loop_stopped.is_set()
             rows = self.ring.drain()
@@ -325,17 +326,25 @@ class Supervisor:
                         except OSError as exc:
                             self.log.error("recording failed; stopped", file=self.recorder.path, error=str(exc))
                             self._close_recorder()
+                # A row holds y read at the start of its tick and u written at its end: y answers the
+                # u of the row before (also across a skipped tick: the output was held). The identifier
+                # gets those pairs; a chain broken by a chunk that was not fed starts with NaN (skipped).
+                fed = False
                 if self.adapting and self.solver_proc is not None:
                     ok = (rows[:, L.ROW_STATE] == L.ST_RUNNING) & np.isfinite(rows[:, ycols]).all(axis=1)
                     if ok.all():
+                        U = np.empty((rows.shape[0], n))
+                        U[0] = u_prev if u_prev is not None else np.nan
+                        U[1:] = rows[:-1, ucols]
                         t_start = float(self.status_buf.read_latest()[L.S["t_start"]])
                         try:
-                            self.solver_in.put_nowait(("data", np.ascontiguousarray(rows[:, ucols]),
-                                                       np.ascontiguousarray(rows[:, ycols]),
+                            self.solver_in.put_nowait(("data", U, np.ascontiguousarray(rows[:, ycols]),
                                                        t_start + float(rows[0, L.ROW_T]), ts))
                             self.solver["fed_samples"] += rows.shape[0]
+                            fed = True
                         except queue.Full:
                             self.solver["dropped_chunks"] += 1
+                u_prev = rows[-1, ucols].copy() if fed else None
             if stopping:
                 break
             time.sleep(period)
