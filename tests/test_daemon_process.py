@@ -163,7 +163,8 @@ def test_a_sensor_fault_is_latched_shown_in_status_and_cleared_by_reset(tmp_path
         rep = c.request("move", target=[1.0, 1.0, 1.0])
         assert not rep["ok"] and "reset" in rep["error"]
         wait_for(lambda: c.status()["volts"]["x"] == 0.0)  # ramped to the safe value
-        c.reset()
+        # reset is refused until the loop has seen the outputs at the safe value; then it clears
+        wait_for(lambda: c.request("reset")["ok"], timeout=30, step=0.1)
         s = c.status()
         assert s["state"] == "running" and s["fault"] is None
         c.move(2.0, 0.0, 0.0)
