@@ -54,7 +54,9 @@ def time_piqp(g, dbs, reps: int) -> tuple[dict, np.ndarray]:
     h = np.full(G.shape[0], eps)
     P, c, d = _scaled(g, dbs[0])
     s = piqp.DenseSolver()
-    s.settings.eps_abs = s.settings.eps_rel = 1e-9
+    st = QPSettings()  # the identifier's own settings
+    s.settings.eps_abs, s.settings.eps_rel = st.eps_abs, st.eps_rel
+    s.settings.preconditioner_reuse_on_update = True
     s.setup(np.asfortranarray(P), c, None, None, np.asfortranarray(G * d), h, np.full(h.size, np.inf), x_l / d, x_u / d)
     s.solve()
     ns = np.empty(reps, dtype=np.int64)

@@ -90,7 +90,7 @@ class ReferenceTick:
             ring_row[3 + i] = y_meas[i]
 
 
-def run(n_ticks: int = 100_000, seed: int = 0) -> dict:
+def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     model = default_model(seed=seed)
     comp = Compensator(model)
     ref = ReferenceTick(model)
@@ -124,13 +124,35 @@ def run(n_ticks: int = 100_000, seed: int = 0) -> dict:
         ref_tick(k)
         if abs(u[0] - u_ref[0]) > 1e-9 * (1 + abs(u_ref[0])):
             raise AssertionError(f"reference and fast tick disagree at tick {k}: {u_ref[0]} vs {u[0]}")
+    # a fixed busy loop of about the tick's length: its tail is the machine's own jitter floor
+    def busy(n: int) -> float:
+        acc = 0.0
+        for i in range(n):
+            acc += i
+        return acc
+
+    n_busy = 50
+    t0 = time.perf_counter_ns()
+    for _ in range(2000):
+        fast_tick(0)
+    per_tick = (time.perf_counter_ns() - t0) / 2000
+    t0 = time.perf_counter_ns()
+    for _ in range(2000):
+        busy(n_busy)
+    n_busy = max(1, int(n_busy * per_tick / ((time.perf_counter_ns() - t0) / 2000)))
     res = {}
+    if realtime:
+        # as the loop process runs the tick: SCHED_FIFO, 1 ns timer slack, mlockall (best effort)
+        from pzctl.daemon.pacer import setup_realtime
+
+        res["realtime"] = setup_realtime(cpu=None, sched_fifo=True, priority=50)
     gc.collect()
     gc.disable()
     try:
         # interleaved in blocks, so both see the same machine load
         fast_ns = np.empty(n_ticks, dtype=np.int64)
         ref_ns = np.empty(n_ticks, dtype=np.int64)
+        busy_ns = np.empty(n_ticks, dtype=np.int64)
         clock = time.perf_counter_ns
         block = 1000
         for start in range(0, n_ticks, block):
@@ -142,10 +164,26 @@ def run(n_ticks: int = 100_000, seed: int = 0) -> dict:
                 t0 = clock()
                 ref_tick(k)
                 ref_ns[k] = clock() - t0
+            for k in range(start, min(start + block, n_ticks)):
+                t0 = clock()
+                busy(n_busy)
+                busy_ns[k] = clock() - t0
+            # a real-time thread that never sleeps is frozen by the kernel's RT throttling (~50 ms/s);
+            # the loop sleeps every tick, so give the same slack here (~5 % of the time)
+            time.sleep(0.0015)
     finally:
         gc.enable()
+        if realtime:
+            import os
+
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
     res["tick"] = summarize_us(fast_ns)
     res["reference"] = summarize_us(ref_ns)
+    res["machine_floor"] = summarize_us(busy_ns)
+    res["machine_floor"]["what"] = f"plain-Python busy loop of {n_busy} additions, same blocks"
     res["ratio_p50"] = res["reference"]["p50_us"] / res["tick"]["p50_us"]
     p0 = model.params[0]
     res["sizes"] = {"axes": n_axes, "plays": p0.n_h, "superposition": p0.n_s,

@@ -13,6 +13,8 @@ def register(sub) -> None:
                        description="Times comp.step + comp.commit + the sample hand-off for 3 axes with the "
                        "default model sizes, interleaved with a per-operator Python reference of the same tick.")
     p.add_argument("--ticks", type=int, default=200_000, help="ticks to time (>= 100000 for the figure)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run as the loop process does: SCHED_FIFO, 1 ns timer slack, mlockall (needs root/CAP_SYS_NICE)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_tick)
     q = sub.add_parser("qp", help="identification QP: PIQP re-solve time at 1x/2x/4x size vs OSQP and scipy",
@@ -27,7 +29,7 @@ def register(sub) -> None:
 def run_tick(args) -> int:
     from pzctl.bench.tick import run
 
-    res = run(args.ticks)
+    res = run(args.ticks, realtime=args.realtime)
     res["machine"] = machine()
     if args.json:
         print(json.dumps(res, indent=2))
@@ -35,7 +37,7 @@ def run_tick(args) -> int:
     t, r = res["tick"], res["reference"]
     print(f"sizes: {res['sizes']}")
     print(f"{'':22s} {'p50 µs':>8s} {'p99 µs':>8s} {'p99.9 µs':>9s} {'max µs':>8s}")
-    for name, s in (("pzctl tick", t), ("python reference", r)):
+    for name, s in (("pzctl tick", t), ("python reference", r), ("machine floor (busy)", res["machine_floor"])):
         print(f"{name:22s} {s['p50_us']:8.2f} {s['p99_us']:8.2f} {s['p99_9_us']:9.2f} {s['max_us']:8.1f}")
     print(f"reference / pzctl (p50): {res['ratio_p50']:.2f}x   targets p50 <= 15 µs: "
           f"{'met' if res['targets']['p50_met'] else 'MISSED'}, p99 <= 30 µs: "

@@ -32,8 +32,8 @@ class QPSettings:
     eps_sup: float = 1e-6  # ε for the S⁻¹ partial sums, relative to (x range / y range)
     ridge: float = 1e-12  # relative to the unit diagonal of the scaled Hessian (towards the prior)
     max_cond: float = 1e13
-    eps_abs: float = 1e-11
-    eps_rel: float = 1e-11
+    eps_abs: float = 1e-8  # the active-set polish refines the answer; PIQP need not be tighter
+    eps_rel: float = 1e-8
     max_iter: int = 200
 
 
@@ -120,6 +120,7 @@ class IdentQP:
         s.settings.eps_rel = st.eps_rel
         s.settings.max_iter = st.max_iter
         s.settings.verbose = False
+        s.settings.preconditioner_reuse_on_update = True  # we rescale every problem to unit diagonal
         Gs = np.asfortranarray(self._G * d)
         s.setup(np.asfortranarray(P), c, None, None, Gs, self._h, np.full(self._h.size, np.inf),
                 self._x_l / d, self._x_u / d)
