@@ -14,7 +14,7 @@ def register(sub) -> None:
                        "default model sizes, interleaved with a per-operator Python reference of the same tick.")
     p.add_argument("--ticks", type=int, default=200_000, help="ticks to time (>= 100000 for the figure)")
     p.add_argument("--realtime", action="store_true",
-                   help="run as the loop process does: SCHED_FIFO, 1 ns timer slack, mlockall (needs root/CAP_SYS_NICE)")
+                   help="run as the loop process does: SCHED_FIFO, 1 ns slack, mlockall (root/CAP_SYS_NICE)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_tick)
     q = sub.add_parser("qp", help="identification QP: PIQP re-solve time at 1x/2x/4x size vs OSQP and scipy",
