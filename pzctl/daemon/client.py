@@ -73,18 +73,23 @@ class Client:
 
     def request(self, cmd: str, **kw: Any) -> dict:
         """Send one request, return the reply dict (``ok`` false replies are returned, not raised)."""
-        self.connect()
-        req = {"cmd": cmd, **kw}
-        try:
-            self.sock.sendall((json.dumps(req) + "\n").encode())
-            while b"\n" not in self.buf:
-                chunk = self.sock.recv(65536)
-                if not chunk:
-                    raise DaemonError("the daemon closed the connection")
-                self.buf += chunk
-        except OSError as exc:
-            self.close()
-            raise DaemonError(f"lost the daemon on {self.path}: {exc}") from None
+        req = (json.dumps({"cmd": cmd, **kw}) + "\n").encode()
+        for attempt in (0, 1):
+            self.connect()
+            try:
+                self.sock.sendall(req)
+                while b"\n" not in self.buf:
+                    chunk = self.sock.recv(65536)
+                    if not chunk:
+                        raise ConnectionResetError("the daemon closed the connection")
+                    self.buf += chunk
+                break
+            except OSError as exc:
+                # the server drops connections idle for a minute: reconnect once (the request was not read)
+                self.close()
+                self.buf = b""
+                if attempt or not isinstance(exc, (BrokenPipeError, ConnectionResetError)):
+                    raise DaemonError(f"lost the daemon on {self.path}: {exc}") from None
         line, self.buf = self.buf.split(b"\n", 1)
         return json.loads(line)
 
