@@ -365,8 +365,12 @@ class Loop:
 
     def housekeeping(self, now_ns: int, deadline_ns: int) -> bool:
         """One task per call, round robin. Returns True when the loop must exit."""
-        self._hk_i = (self._hk_i + 1) & 3
-        i = self._hk_i
+        wb = self.weights
+        if wb is not None and wb.changed():  # new weights first (0.1 µs to check): swap latency ≤ 1–2 ticks
+            i = 0
+        else:
+            self._hk_i = (self._hk_i + 1) & 3
+            i = self._hk_i
         if self.swap_event:
             self.swap_event = False
             self._event({"event": "swap", "version": self.weights_version, "latency_s": self.swap_latency,
