@@ -110,7 +110,7 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
                 try:
                     pc.status()
                     polls["n"] += 1
-                except Exception:  # noqa: BLE001
+                except Exception:
                     polls["errors"] += 1
                 stop_poll.wait(1.0 / args.poll_hz)
 
