@@ -243,6 +243,18 @@ class Supervisor:
                 raise StartError(f"loop process exited during start (exit code {self.loop_proc.exitcode})")
             if time.monotonic() > deadline:
                 raise StartError("loop did not become ready in time")
+        # "ready" means a client's first status already shows the running loop: wait (bounded) for a
+        # published snapshot past "starting", which the loop's housekeeping writes within a few ticks
+        def first_status_running() -> bool:
+            st = self.status_buf.read_latest()
+            return st is not None and int(st[L.S["state"]]) != L.ST_STARTING
+
+        while not first_status_running():
+            if not self.loop_proc.is_alive():
+                raise StartError(f"loop process exited during start (exit code {self.loop_proc.exitcode})")
+            if time.monotonic() > deadline:
+                raise StartError("loop did not publish its status in time")
+            time.sleep(0.01)
         for target, name in ((self._events, "events"), (self._drain, "drain"), (self._beat, "beat")):
             t = threading.Thread(target=target, name=f"pzctl-{name}", daemon=True)
             t.start()
