@@ -32,6 +32,9 @@ def register(sub) -> None:
     p.add_argument("--mode", default="comp", choices=("open", "comp", "comp+dec"))
     p.add_argument("--duration", type=float, default=20.0, help="seconds of tracking (default 20)")
     p.add_argument("--last", type=float, default=6.67, help="NRMSE over the last SECONDS (default 2 circle periods)")
+    p.add_argument("--rate", type=float, default=2000.0,
+                   help="loop rate for the demo [Hz] (default 2000: robust on a busy laptop; the config's own "
+                   "rate is for a tuned lab PC)")
     p.add_argument("--record", default=None, help="keep the recording here (.csv or .f64)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
@@ -44,11 +47,26 @@ def _pzctl(*args: str) -> None:
 
 
 def run(args) -> int:
+    import yaml
+
     from pzctl.daemon.client import Client
     from pzctl.daemon.recorder import read_recording
 
-    _pzctl("start", "-c", args.config)
     tmp = tempfile.TemporaryDirectory(prefix="pzctl-demo-")
+    # the demo runs its own instance (own runtime dir and socket) from the given config at the demo rate,
+    # so it never clashes with a daemon already running on this machine
+    cfg_path = Path(args.config).resolve()
+    raw = yaml.safe_load(cfg_path.read_text())
+    raw["name"] = "pzctl-demo"
+    raw["runtime_dir"] = str(Path(tmp.name) / "run")
+    raw.setdefault("loop", {})["rate_hz"] = args.rate
+    opts = raw.get("driver", {}).get("options", {})
+    if isinstance(opts.get("stage_config"), str) and not Path(opts["stage_config"]).is_absolute():
+        opts["stage_config"] = str(cfg_path.parent / opts["stage_config"])
+    demo_cfg = Path(tmp.name) / "demo.yaml"
+    demo_cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    args.config = str(demo_cfg)
+    _pzctl("start", "-c", args.config)
     rec = Path(args.record) if args.record else Path(tmp.name) / "demo.f64"
     try:
         with Client.for_config(args.config) as c:
