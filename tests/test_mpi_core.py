@@ -190,5 +190,5 @@ def test_yaml_round_trip(tmp_path):
     m3 = ModelSet.from_vector(m, m.to_vector(), version=8)
     np.testing.assert_array_equal(m3.to_vector(), m.to_vector())
     (tmp_path / "bad.yaml").write_text("axes: {x: {hysteresis: {r: [0, 1]}}}\n")
-    with pytest.raises(ModelError, match="bad.yaml: axes.x: malformed"):
+    with pytest.raises(ModelError, match=r"bad\.yaml: axes\.x: malformed"):
         ModelSet.from_yaml(tmp_path / "bad.yaml")
