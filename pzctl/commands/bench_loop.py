@@ -193,6 +193,13 @@ def cmd_bench_loop(args) -> int:
         modes = [True, False] if args.compare else [not args.no_solver]
         for solver in modes:
             runs.append(run_once(args, solver, work))
+    except Exception:
+        import sys
+
+        for log in sorted(work.glob("*.log")):  # why the daemon went away
+            print(f"--- {log.name} (last lines)", file=sys.stderr)
+            print("\n".join(log.read_text(errors="replace").splitlines()[-15:]), file=sys.stderr)
+        raise
     finally:
         shutil.rmtree(work, ignore_errors=True)
     if args.json:
