@@ -131,10 +131,12 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
             rss = []
             for ta in rss_at:
                 while time.monotonic() - t0 < ta:
-                    time.sleep(min(1.0, ta - (time.monotonic() - t0)))
+                    time.sleep(min(1.0, max(0.0, ta - (time.monotonic() - t0))))
+                    c.ping()  # keep the connection busy (the server drops connections idle for 60 s)
                 rss.append({"t_s": ta, **{k: _rss_kb(v) for k, v in pids.items()}})
             while time.monotonic() - t0 < args.duration:
-                time.sleep(min(0.5, args.duration - (time.monotonic() - t0)))
+                time.sleep(min(0.5, max(0.0, args.duration - (time.monotonic() - t0))))
+                c.ping()
             s = c.stats()
             stop_poll.set()
             th.join(5)
