@@ -18,39 +18,8 @@ import math
 
 import numpy as np
 
-
-def clamp_scan(lo: np.ndarray, hi: np.ndarray, z0: np.ndarray, block: int | None = None) -> np.ndarray:
-    """Z[k] = clip(Z[k−1], lo[k], hi[k]) with Z[−1] = z0; lo, hi: (N, m) with lo <= hi. Returns (N, m)."""
-    n, m = lo.shape
-    if n == 0:
-        return np.empty((0, m))
-    b = block or max(1, int(math.sqrt(n / 2.0)))
-    nb = -(-n // b)
-    pad = nb * b - n
-    if pad:
-        lo = np.concatenate((lo, np.full((pad, m), -np.inf)))
-        hi = np.concatenate((hi, np.full((pad, m), np.inf)))
-    lo3 = lo.reshape(nb, b, m)
-    hi3 = hi.reshape(nb, b, m)
-    # 1) each block as one clamp [cl, ch]
-    cl = np.full((nb, m), -np.inf)
-    ch = np.full((nb, m), np.inf)
-    for j in range(b):
-        np.clip(cl, lo3[:, j], hi3[:, j], out=cl)
-        np.clip(ch, lo3[:, j], hi3[:, j], out=ch)
-    # 2) chain the block start states
-    starts = np.empty((nb, m))
-    z = np.array(z0, dtype=float).reshape(m)
-    for i in range(nb):
-        starts[i] = z
-        z = np.clip(z, cl[i], ch[i])
-    # 3) replay all blocks side by side
-    out = np.empty((nb, b, m))
-    z = starts
-    for j in range(b):
-        np.clip(z, lo3[:, j], hi3[:, j], out=z)
-        out[:, j] = z
-    return out.reshape(nb * b, m)[:n]
+# the play recursion over a signal lives in the core; re-exported here for the stage's users
+from pzctl.mpi.operators import clamp_scan as clamp_scan
 
 
 class PreisachBank:

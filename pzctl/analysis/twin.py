@@ -30,7 +30,7 @@ from scipy.signal import lfilter
 from pzctl.ident.database import Database
 from pzctl.ident.grids import Grids, grids_from_stroke
 from pzctl.ident.qp import IdentQP, QPSettings
-from pzctl.mpi.operators import creep_bank, superposition, superposition_elements
+from pzctl.mpi.operators import clamp_scan, creep_bank, superposition, superposition_elements
 from pzctl.mpi.params import AxisParams
 
 # ---- amplifier ------------------------------------------------------------------------------------------
@@ -121,45 +121,10 @@ def rate_increment(x: np.ndarray, ts: float, gain: float, k_per_s: float, tau_s:
     return k_per_s * rho / abs(gain)
 
 
-def clamp_scan(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Z[k] = clip(Z[k−1], lo[k], hi[k]) from Z[−1] = 0 for (N, m) bounds, in O(√N) Python steps.
-
-    Clamps compose into clamps, so each block of b samples reduces to one clamp; the block start
-    states are chained, then all blocks are replayed side by side (the same min/max selections as the
-    sample loop, hence the same numbers; the idea of ``pzctl.sim.hysteresis.clamp_scan``)."""
-    n, m = lo.shape
-    if n == 0:
-        return np.empty((0, m))
-    b = max(1, int(math.sqrt(n / 2.0)))
-    nb = -(-n // b)
-    pad = nb * b - n
-    if pad:
-        lo = np.concatenate((lo, np.full((pad, m), -np.inf)))
-        hi = np.concatenate((hi, np.full((pad, m), np.inf)))
-    lo3 = lo.reshape(nb, b, m)
-    hi3 = hi.reshape(nb, b, m)
-    cl = np.full((nb, m), -np.inf)
-    ch = np.full((nb, m), np.inf)
-    for j in range(b):
-        np.minimum(np.maximum(cl, lo3[:, j], out=cl), hi3[:, j], out=cl)
-        np.minimum(np.maximum(ch, lo3[:, j], out=ch), hi3[:, j], out=ch)
-    starts = np.empty((nb, m))
-    z = np.zeros(m)
-    for i in range(nb):
-        starts[i] = z
-        z = np.minimum(np.maximum(z, cl[i]), ch[i])
-    out = np.empty((nb, b, m))
-    z = starts
-    for j in range(b):
-        np.minimum(np.maximum(z, lo3[:, j], out=z), hi3[:, j], out=z)
-        out[:, j] = z
-    return out.reshape(nb * b, m)[:n]
-
-
 def play_bank_fast(x: np.ndarray, r: np.ndarray, add: np.ndarray | None = None) -> np.ndarray:
     """Plays with thresholds r (plus add(k) at sample k, if given) from zero states: (N, n)."""
     rs = r[None, :] if add is None else r[None, :] + add[:, None]
-    return clamp_scan(x[:, None] - rs, x[:, None] + rs)
+    return clamp_scan(x[:, None] - rs, x[:, None] + rs)  # pzctl.mpi.operators, from zero states
 
 
 def states(u_eff: np.ndarray, g: Grids, add: np.ndarray | None = None) -> States:

@@ -14,6 +14,8 @@ sample (rows = samples); "step" functions advance one sample, writing into calle
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # ---- play (hysteresis) operators -------------------------------------------------------------------
@@ -25,6 +27,43 @@ def play_step(x: float | np.ndarray, r: np.ndarray, z: np.ndarray) -> np.ndarray
     return np.clip(z, xa - r, xa + r)
 
 
+def clamp_scan(lo: np.ndarray, hi: np.ndarray, z0: np.ndarray | None = None, block: int | None = None) -> np.ndarray:
+    """Z[k] = clip(Z[k−1], lo[k], hi[k]) from Z[−1] = z0 (default 0); lo, hi: (N, m), lo <= hi. Returns (N, m).
+
+    The play recursion over a whole signal in O(√N) numpy steps instead of N: clamps compose into
+    clamps, so each block of b samples reduces to one clamp [cl, ch]; the block start states are
+    chained, then all blocks are replayed side by side. Min/max only select among their inputs, so the
+    result is bit-for-bit the sample loop's.
+    """
+    n, m = lo.shape
+    if n == 0:
+        return np.empty((0, m))
+    b = block or max(1, int(math.sqrt(n / 2.0)))
+    nb = -(-n // b)
+    pad = nb * b - n
+    if pad:
+        lo = np.concatenate((lo, np.full((pad, m), -np.inf)))
+        hi = np.concatenate((hi, np.full((pad, m), np.inf)))
+    lo3 = lo.reshape(nb, b, m)
+    hi3 = hi.reshape(nb, b, m)
+    cl = np.full((nb, m), -np.inf)
+    ch = np.full((nb, m), np.inf)
+    for j in range(b):
+        np.minimum(np.maximum(cl, lo3[:, j], out=cl), hi3[:, j], out=cl)
+        np.minimum(np.maximum(ch, lo3[:, j], out=ch), hi3[:, j], out=ch)
+    starts = np.empty((nb, m))
+    z = np.zeros(m) if z0 is None else np.array(z0, dtype=float).reshape(m)
+    for i in range(nb):
+        starts[i] = z
+        z = np.minimum(np.maximum(z, cl[i]), ch[i])
+    out = np.empty((nb, b, m))
+    z = starts
+    for j in range(b):
+        np.minimum(np.maximum(z, lo3[:, j], out=z), hi3[:, j], out=z)
+        out[:, j] = z
+    return out.reshape(nb * b, m)[:n]
+
+
 def play_bank(x: np.ndarray, r: np.ndarray, z0: np.ndarray | None = None) -> np.ndarray:
     """States of plays with thresholds ``r`` (n,) driven by ``x`` (N,): returns (N, n).
 
@@ -32,14 +71,7 @@ def play_bank(x: np.ndarray, r: np.ndarray, z0: np.ndarray | None = None) -> np.
     """
     x = np.asarray(x, dtype=float)
     r = np.asarray(r, dtype=float)
-    out = np.empty((x.size, r.size))
-    lo = x[:, None] - r
-    hi = x[:, None] + r
-    z = np.zeros(r.size) if z0 is None else np.array(z0, dtype=float)
-    clip = np.clip
-    for k in range(x.size):
-        z = clip(z, lo[k], hi[k], out=out[k])
-    return out
+    return clamp_scan(x[:, None] - r, x[:, None] + r, z0)
 
 
 def consistent_play_states(x0: float, r: np.ndarray) -> np.ndarray:
