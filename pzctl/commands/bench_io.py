@@ -19,6 +19,8 @@ import time
 
 import numpy as np
 
+from pzctl.daemon.pacer import wait_until
+
 
 def register(bsub) -> None:
     p = bsub.add_parser("io", help="driver I/O rate, missed ticks and per-tick I/O time over the emulator",
@@ -148,11 +150,7 @@ def run_io_bench(args) -> dict:
                     if i >= n_warm:
                         missed += int(skip)
                     deadline += skip * period_ns
-                wait = deadline - now - spin_ns
-                if wait > 0:
-                    time.sleep(wait / 1e9)
-                while mono() < deadline:
-                    pass
+                wait_until(deadline, spin_ns, clock=mono)
                 deadline += period_ns
             if i == n_warm:
                 t_start = clock()

@@ -2,7 +2,7 @@
 
 Per tick (:meth:`Loop.run`, the only real-time code in pzctl)::
 
-    pace (software: sleep to deadline − spin, spin; hardware: driver.read blocks)
+    pace (software: sleep to deadline − spin, spin — pacer.wait_until inlined; hardware: driver.read blocks)
     read → check sensor (NaN / stroke) → reference → decoupler → compensator
     → bumpless mode blend → safe-state override → limits (range, slew) → write
     → compensator.commit(applied) → sample row into the shared ring → counters, heartbeat

@@ -90,14 +90,3 @@ def wait_until(deadline_ns: int, spin_ns: int, clock=time.monotonic_ns, sleep=ti
     while now < deadline_ns:
         now = clock()
     return now
-
-
-def next_deadline(deadline_ns: int, now_ns: int, period_ns: int) -> tuple[int, int]:
-    """After a tick whose nominal deadline was ``deadline_ns`` and which started at ``now_ns``:
-    (next deadline, ticks skipped). A tick that started a whole period or more late skips the missed ones.
-    """
-    late = now_ns - deadline_ns
-    if late >= period_ns:
-        skip = late // period_ns
-        return deadline_ns + (skip + 1) * period_ns, int(skip)
-    return deadline_ns + period_ns, 0
