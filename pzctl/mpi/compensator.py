@@ -184,6 +184,56 @@ class Compensator:
         np.matmul(self._mf, self._zf2, out=self._zf)
         self._zi[:, :-1] = self._zf[:, :, 0]
 
+    # ---- prepared swaps: build elsewhere, install in a tick's idle time ---------------------------------
+    #: buffers that depend only on the model (what ``_load`` writes); everything else is state or scratch
+    PARAM_FIELDS = ("_rhi", "_whi", "_x0", "_mf", "_mi", "_rh", "_rsi", "_slo", "_shi", "_wv", "_pm_rk",
+                    "_alpha", "_pm_rhi")
+
+    def param_layout(self) -> list[tuple[str, tuple[int, ...], int, int]]:
+        """[(buffer, shape, offset, size)] of the flat parameter vector of this compensator's size."""
+        out, off = [], 0
+        for f in self.PARAM_FIELDS:
+            a = getattr(self, f)
+            out.append((f, a.shape, off, a.size))
+            off += a.size
+        return out
+
+    def param_vector(self) -> np.ndarray:
+        """This compensator's model-dependent buffers as one flat vector (allocates; not real time).
+
+        Building a ``ModelSet`` and its inverse costs ~0.5 ms in CPython; a process that has time does it
+        (``Compensator(new_model).param_vector()``) and ships the vector to the loop.
+        """
+        return np.concatenate([getattr(self, f).ravel() for f in self.PARAM_FIELDS])
+
+    def param_installer(self, buf: np.ndarray):
+        """An allocation-free ``install()`` that swaps in the parameter vector found in ``buf`` at call
+        time — the same result as ``swap(model)`` (states carried over by the z0' map, creep states
+        re-centred). The views on ``buf`` are made here, once."""
+        lay = self.param_layout()
+        size = sum(n for *_, n in lay)
+        if buf.size < size:
+            raise ValueError(f"buffer holds {buf.size} values, the parameter vector needs {size}")
+        pairs = [(getattr(self, f), buf[off : off + n].reshape(shape)) for f, shape, off, n in lay]
+        off_x0, n_x0 = next((off, n) for f, _, off, n in lay if f == "_x0")
+        new_x0 = buf[off_x0 : off_x0 + n_x0]
+        zf_old = np.empty_like(self._zf)
+        zin = np.empty_like(self._zf)
+        dx0col = np.empty((self._x0.size, 1))
+        dx0 = dx0col[:, 0]
+
+        def install() -> None:
+            zin[:, :, 0] = self._zi[:, :-1]
+            np.matmul(self._mi, zin, out=zf_old)  # forward play states under the old model
+            np.subtract(new_x0, self._x0, out=dx0)
+            np.add(self._zc, dx0col, out=self._zc)  # creep states are absolute: re-centre on a new x0
+            for dst, src in pairs:
+                np.copyto(dst, src)
+            np.matmul(self._mf, zf_old, out=self._zf2)  # inverse play states under the new model
+            self._zi[:, :-1] = self._zf2[:, :, 0]
+
+        return install
+
     # ---- inspection (not real time) --------------------------------------------------------------------
     def forward_play_states(self) -> np.ndarray:
         self._zf[:, :, 0] = self._zi[:, :-1]
