@@ -147,6 +147,10 @@ def test_against_the_ascii_emulator_tracks_the_plant():
             d.read(out)
             np.testing.assert_allclose(out, plant(u), atol=1e-5)
         d.shutdown()
+        # the STOP line is fire-and-forget: give the emulator's thread (on a loaded machine) time to read it
+        deadline = time.monotonic() + 10.0
+        while emu.stops < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert emu.stops == 1
         np.testing.assert_array_equal(emu.u, SAFE)
         assert "POS? 1" in emu.commands and "SVA 3 4.750000" in emu.commands
