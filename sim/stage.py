@@ -508,6 +508,10 @@ def twin_overrides(model, coupling: Mapping[str, float] | None = None,
     axes: dict[str, Any] = {}
     delays = set()
     for a, p in items:
+        if float(getattr(p, "y0", 0.0)) != 0.0:
+            # the twin's mPI has no output centre: dropping y0 would shift the whole output silently
+            raise ConfigError(f"model.axes.{a}.y0", float(p.y0),
+                              "0 (the stage's twin mPI has no output centre; identify on centred output)")
         mpi = {
             "r_h": p.r_h.tolist(), "w_h": p.w_h.tolist(), "r_s": p.r_s.tolist(), "w_s": p.w_s.tolist(),
             "r_k": p.r_k.tolist(), "lam": p.lam.tolist(), "w_k": np.asarray(p.w_k).tolist(),

@@ -559,3 +559,20 @@ def test_sensor_quantisation_per_axis():
     assert np.mean(np.abs(Y[:, 2] / lsb - np.rint(Y[:, 2] / lsb)) > 1e-3) > 0.5  # z is not
     s.reset()
     np.testing.assert_allclose(step_all(s, U), Y, atol=1e-9)
+
+
+def test_twin_overrides_refuse_a_model_with_an_output_centre():
+    """A model from `pzctl fit` carries y0; the twin cannot represent it, so it must not be dropped silently."""
+    import numpy as np
+    import pytest
+    from pzctl.sim.stage import twin_overrides
+
+    from pzctl.errors import ConfigError
+    from pzctl.mpi import AxisParams, ModelSet
+
+    p = AxisParams([0.0, 0.5], [1.0, 0.2], [0.0], [20.0], [0.0], [1.0], [[0.0]], ts=1e-3, x0=5.0, y0=3.0)
+    with pytest.raises(ConfigError, match=r"model\.axes\.x\.y0"):
+        twin_overrides(ModelSet(("x",), (p,)))
+    ok = twin_overrides(ModelSet(("x",), (p.with_weights(y0=0.0),)))
+    assert ok["axes"]["x"]["hysteresis"]["kind"] == "twin"
+    assert np.isclose(ok["axes"]["x"]["hysteresis"]["mpi"]["x0"], 5.0)
