@@ -15,7 +15,9 @@ loop:
   sched_fifo: false         # SCHED_FIFO for the tick: on a lab PC with an isolated CPU (see docs/daemon.md);
   priority: 50              #   off here: a FIFO spinner on a shared 2-vCPU VM starves kernel threads
   nice: -10                 # the loop process's nice value (matters when FIFO is off or refused)
-  max_consecutive_missed: 50   # fault after this many missed ticks in a row
+  max_missed_ms: 50           # a stall this long (missed ticks in a row) is a fault; a shorter one holds
+  fault_action: hold          # on a fault: hold the last output, or ramp (to safe_v at the slew limit)
+  rate_check: refuse          # at start: refuse a rate this machine cannot sustain (or warn, or off)
   max_driver_errors: 10        # fault after this many consecutive driver errors
   transition_s: 0.05           # mode switches blend over this time (bumpless)
 

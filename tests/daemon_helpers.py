@@ -87,7 +87,7 @@ def config_text(rate=2000, driver="sim", options=None, extra="", axes=("x", "y",
         runtime_dir: {json.dumps(str(runtime_dir)) if runtime_dir else 'null'}
         loop:
           rate_hz: {rate}
-          max_consecutive_missed: 1000000
+          max_missed_ms: 3600000
         axes:
         """) + ax + "\n" + textwrap.dedent(f"""\
         control: {{mode: {mode}}}

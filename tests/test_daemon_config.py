@@ -39,7 +39,7 @@ def _line_of(text, needle):
     ("{mode: comp}", "{mode: comp+dec}", "control.mode", "mode: comp+dec"),
     ("{mode: comp}", "{mode: turbo}", "control.mode", "mode: turbo"),
     ("name: test", "name: test\nbogus_key: 1", "bogus_key", "bogus_key"),
-    ("  max_consecutive_missed: 1000000", "  max_consecutive_missed: 1000000\n  spinn_us: 3", "loop.spinn_us",
+    ("  max_missed_ms: 3600000", "  max_missed_ms: 3600000\n  spinn_us: 3", "loop.spinn_us",
      "spinn_us"),
     ("name: sim", "name: no-such-driver", "driver.name", "no-such-driver"),
 ])

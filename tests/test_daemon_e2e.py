@@ -44,7 +44,7 @@ def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simula
     raw["name"] = "e2e"
     raw["runtime_dir"] = str(tmp_path / "rt")
     raw["loop"]["rate_hz"] = RATE
-    raw["loop"]["max_consecutive_missed"] = 10**6  # a loaded CI machine must not fault the run
+    raw["loop"]["max_missed_ms"] = 3.6e6  # a loaded CI machine must not fault the run
     raw["loop"]["cpu"] = None
     ident = settings.ident_settings()
     raw["ident"].update({"n_k": ident.n_k, "n_t": ident.n_t})

@@ -58,10 +58,11 @@ class StopAfter(LinearDriver):
             self.loop.stop_requested = True
 
 
-def make_loop(n_stop=400, hook=None, extra="", ident=False, mode="comp", rate=5000, clock_step=2000, **drv):
+def make_loop(n_stop=400, hook=None, extra="", ident=False, mode="comp", rate=5000, clock_step=2000,
+              fault_action="ramp", max_missed_ms=4, **drv):
     txt = config_text(rate=rate, driver="daemon_helpers:LinearDriver", mode=mode, ident=ident,
-                      extra=extra).replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 20\n"
-                                                                               "  spin_us: 10000")
+                      extra=extra).replace("max_missed_ms: 3600000", f"max_missed_ms: {max_missed_ms}\n"
+                                           f"  fault_action: {fault_action}\n  spin_us: 10000")
     d, lines = load_yaml_lines(txt, "test.yaml")
     cfg = parse_config(d, lines, "test.yaml", ".")
     n = cfg.n_axes
@@ -137,7 +138,7 @@ def test_voltage_and_slew_limits_hold_whatever_the_reference(vals, mode, switch)
         if k == 5:
             drv.loop.src = Wild(vals, drv.loop.ts)
         if k == 60 and switch:
-            drv.loop.command({"op": "mode", "mode": switch})
+            drv.loop.command({"kind": "mode", "mode": switch})
 
     loop = make_loop(n_stop=150, hook=hook, mode=mode)
     rc, rows, U = run(loop)
@@ -149,7 +150,7 @@ def test_voltage_and_slew_limits_hold_whatever_the_reference(vals, mode, switch)
 
 def test_tracks_a_reference_through_the_compensator_and_records_every_tick():
     loop = make_loop(n_stop=600)
-    loop.command({"op": "move", "target": [10.0, -5.0, 2.0], "speed": 1000.0})
+    loop.command({"kind": "move", "target": [10.0, -5.0, 2.0], "speed": 1000.0})
     rc, rows, U = run(loop)
     assert rc == 0
     n = 3
@@ -176,7 +177,7 @@ def test_missed_ticks_are_counted_and_skipped_not_accumulated():
     assert loop.missed == 9
     assert gaps.max() == 10 and (gaps == 10).sum() == 1  # one jump of k, then on schedule again
     assert (gaps[gaps != 10] == 1).all()
-    assert loop.fault == L.F_NONE  # 9 < max_consecutive_missed (20)
+    assert loop.fault == L.F_NONE  # 9 ticks = 1.8 ms < max_missed_ms (4 ms = 20 ticks)
 
 
 def _run_until_fault_safe(loop, extra_calls=500):
@@ -196,6 +197,7 @@ def _run_until_fault_safe(loop, extra_calls=500):
 
 @pytest.mark.parametrize("cause", ["nan", "range", "driver_fault", "missed", "watchdog"])
 def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(cause):
+    """fault_action: ramp."""
     def hook(drv, k):
         lp = drv.loop
         if k == 200:
@@ -212,7 +214,7 @@ def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(caus
                 lp.consec_missed = -10**9  # (isolate the watchdog from the missed-tick fault)
 
     loop = make_loop(n_stop=10**9, hook=hook)
-    loop.command({"op": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
+    loop.command({"kind": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
     rc, rows, U = _run_until_fault_safe(loop)
     expected = {"nan": L.F_SENSOR_NAN, "range": L.F_SENSOR_RANGE, "driver_fault": L.F_DRIVER,
                 "missed": L.F_MISSED, "watchdog": L.F_WATCHDOG}[cause]
@@ -236,7 +238,7 @@ def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(caus
     evs = []
     while conn.poll():
         evs.append(conn.recv())
-    assert any(e.get("event") == "fault" and e["cause"] == text for e in evs)
+    assert any(e.get("kind") == "fault" and e["cause"] == text for e in evs)
 
 
 def test_commands_are_refused_while_faulted_and_reset_clears_once_the_cause_is_gone():
@@ -247,10 +249,10 @@ def test_commands_are_refused_while_faulted_and_reset_clears_once_the_cause_is_g
 
     loop = make_loop(n_stop=10**9, hook=hook)
     rc, rows, U = _run_until_fault_safe(loop, extra_calls=50)
-    rep = loop.command({"op": "move", "target": [1.0, 1.0, 1.0]})
+    rep = loop.command({"kind": "move", "target": [1.0, 1.0, 1.0]})
     assert not rep["ok"] and "fault" in rep["error"]
     loop.stop_requested = False
-    rep = loop.command({"op": "reset"})
+    rep = loop.command({"kind": "reset"})
     assert rep["ok"], rep
     assert loop.fault == L.F_NONE and loop.state == L.ST_RUNNING
 
@@ -259,9 +261,9 @@ def test_bad_commands_get_errors_and_change_nothing():
     loop = make_loop(n_stop=10)
     try:
         src = loop.src
-        for msg in ({"op": "nope"}, {"op": "mode", "mode": "turbo"}, {"op": "mode", "mode": "comp+dec"},
-                    {"op": "move", "target": [1.0]}, {"op": "move", "target": [1e6, 0, 0]},
-                    {"op": "move", "target": [math.nan, 0, 0]}):
+        for msg in ({"kind": "nope"}, {"kind": "mode", "mode": "turbo"}, {"kind": "mode", "mode": "comp+dec"},
+                    {"kind": "move", "target": [1.0]}, {"kind": "move", "target": [1e6, 0, 0]},
+                    {"kind": "move", "target": [math.nan, 0, 0]}):
             rep = loop.command(msg)
             assert rep["ok"] is False and rep["error"], msg
         assert loop.src is src and loop.mode == L.MODE_COMP
@@ -273,10 +275,10 @@ def test_mode_switch_is_bumpless():
     # comp -> open while tracking: the output blends over transition_s instead of stepping
     def hook(drv, k):
         if k == 300:
-            drv.loop.command({"op": "mode", "mode": "open"})
+            drv.loop.command({"kind": "mode", "mode": "open"})
 
     loop = make_loop(n_stop=600, hook=hook)
-    loop.command({"op": "move", "target": [15.0, -15.0, 5.0], "speed": 5000.0})
+    loop.command({"kind": "move", "target": [15.0, -15.0, 5.0], "speed": 5000.0})
     rc, rows, U = run(loop)
     assert loop.mode == L.MODE_OPEN and loop.w_comp == 0.0
     d = np.abs(np.diff(U[280:320], axis=0)).max()
@@ -297,7 +299,7 @@ def test_new_weights_are_swapped_in_at_a_tick_boundary_without_an_output_jump():
             lp._test["weights"].publish(pack_weights(plumb, new, 7, 0.0, 0.001))
 
     loop = make_loop(n_stop=600, hook=hook)
-    loop.command({"op": "move", "target": [10.0, 10.0, 10.0], "speed": 5000.0})
+    loop.command({"kind": "move", "target": [10.0, 10.0, 10.0], "speed": 5000.0})
     rc, rows, U = run(loop)
     assert loop.weights_version == 7 and loop.swaps == 1
     # before the swap u = 5 + 10/2 = 10 V... (gain 2 µm/V): after, the compensator keeps the output
@@ -305,3 +307,164 @@ def test_new_weights_are_swapped_in_at_a_tick_boundary_without_an_output_jump():
     du = np.abs(np.diff(U[240:270], axis=0)).max()
     assert du < 0.5  # no jump beyond ordinary tracking steps (slew limit is 0.4 V per tick)
     assert not np.allclose(U[550], U[240])  # the new weights are in use
+
+
+# ---- fault policy (issue 9): hold on a fault, a stall is a time, nothing a command carries crashes the tick ----
+@pytest.mark.parametrize("cause", ["nan", "range", "missed", "watchdog"])
+def test_fault_action_hold_keeps_the_last_output_and_settles_at_once(cause):
+    box = {}
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 200:
+            if cause == "nan":
+                drv.nan_after = drv.reads
+            elif cause == "range":
+                drv.uc = drv.uc - 100.0
+            elif cause == "missed":
+                lp._test["clock"].jump(25 * lp.period_ns)
+            elif cause == "watchdog":
+                lp._test["clock"].jump(6 * 10**9)
+                lp.consec_missed = -10**9
+        if lp.fault and "k" not in box:
+            box["k"] = k
+
+    loop = make_loop(n_stop=10**9, hook=hook, fault_action="hold")
+    loop.command({"kind": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
+    rc, rows, U = _run_until_fault_safe(loop, extra_calls=300)
+    assert loop.fault != L.F_NONE and loop.safe_reached
+    kf = box["k"]
+    check_limits(loop, U)
+    # the write of the tick that latched the fault and every write after it are the output before it
+    assert (np.abs(U[kf - 1 :] - U[kf - 2]) == 0).all(), "a held fault must not move the outputs"
+    assert not np.allclose(U[kf - 2], 0.0)  # it held a non-safe value (it did not ramp to safe_v)
+
+
+def test_a_stall_shorter_than_max_missed_ms_holds_and_a_longer_one_faults():
+    for stall_ms, faults in ((30.0, False), (49.0, False), (51.0, True), (200.0, True)):
+        def hook(drv, k, stall_ms=stall_ms):
+            if k == 100:
+                drv.loop._test["clock"].jump(int(stall_ms * 1e6))
+
+        loop = make_loop(n_stop=300, hook=hook, max_missed_ms=50, fault_action="hold")
+        loop.command({"kind": "move", "target": [5.0, 5.0, 5.0], "speed": 100000.0})
+        rc, rows, U = run(loop)
+        assert (loop.fault == L.F_MISSED) is faults, (stall_ms, loop.fault_text())
+        # every period of the stall but the one the stalled tick used is a missed (held) tick
+        assert abs(loop.missed - stall_ms * 1e6 / loop.period_ns) <= 2, loop.missed
+        check_limits(loop, U)
+        if faults:
+            assert "50 ms" in loop.fault_text()
+
+
+@pytest.mark.parametrize("speed", [None, 1.0, 1e-300, 1e300, 5000.0])
+def test_zero_length_repeated_and_at_rest_moves_do_not_crash_the_tick(speed):
+    msgs = []
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k in (10, 11, 12, 50, 51, 120):  # at rest, repeated, to the current reference mid-move
+            tgt = [0.0, 0.0, 0.0] if k < 50 else lp.r.tolist()
+            msgs.append(lp.command({"kind": "move", "target": tgt, "speed": speed}))
+        if k == 30:
+            msgs.append(lp.command({"kind": "move", "target": [5.0, 5.0, 5.0], "speed": speed}))
+
+    loop = make_loop(n_stop=400, hook=hook)
+    rc, rows, U = run(loop)
+    assert rc == 0 and loop.fault == L.F_NONE, loop.fault_text()
+    assert all(m["ok"] for m in msgs), msgs
+    check_limits(loop, U)
+    assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))
+
+
+@pytest.mark.parametrize("speed", [math.inf, -math.inf, math.nan, 0.0, -1.0, True, "fast", [1.0]])
+def test_move_with_a_bad_speed_is_refused_by_the_loop(speed):
+    loop = make_loop(n_stop=10)
+    try:
+        src = loop.src
+        rep = loop.command({"kind": "move", "target": [1.0, 1.0, 1.0], "speed": speed})
+        assert rep["ok"] is False and "speed" in rep["error"]
+        assert loop.src is src
+    finally:
+        close(loop)
+
+
+def test_ramp_never_divides_by_its_duration():
+    out = np.zeros(3)
+    r = np.array([1.0, 2.0, 3.0])
+    for speed in (0.0, math.inf, math.nan, -5.0, 1.0):
+        for tgt in (r, r + 1.0):
+            rp = refs.Ramp(r, tgt, speed)
+            for t in (-1.0, -1e-4, 0.0, 1e-4, 0.5, 10.0, math.inf, math.nan):
+                rp.value(t, out)
+                assert np.isfinite(out).all()
+                assert np.all((out >= np.minimum(r, tgt) - 1e-12) & (out <= np.maximum(r, tgt) + 1e-12))
+
+
+class Raising:
+    kind = refs.KIND_TRACK
+    name = "raising"
+    duration = math.inf
+
+    def value(self, t, out):
+        raise ValueError("boom")
+
+
+@pytest.mark.parametrize("bad", ["nan", "raise"])
+def test_a_reference_that_gives_nan_or_raises_becomes_a_hold_at_the_last_good_value(bad):
+    box = {}
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 100:
+            box["r"] = lp.r.copy()
+            lp.src = Wild([[math.nan, 1.0, 1.0]], lp.ts) if bad == "nan" else Raising()
+
+    loop = make_loop(n_stop=300, hook=hook)
+    loop.command({"kind": "move", "target": [4.0, -4.0, 2.0], "speed": 100000.0})
+    rc, rows, U = run(loop)
+    assert rc == 0 and loop.fault == L.F_NONE
+    assert loop.ref_rejects == 1 and isinstance(loop.src, refs.Hold)
+    r = rows[:, L.ROW_FIXED : L.ROW_FIXED + 3]
+    assert np.isfinite(r).all()
+    assert np.allclose(r[100:], box["r"])
+    check_limits(loop, U)
+
+
+def test_crash_exit_ramps_to_safe_at_the_slew_limit_not_in_one_step():
+    loop = make_loop(n_stop=10)
+    try:
+        loop.driver.keep_writes = True
+        loop.uprev[:] = [10.0, -2.0, 7.0]
+        loop.ts = 1e-6  # (no need to pace this in real time)
+        loop.ramp_out()
+        U = np.array(loop.driver.written)
+        assert np.allclose(U[-1], loop.safe)
+        steps = np.abs(np.diff(np.vstack([[10.0, -2.0, 7.0], U]), axis=0))
+        assert (steps <= loop.dv * (1 + 1e-9)).all() and U.shape[0] >= 10.0 / loop.dv[0]
+    finally:
+        close(loop)
+
+
+def test_rate_check_reports_an_unsustainable_rate():
+    import time as _t
+
+    loop = make_loop(n_stop=10)
+    try:
+        loop.clock = _t.monotonic_ns
+        ok = loop.measure_rate(0.02)
+        assert ok["ticks"] >= 50 and ok["period_us"] == pytest.approx(200.0)
+        assert ok["compute_p50_us"] > 0
+        step = loop.comp.step
+
+        def slow_step(yd, out):  # a tick that costs ~300 µs of a 200 µs period
+            t_end = _t.perf_counter() + 300e-6
+            while _t.perf_counter() < t_end:
+                pass
+            step(yd, out)
+
+        loop.comp.step = slow_step
+        bad = loop.measure_rate(0.02)
+        assert bad["sustainable"] is False and bad["compute_p50_us"] >= 300
+    finally:
+        close(loop)

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -162,8 +163,10 @@ def test_a_sensor_fault_is_latched_shown_in_status_and_cleared_by_reset(tmp_path
         assert s["state"] == "fault" and "NaN" in s["fault"] and "axis x" in s["fault"]
         rep = c.request("move", target=[1.0, 1.0, 1.0])
         assert not rep["ok"] and "reset" in rep["error"]
-        wait_for(lambda: c.status()["volts"]["x"] == 0.0)  # ramped to the safe value
-        # reset is refused until the loop has seen the outputs at the safe value; then it clears
+        # fault_action hold (the default): the outputs stay where the fault found them, not at safe_v
+        v1 = c.status()["volts"]
+        time.sleep(0.2)
+        assert c.status()["volts"] == v1 and v1["x"] != 0.0
         wait_for(lambda: c.request("reset")["ok"], timeout=30, step=0.1)
         s = c.status()
         assert s["state"] == "running" and s["fault"] is None

@@ -113,7 +113,7 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
     axes = "{name: %s, v_min: %s, v_max: %s, u_center: 5.0, gain_um_per_v: %s, slew_v_per_s: 2000.0, " \
            "safe_v: 0.0, stroke_um: [%s, %s]}"
     txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False, extra=extra)
-    txt = txt.replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 1000000\n  spin_us: 10000")
+    txt = txt.replace("max_missed_ms: 3600000", "max_missed_ms: 3600000\n  spin_us: 10000")
     if stage_cfg:
         import yaml
 
@@ -141,7 +141,7 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
         box["loop"] = loop
         beats.cells[0] = 1
         src = build_source({"name": "circle", "options": {"freq_hz": 2.0}, "repeat": True}, cfg)
-        assert loop.command({"op": "track", "source": src})["ok"]
+        assert loop.command({"kind": "track", "source": src})["ok"]
         rows = []
         # drain the ring while the loop runs (it holds fewer rows than the run produces)
         res = {}
@@ -359,7 +359,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     raw = yaml.safe_load(base.read_text())
     name = f"e2e{tag}{os.getpid()}"
     raw.update({"name": name, "runtime_dir": str(tmp_path / "rt")})
-    raw["loop"].update({"rate_hz": rate, "max_consecutive_missed": 10**9, "cpu": None})
+    raw["loop"].update({"rate_hz": rate, "max_missed_ms": 3.6e6, "cpu": None})
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
     raw["driver"] = driver

@@ -71,7 +71,7 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
     raw["name"] = name
     raw["runtime_dir"] = str(workdir / "rt")
     raw.setdefault("loop", {})["rate_hz"] = args.rate
-    raw["loop"]["max_consecutive_missed"] = 10**9  # measure, do not fault
+    raw["loop"]["max_missed_ms"] = 3.6e6  # measure, do not fault
     if args.sched_fifo:
         raw["loop"]["sched_fifo"] = True
     if args.cpu is not None:

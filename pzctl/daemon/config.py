@@ -20,6 +20,8 @@ from pzctl.errors import ConfigError
 
 MODES = ("open", "comp", "comp+dec")
 PACING = ("auto", "software", "hardware")
+FAULT_ACTIONS = ("hold", "ramp")
+RATE_CHECKS = ("refuse", "warn", "off")
 
 
 # ---- YAML with line numbers -------------------------------------------------------------------------
@@ -81,7 +83,9 @@ class DaemonConfig:
     sched_fifo: bool
     priority: int
     nice: int | None
-    max_consecutive_missed: int
+    max_missed_ms: float  # a stall (consecutive missed deadlines) this long is a fault
+    fault_action: str  # "hold" the last output, or "ramp" to safe_v at the slew limit
+    rate_check: str  # at start: "refuse" a rate this machine cannot sustain, or only "warn", or "off"
     max_driver_errors: int
     transition_s: float
     mode: str
@@ -244,7 +248,8 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     runtime_dir = v.string(data, "runtime_dir", "", default=None, allow_none=True)
 
     loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority", "nice",
-                                         "max_consecutive_missed", "max_driver_errors", "transition_s"})
+                                         "max_missed_ms", "fault_action", "rate_check", "max_driver_errors",
+                                         "transition_s"})
     rate = v.num(loop, "rate_hz", "loop", 5000.0, lo=1.0, hi=100_000.0)
     pacing = v.choice(loop, "pacing", "loop", PACING, "auto")
     spin_us = v.num(loop, "spin_us", "loop", None, lo=0.0, hi=10_000.0, allow_none=True)
@@ -253,7 +258,9 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     sched_fifo = v.boolean(loop, "sched_fifo", "loop", False)
     prio = v.num(loop, "priority", "loop", 50, lo=1, hi=99, integer=True)
     nice = v.num(loop, "nice", "loop", -10, lo=-20, hi=19, integer=True, allow_none=True)
-    max_missed = v.num(loop, "max_consecutive_missed", "loop", 50, lo=1, integer=True)
+    max_missed_ms = v.num(loop, "max_missed_ms", "loop", 50.0, lo=0.0, lo_open=True, hi=3_600_000.0)
+    fault_action = v.choice(loop, "fault_action", "loop", FAULT_ACTIONS, "hold")
+    rate_check = v.choice(loop, "rate_check", "loop", RATE_CHECKS, "refuse")
     max_derr = v.num(loop, "max_driver_errors", "loop", 10, lo=1, integer=True)
     transition_s = v.num(loop, "transition_s", "loop", 0.05, lo=0.0, hi=10.0)
 
@@ -355,7 +362,8 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     return DaemonConfig(
         source=source, base_dir=base, name=name, runtime_dir=runtime_dir, axes=tuple(axes), rate_hz=rate,
         pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio, nice=nice,
-        max_consecutive_missed=max_missed, max_driver_errors=max_derr, transition_s=transition_s, mode=mode,
+        max_missed_ms=max_missed_ms, fault_action=fault_action, rate_check=rate_check, max_driver_errors=max_derr,
+        transition_s=transition_s, mode=mode,
         decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
         ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
         driver_options=dict(dopts), recorder_dir=rdir, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,

@@ -13,10 +13,16 @@ one small task per tick, only when enough time is left before the next deadline)
 weights (a prepared swap, ~10 µs), publishing the status snapshot, polling the command pipe, checking
 the supervisor's heartbeat.
 
-Faults latch with a cause: sensor NaN/out of stroke, driver fault, too many driver errors or
-consecutive missed ticks, lost supervisor heartbeat, non-finite compensator output. On a fault the
-outputs ramp to the safe value at the slew limit; rows keep going into the ring, so the recorder keeps
-everything up to (and after) the fault.
+Faults latch with a cause: sensor NaN/out of stroke, driver fault, too many driver errors, a stall
+(missed deadlines in a row) longer than ``loop.max_missed_ms``, lost supervisor heartbeat, non-finite
+compensator output. What a fault does is ``loop.fault_action``: ``hold`` the last output (what a DAC does
+on its own when no new sample comes), or ``ramp`` to the safe value at the slew limit. A missed tick
+itself is no fault: the output simply stays where it was until the next tick. Rows keep going into the
+ring, so the recorder keeps everything up to (and after) the fault.
+
+Whatever a command carries, the tick cannot crash on it: a reference that gives a non-finite value (or
+raises) is replaced by a hold at the last good reference, and ``fmax``/``fmin`` map any NaN to a bound
+before the slew limit, so no NaN and no step ever reaches an output.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ MODE_CODES = {v: k for k, v in MODE_NAMES.items()}
 F_NONE, F_SENSOR_NAN, F_SENSOR_RANGE, F_DRIVER, F_DRIVER_ERRORS, F_MISSED, F_WATCHDOG, F_OUTPUT = range(8)
 FAULT_NAMES = {F_NONE: None, F_SENSOR_NAN: "sensor value is NaN", F_SENSOR_RANGE: "sensor value outside stroke",
                F_DRIVER: "driver fault", F_DRIVER_ERRORS: "too many consecutive driver errors",
-               F_MISSED: "too many consecutive missed ticks", F_WATCHDOG: "watchdog lost (supervisor silent)",
+               F_MISSED: "the loop stalled (missed ticks in a row)", F_WATCHDOG: "watchdog lost (supervisor silent)",
                F_OUTPUT: "non-finite controller output"}
 
 # ---- ring row layout: 6 fixed columns then r, u, y per axis ----------------------------------------------
@@ -110,6 +116,7 @@ class Loop:
         self.uc = np.zeros(n)
         self.ul = np.zeros(n)
         self.uprev = self.safe.copy()
+        self.rgood = np.zeros(n)  # the last finite reference (a bad source falls back to holding it)
         self.slo = np.zeros(n)
         self.shi = np.zeros(n)
         self.stat = np.zeros(status_size(n))
@@ -133,6 +140,9 @@ class Loop:
         self.missed = 0
         self.miss_events = 0
         self.consec_missed = 0
+        self.max_missed_ticks = max(1, math.ceil(cfg.max_missed_ms * 1e6 / self.period_ns))
+        self.fault_hold = cfg.fault_action == "hold"
+        self.ref_rejects = 0
         self.derr = 0
         self.derr_total = 0
         self.driver_dead = False
@@ -190,7 +200,8 @@ class Loop:
         spin = self.spin_ns
         sleep = time.sleep
         ts = self.ts
-        max_missed = self.cfg.max_consecutive_missed
+        max_missed = self.max_missed_ticks
+        rgood = self.rgood
         max_derr = self.cfg.max_driver_errors
         beats = self.beats.cells
         np_subtract, np_add, np_multiply, np_fmax, np_fmin, np_copyto = (
@@ -248,6 +259,8 @@ class Loop:
                 k += skip
                 deadline += skip * period
                 late -= skip * period
+                # the output stayed at its last value meanwhile (nothing was written): a missed
+                # tick holds; only a stall longer than loop.max_missed_ms is a fault
                 self.consec_missed += skip
                 if self.consec_missed >= max_missed:
                     self._latch(F_MISSED, -1, float(self.consec_missed))
@@ -260,13 +273,23 @@ class Loop:
                     v = y[i]
                     if not (ylo[i] <= v <= yhi[i]):
                         self._latch(F_SENSOR_NAN if v != v else F_SENSOR_RANGE, i, float(v))
+                        ok_read = False  # a bad reading must not reach the decoupler's state
                         break
             elif self.driver_dead:
                 y.fill(math.nan)
 
             # ---- reference, decoupler, compensator ----
             t = k * ts
-            self.src.value(t - self.src_t0, r)
+            try:
+                self.src.value(t - self.src_t0, r)
+                ok_ref = isfinite(uc_sum(r))
+            except Exception:  # a source that cannot evaluate is as bad as one giving NaN
+                ok_ref = False
+            if ok_ref:
+                np_copyto(rgood, r)
+            else:
+                np_copyto(r, rgood)
+                self._bad_reference()
             wd = self.w_dec
             if dec is not None and wd > 0.0 and ok_read:
                 if dec_corr is not None:  # pzctl.control.Decoupler: y_d − r = C(G_a r − G_f y) − r
@@ -291,7 +314,10 @@ class Loop:
             else:
                 np_copyto(u, uc)
             if self.state != ST_RUNNING:
-                np_copyto(u, safe)  # fault or stop: head for the safe value (at the slew limit below)
+                if self.fault_hold and self.state == ST_FAULT:
+                    np_copyto(u, uprev)  # fault action "hold": the last output stays
+                else:
+                    np_copyto(u, safe)  # stop, or fault action "ramp": to the safe value at the slew limit
             # ---- limits: range, then slew (fmax/fmin map NaN to the bound, so NaN never reaches the amp)
             np_fmax(u, vmin, out=u)
             np_fmin(u, vmax, out=u)
@@ -353,6 +379,62 @@ class Loop:
                     self.swap_latency = max(deadline, clock()) * 1e-9 - self.pending_t_db
                     self.swap_event = True
 
+    # ---- start-up checks and the way out (not real time) -----------------------------------------
+    def measure_rate(self, seconds: float = 0.25) -> dict:
+        """Is the configured rate sustainable here? Pace at the configured period for ``seconds`` and
+        time the tick's compute (decoupler + compensator ``step``, which commits nothing) on the current
+        reference. Driver I/O is not included (it cannot be exercised without moving the stage)."""
+        from pzctl.daemon.pacer import wait_until
+
+        n = int(min(5000, max(50, seconds * self.cfg.rate_hz)))
+        late = np.zeros(n)
+        cost = np.zeros(n)
+        clock, period = self.clock, self.period_ns
+        dec_corr = getattr(self.dec, "correction", None)
+        deadline = clock() + period
+        for i in range(n):
+            now = wait_until(deadline, self.spin_ns, clock)
+            late[i] = now - deadline
+            t0 = clock()
+            if dec_corr is not None:
+                dec_corr(self.r, self.r, self.vd)
+            self.comp.step(self.r, self.uc)
+            cost[i] = clock() - t0
+            deadline += period
+            if clock() > deadline:
+                deadline += ((clock() - deadline) // period + 1) * period
+        q_cost = np.percentile(cost, [50, 99]) * 1e-3
+        q_late = np.percentile(late, [50, 99]) * 1e-3
+        period_us = period * 1e-3
+        return {"period_us": period_us, "compute_p50_us": float(q_cost[0]), "compute_p99_us": float(q_cost[1]),
+                "late_p50_us": float(q_late[0]), "late_p99_us": float(q_late[1]), "ticks": n,
+                # a median tick that does not fit in 80 % of the period can never keep up; a p99 that does
+                # not fit means missed ticks (held outputs) now and then
+                "sustainable": bool(q_cost[0] < 0.8 * period_us),
+                "headroom_p99": bool(q_cost[1] + q_late[1] < period_us)}
+
+    def ramp_out(self, max_s: float = 60.0) -> None:
+        """After a crash of the tick: take the outputs to the safe value at the slew limit (never in one
+        step), paced by sleep. Best effort: a driver that fails to write ends it."""
+        u = self.uprev.copy()
+        safe, dv = self.safe, self.dv
+        for _ in range(int(max_s / self.ts) + 1):
+            if np.all(np.abs(u - safe) <= 1e-12):
+                break
+            np.clip(safe, u - dv, u + dv, out=u)
+            try:
+                self.driver.write(u)
+            except Exception:
+                return
+            self.uprev[:] = u
+            time.sleep(self.ts)
+
+    def _bad_reference(self) -> None:
+        """The reference gave a non-finite value (or raised): hold the last good one (rare path: allocates)."""
+        self.ref_rejects += 1
+        self.src = refs.Hold(self.rgood)
+        self.src_t0 = 0.0
+
     def _dec_reset(self) -> None:
         """Decoupler switched on: start in steady state at the current reference and position."""
         try:
@@ -373,7 +455,7 @@ class Loop:
             i = self._hk_i
         if self.swap_event:
             self.swap_event = False
-            self._event({"event": "swap", "version": self.weights_version, "latency_s": self.swap_latency,
+            self._event({"kind": "swap", "version": self.weights_version, "latency_s": self.swap_latency,
                          "install_us": self.swap_install_us, "k": self.k})
             return False
         if i == 0:
@@ -385,13 +467,14 @@ class Loop:
         else:
             self._hk_watchdog(now_ns)
         if self.state in (ST_FAULT, ST_STOPPING) and not self.safe_reached:
-            if self.driver_dead or bool(np.all(np.abs(self.uprev - self.safe) <= 1e-12)):
+            held = self.fault_hold and self.state == ST_FAULT  # "hold": settled at once
+            if held or self.driver_dead or bool(np.all(np.abs(self.uprev - self.safe) <= 1e-12)):
                 self.safe_reached = True
                 if self.state == ST_FAULT:
                     self._on_fault_safe()
         if self.state == ST_FAULT and self.fault and not getattr(self, "_fault_reported", False):
             self._fault_reported = True
-            self._event({"event": "fault", "cause": self.fault_text(), "code": self.fault})
+            self._event({"kind": "fault", "cause": self.fault_text(), "code": self.fault})
         if self.state == ST_STOPPING and self.safe_reached:
             return True
         if self.exit_when_safe and self.safe_reached:
@@ -409,7 +492,9 @@ class Loop:
             a = self.cfg.axes[self.fault_axis]
             txt += f" on axis {a.name}: {self.fault_value:g} µm (stroke {a.stroke_um[0]:g}..{a.stroke_um[1]:g})"
         elif self.fault == F_MISSED:
-            txt += f" ({int(self.fault_value)} in a row, limit {self.cfg.max_consecutive_missed})"
+            ms = self.fault_value * self.period_ns * 1e-6
+            txt += (f" ({int(self.fault_value)} in a row = {ms:g} ms, limit loop.max_missed_ms "
+                    f"{self.cfg.max_missed_ms:g} ms)")
         elif self.fault == F_DRIVER and getattr(self.driver, "fault_reason", None):
             txt += f": {self.driver.fault_reason}"
         if self.fault_detail:
@@ -443,7 +528,7 @@ class Loop:
 
                 self.comp.swap(unpack_model(self.plumb, buf))
         except Exception as exc:
-            self._event({"event": "swap_failed", "version": version, "error": f"{type(exc).__name__}: {exc}"})
+            self._event({"kind": "swap_failed", "version": version, "error": f"{type(exc).__name__}: {exc}"})
             return
         self.swap_install_us = (self.clock() - t_a) * 1e-3
         self.weights_version = version
@@ -497,7 +582,9 @@ class Loop:
         elif now_ns - self.sup_beat_t > self.wd_ns and self.state == ST_RUNNING:
             self._latch(F_WATCHDOG)
         if self.fault == F_WATCHDOG and self.safe_reached and os.getppid() != self._ppid:
-            self.exit_when_safe = True  # orphaned: the supervisor is gone for good
+            # orphaned: the supervisor is gone for good; leave by the stop path (ramp to safe, then exit),
+            # never by a driver shutdown that would step a held output to the safe value
+            self.stop_requested = True
 
     _ppid = os.getppid()
 
@@ -521,12 +608,13 @@ class Loop:
             reply = self.command(msg)
         except Exception as exc:
             reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        reply["kind"] = "reply"
         reply["id"] = msg.get("id") if isinstance(msg, dict) else None
         self._hk_status(self.clock())  # status reflects the command before the reply arrives
         self._event(reply)
 
     def command(self, msg: dict) -> dict:
-        op = msg.get("op")
+        op = msg.get("kind")  # one message schema: "kind" tags every message (requests, replies, events)
         now_t = self.k * self.ts
         if op == "ping":
             return {"ok": True}
@@ -560,7 +648,12 @@ class Loop:
                     hi = a.gain_um_per_v * (a.v_max - a.u_center)
                     if not lo <= tgt[i] <= hi:
                         return {"ok": False, "error": f"axis {a.name}: {tgt[i]:g} µm outside {lo:g}..{hi:g}"}
-                src = refs.Ramp(cur, tgt, float(msg.get("speed") or self.cfg.approach_speed_um_s))
+                speed = msg.get("speed")
+                speed = self.cfg.approach_speed_um_s if speed is None else speed
+                if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not (
+                        math.isfinite(speed) and speed > 0):
+                    return {"ok": False, "error": f"move: speed must be a finite number > 0 µm/s, not {speed!r}"}
+                src = refs.Ramp(cur, tgt, float(speed))
             else:
                 src = refs.approach(cur, msg["source"], self.cfg.approach_speed_um_s)
             self.src = src
@@ -684,7 +777,7 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
     except Exception as exc:
         log.error("loop start failed", error=f"{type(exc).__name__}: {exc}")
         with _suppress():
-            conn.send({"event": "start_failed", "error": f"{type(exc).__name__}: {exc}"})
+            conn.send({"kind": "start_failed", "error": f"{type(exc).__name__}: {exc}"})
         if drv is not None:
             with _suppress():
                 drv.shutdown()
@@ -704,10 +797,23 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
         fifo_ok = isinstance(rt.get("sched_fifo"), int)
         loop.spin_ns = 60_000 if fifo_ok else 150_000
     rt["spin_us"] = loop.spin_ns // 1000
+    rate = None
+    if cfg.rate_check != "off":
+        rate = loop.measure_rate()
+        if not rate["sustainable"] and cfg.rate_check == "refuse":
+            msg = (f"loop.rate_hz {cfg.rate_hz:g} is not sustainable on this machine: a tick computes in "
+                   f"{rate['compute_p50_us']:.0f} µs (median) of a {rate['period_us']:.0f} µs period; lower "
+                   f"the rate, pin the loop (loop.cpu) or set loop.rate_check: warn")
+            log.error("loop start failed", error=msg, rate_check=rate)
+            with _suppress():
+                conn.send({"kind": "start_failed", "error": msg})
+            with _suppress():
+                drv.shutdown()
+            return 1
     log.info("loop ready", driver=cfg.driver_name, identity=getattr(info, "identity", "?"),
              paced=bool(getattr(drv, "paced", False)), rate_hz=cfg.rate_hz, realtime=rt)
-    conn.send({"event": "ready", "identity": getattr(info, "identity", "?"), "paced": bool(drv.paced),
-               "realtime": rt, "pid": os.getpid()})
+    conn.send({"kind": "ready", "identity": getattr(info, "identity", "?"), "paced": bool(drv.paced),
+               "realtime": rt, "pid": os.getpid(), "rate_check": rate})
     loop._hk_status(time.monotonic_ns())
     freeze_gc()
     try:
@@ -717,9 +823,11 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
 
         gc.enable()
         with _suppress():
+            loop.ramp_out()  # at the slew limit: the driver's own fault path would step to safe_v
+        with _suppress():
             drv.fault(f"loop crashed: {type(exc).__name__}: {exc}")
         with _suppress():
-            conn.send({"event": "crashed", "error": f"{type(exc).__name__}: {exc}"})
+            conn.send({"kind": "crashed", "error": f"{type(exc).__name__}: {exc}"})
         log.error("loop crashed", error=f"{type(exc).__name__}: {exc}")
         rc = 1
     import gc
@@ -732,7 +840,7 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
     with _suppress():
         drv.shutdown()
     with _suppress():
-        conn.send({"event": "stopped", "fault": loop.fault_text()})
+        conn.send({"kind": "stopped", "fault": loop.fault_text()})
     log.info("loop stopped", ticks=loop.ticks, missed=loop.missed)
     for b in (ring, status, beats, weights):
         if b is not None:

@@ -31,7 +31,10 @@ class Hold:
 
 
 class Ramp:
-    """Straight line from r0 to r1 at ``speed`` µm/s (the slowest axis sets the time), then hold r1."""
+    """Straight line from r0 to r1 at ``speed`` µm/s (the slowest axis sets the time), then hold r1.
+
+    Robust to anything a command can carry: a zero-length move, an infinite/zero/NaN speed or a time
+    before the start give r0 or r1, never a division by a zero duration (that crashed the loop)."""
 
     kind = KIND_MOVE
 
@@ -40,15 +43,18 @@ class Ramp:
         self.r1 = np.array(r1, dtype=float)
         self.d = self.r1 - self.r0
         dist = float(np.max(np.abs(self.d))) if self.d.size else 0.0
-        self.duration = dist / speed if speed > 0 else 0.0
+        dur = dist / speed if (speed > 0 and math.isfinite(dist)) else 0.0
+        self.duration = dur if (math.isfinite(dur) and dur > 0.0) else 0.0
         self.name = "move"
 
     def value(self, t: float, out: np.ndarray) -> None:
-        if t >= self.duration:
+        dur = self.duration
+        if not t < dur:  # also t NaN, and every t for a zero-length ramp
             out[:] = self.r1
+        elif t <= 0.0:
+            out[:] = self.r0
         else:
-            a = t / self.duration
-            np.multiply(self.d, a, out=out)
+            np.multiply(self.d, t / dur, out=out)
             np.add(out, self.r0, out=out)
 
 

@@ -233,11 +233,18 @@ class Supervisor:
                 try:
                     msg = self.conn.recv()
                 except EOFError:
-                    msg = {"event": "start_failed", "error": "loop process exited during start"}
-                if msg.get("event") == "ready":
+                    msg = {"kind": "start_failed", "error": "loop process exited during start"}
+                if msg.get("kind") == "ready":
                     self.loop_info = msg
+                    rc = msg.get("rate_check") or {}
+                    if rc and not (rc.get("sustainable") and rc.get("headroom_p99")):
+                        self.log.warning(
+                            f"loop.rate_hz {cfg.rate_hz:g} is tight on this machine: tick compute p50/p99 "
+                            f"{rc['compute_p50_us']:.0f}/{rc['compute_p99_us']:.0f} µs, wake-up lateness p99 "
+                            f"{rc['late_p99_us']:.0f} µs, period {rc['period_us']:.0f} µs: expect missed "
+                            f"(held) ticks", **rc)
                     break
-                if msg.get("event") == "start_failed":
+                if msg.get("kind") == "start_failed":
                     raise StartError(f"loop failed to start: {msg.get('error')}")
             elif not self.loop_proc.is_alive():
                 raise StartError(f"loop process exited during start (exit code {self.loop_proc.exitcode})")
@@ -296,8 +303,8 @@ class Supervisor:
                 msg = self.conn.recv()
             except (EOFError, OSError):
                 break
-            ev = msg.get("event")
-            if ev is None:
+            ev = msg.get("kind")
+            if ev == "reply":
                 slot = self.pending.pop(msg.get("id"), None)
                 if slot is not None:
                     slot[1].append(msg)
@@ -309,7 +316,7 @@ class Supervisor:
             elif ev == "swap":
                 self.swap_events.append(msg)
             elif ev == "swap_failed":
-                self.log.warning("weight swap refused by the loop", **{k: v for k, v in msg.items() if k != "event"})
+                self.log.warning("weight swap refused by the loop", **{k: v for k, v in msg.items() if k != "kind"})
             elif ev == "stopped":
                 self.loop_exited_cleanly = True
                 break
@@ -455,6 +462,7 @@ class Supervisor:
             return {"ok": False, "error": "the loop did not answer in time"}
         rep = dict(box[0])
         rep.pop("id", None)
+        rep.pop("kind", None)
         return rep
 
     # ---- requests from the control socket ------------------------------------------------------------------
@@ -493,7 +501,7 @@ class Supervisor:
         return {"ok": True, "state": "stopping"}
 
     def cmd_hold(self, req):
-        return self.loop_call({"op": "hold"})
+        return self.loop_call({"kind": "hold"})
 
     def cmd_move(self, req):
         tgt = req.get("target")
@@ -506,7 +514,7 @@ class Supervisor:
         speed = req.get("speed")
         if speed is not None and (not isinstance(speed, (int, float)) or not speed > 0):
             return {"ok": False, "error": "move: speed must be a positive number [µm/s]"}
-        return self.loop_call({"op": "move", "target": [float(v) for v in tgt], "speed": speed})
+        return self.loop_call({"kind": "move", "target": [float(v) for v in tgt], "speed": speed})
 
     def cmd_track(self, req):
         from pzctl.daemon.sources import build_source
@@ -515,13 +523,13 @@ class Supervisor:
             src = build_source(req, self.cfg)
         except PzctlError as exc:
             return {"ok": False, "error": str(exc)}
-        return self.loop_call({"op": "track", "source": src})
+        return self.loop_call({"kind": "track", "source": src})
 
     def cmd_mode(self, req):
-        return self.loop_call({"op": "mode", "mode": req.get("mode")})
+        return self.loop_call({"kind": "mode", "mode": req.get("mode")})
 
     def cmd_reset(self, req):
-        rep = self.loop_call({"op": "reset"}, timeout=30.0)
+        rep = self.loop_call({"kind": "reset"}, timeout=30.0)
         if rep.get("ok"):
             self.fault_text = None
         return rep
@@ -533,7 +541,7 @@ class Supervisor:
         if on and self.solver_proc is None:
             return {"ok": False, "error": "identification is disabled in the config (ident.enabled: false)"}
         self.adapting = on
-        self.loop_call({"op": "adapt", "on": on})
+        self.loop_call({"kind": "adapt", "on": on})
         return {"ok": True, "adapting": on}
 
     def cmd_weights_save(self, req):
@@ -614,7 +622,8 @@ class Supervisor:
                      "pids": {"supervisor": os.getpid(), "loop": self.loop_proc.pid if self.loop_proc else None,
                               "solver": self.solver_proc.pid if self.solver_proc else None},
                      "driver": {"name": cfg.driver_name, "identity": self.loop_info.get("identity"),
-                                "paced": self.loop_info.get("paced"), "realtime": self.loop_info.get("realtime")}}
+                                "paced": self.loop_info.get("paced"), "realtime": self.loop_info.get("realtime"),
+                                "rate_check": self.loop_info.get("rate_check")}}
         if st is None:
             out["state"] = "starting"
             return out
@@ -671,7 +680,7 @@ class Supervisor:
                 b = len(L.STATUS_SCALARS) + 2 * self.n
                 ramp = max(abs(float(st[b + i]) - a.safe_v) / a.slew_v_per_s for i, a in enumerate(cfg.axes))
             self.log.info("stopping: ramping outputs to the safe value", ramp_s=round(ramp, 3))
-            rep = self.loop_call({"op": "stop"}, timeout=5.0)
+            rep = self.loop_call({"kind": "stop"}, timeout=5.0)
             if rep.get("ok"):
                 self.loop_stopped.wait(ramp + 10.0)
         if self.loop_proc is not None:
