@@ -46,3 +46,23 @@ class ModelError(PzctlError, ValueError):
     """A parameter set violates the model's invariants (e.g. it is not invertible)."""
 
     exit_code = 2
+
+
+class StartError(PzctlError):
+    """The daemon cannot start (lock held, loop or solver failed to come up, unusable runtime dir)."""
+
+    exit_code = 1
+
+
+class AlreadyRunning(StartError):
+    """Another daemon holds the instance or stage lock."""
+
+
+class DaemonError(PzctlError):
+    """The daemon refused a request or cannot be reached."""
+
+
+class ProtocolError(PzctlError, ValueError):
+    """A message on a control or device channel is malformed (bad framing, JSON, kind or field)."""
+
+    exit_code = 2
