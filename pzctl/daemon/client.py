@@ -15,11 +15,9 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from pzctl.errors import PzctlError
+from pzctl.errors import DaemonError
 
-
-class DaemonError(PzctlError):
-    """The daemon refused a request or cannot be reached."""
+__all__ = ["Client", "DaemonError", "default_socket"]
 
 
 def default_socket(name: str = "pzctl") -> Path:

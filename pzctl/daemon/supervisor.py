@@ -35,15 +35,7 @@ from pzctl.daemon import loop as L
 from pzctl.daemon.config import DaemonConfig
 from pzctl.daemon.logs import Throttle, get_logger
 from pzctl.daemon.notify import Notifier
-from pzctl.errors import PzctlError
-
-
-class StartError(PzctlError):
-    exit_code = 1
-
-
-class AlreadyRunning(StartError):
-    exit_code = 1
+from pzctl.errors import AlreadyRunning, PzctlError, StartError
 
 
 class InstanceLock:
