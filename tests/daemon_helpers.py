@@ -13,6 +13,7 @@ class LinearDriver(Driver):
     """A first-order linear 'stage' y = gain·(u − u_center) with scripted faults for the tests."""
 
     paced = False
+    simulated = True  # no hardware: the stage lock is per daemon instance
 
     def __init__(self, gain=(2.0, 2.0, 2.0), u_center=(5.0, 5.0, 5.0)):
         super().__init__()
@@ -85,6 +86,7 @@ def config_text(rate=2000, driver="sim", options=None, extra="", axes=("x", "y",
     return textwrap.dedent(f"""\
         name: test
         runtime_dir: {json.dumps(str(runtime_dir)) if runtime_dir else 'null'}
+        state_dir: {json.dumps(str(Path(runtime_dir).parent / 'state')) if runtime_dir else 'null'}
         loop:
           rate_hz: {rate}
           max_missed_ms: 3600000

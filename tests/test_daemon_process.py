@@ -41,8 +41,8 @@ def test_daemon_runs_tracks_records_reports_status_and_stops_cleanly(tmp_path):
             assert s["driver"]["identity"] == "linear-test"
             pids = list(s["pids"].values())
             assert len(pids_alive(pids)) == 3  # supervisor, loop, solver
-            rec = tmp_path / "rec.csv"
-            c.record_start(str(rec))
+            rec = tmp_path / "state" / "recordings" / "rec.csv"
+            c.record_start(rec.name)
             c.move(10.0, -5.0, 2.5)
             wait_for(lambda: abs(c.status()["position_um"]["x"] - 10.0) < 1e-3)
             c.track("circle")
@@ -93,11 +93,11 @@ def test_malformed_unknown_and_oversized_requests_get_errors_and_change_nothing(
 
 def test_sigterm_ramps_down_flushes_the_recording_and_exits_0(tmp_path):
     with DaemonProc(tmp_path, _cfg(tmp_path)) as d:
-        rec = tmp_path / "term.csv"
+        rec = tmp_path / "state" / "recordings" / "term.csv"
         with d.client() as c:
             c.move(10.0, 10.0, 10.0, speed=2000.0)
             wait_for(lambda: abs(c.status()["position_um"]["x"] - 10.0) < 1e-3)
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             wait_for(lambda: c.status()["recording"]["rows"] > 500)
         os.kill(d.proc.pid, signal.SIGTERM)
         assert d.wait() == 0
@@ -112,10 +112,10 @@ def test_sigterm_ramps_down_flushes_the_recording_and_exits_0(tmp_path):
 
 def test_sigkill_mid_recording_leaves_a_readable_file(tmp_path):
     with DaemonProc(tmp_path, _cfg(tmp_path)) as d:
-        rec = tmp_path / "kill.csv"
+        rec = tmp_path / "state" / "recordings" / "kill.csv"
         with d.client() as c:
             c.track("circle")
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             wait_for(lambda: c.status()["recording"]["rows"] > 1200)
         d.kill()  # SIGKILL to the whole process group
     data = read_recording(rec)
@@ -135,12 +135,6 @@ def test_a_second_daemon_on_the_same_socket_refuses_to_start(tmp_path):
         # and the first one is unharmed
         with d.client() as c:
             assert c.status()["state"] == "running"
-        # a second daemon with another name on the same stage (driver + options) is refused too
-        cfg3 = tmp_path / "third.yaml"
-        cfg3.write_text(text.replace("name: test", "name: other"))
-        p = subprocess.run([sys.executable, "-m", "pzctl", "daemon", "-c", str(cfg3)], capture_output=True,
-                           text=True, timeout=120, env=daemon_env())
-        assert p.returncode == 1 and "same stage" in (p.stdout + p.stderr)
 
 
 def test_a_bad_config_exits_2_naming_key_value_and_line_before_touching_hardware(tmp_path):

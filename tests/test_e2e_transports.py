@@ -358,7 +358,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     base = Path(__file__).resolve().parents[1] / "config" / "pzctl-sim.yaml"
     raw = yaml.safe_load(base.read_text())
     name = f"e2e{tag}{os.getpid()}"
-    raw.update({"name": name, "runtime_dir": str(tmp_path / "rt")})
+    raw.update({"name": name, "runtime_dir": str(tmp_path / "rt"), "state_dir": str(tmp_path / "state")})
     raw["loop"].update({"rate_hz": rate, "max_missed_ms": 3.6e6, "cpu": None})
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
@@ -368,10 +368,10 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     proc, ready = spawn_daemon(str(cfg), tmp_path / f"{name}.log", 120.0)
     try:
         assert ready, (tmp_path / f"{name}.log").read_text()[-3000:]
-        rec = tmp_path / f"{name}.csv"
+        rec = tmp_path / "state" / "recordings" / f"{name}.csv"
         with Client(Path(raw["runtime_dir"]) / f"{name}.sock", timeout=30) as c:
             assert c.track("circle", repeat=True)["ok"]
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             time.sleep(seconds)
             stats = c.stats()
             c.record_stop()

@@ -57,16 +57,16 @@ def register(sub) -> None:
     for name in ("save", "load"):
         q = wsub.add_parser(name, help=f"{name} the parameter set")
         add_target(q)
-        q.add_argument("file")
-        q.set_defaults(func=lambda a, n=name: _do(a, f"weights_{n}", path=os.path.abspath(a.file)))
+        q.add_argument("file", help="a name relative to the daemon's weights.directory")
+        q.set_defaults(func=lambda a, n=name: _do(a, f"weights_{n}", name=a.file))
 
     p = sub.add_parser("record", help="record every sample (t, r, u, y per axis) to a file (.csv or .f64)")
     rsub = p.add_subparsers(dest="record_command", metavar="start|stop")
     rsub.required = True
     q = rsub.add_parser("start", help="start recording")
     add_target(q)
-    q.add_argument("file")
-    q.set_defaults(func=lambda a: _do(a, "record_start", path=os.path.abspath(a.file)))
+    q.add_argument("file", help="a name relative to the daemon's recorder.directory (.csv or .f64)")
+    q.set_defaults(func=lambda a: _do(a, "record_start", name=a.file))
     q = rsub.add_parser("stop", help="stop recording (flushes)")
     add_target(q)
     q.set_defaults(func=lambda a: _do(a, "record_stop"))
@@ -85,10 +85,11 @@ def _do(args, cmd: str, **kw) -> int:
 
 
 def cmd_track(args) -> int:
-    kw = {"repeat": args.repeat}
     if args.trajectory.endswith(".csv") or os.path.isfile(args.trajectory):
-        kw["csv"] = os.path.abspath(args.trajectory)
-    else:
-        kw["name"] = args.trajectory
-        kw["options"] = _kv(args.set)
-    return _do(args, "track", **kw)
+        # the CLI reads its own file and sends the knots: the daemon never opens a client's path
+        with client_for(args) as c:
+            rep = c.track_csv(args.trajectory, repeat=args.repeat)
+        rep.pop("ok", None)
+        print(json.dumps(rep))
+        return 0
+    return _do(args, "track", name=args.trajectory, repeat=args.repeat, options=_kv(args.set))

@@ -69,9 +69,13 @@ class Client:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def request(self, cmd: str, **kw: Any) -> dict:
-        """Send one request, return the reply dict (``ok`` false replies are returned, not raised)."""
-        req = (json.dumps({"cmd": cmd, **kw}) + "\n").encode()
+    def request(self, kind: str, **kw: Any) -> dict:
+        """Send one request ``{"kind": kind, **kw}``, return the reply dict (``ok`` false replies are
+        returned, not raised). NaN and infinities are not JSON: such a request is refused here."""
+        try:
+            req = (json.dumps({"kind": kind, **kw}, allow_nan=False) + "\n").encode()
+        except ValueError:
+            raise DaemonError(f"{kind}: a value is NaN or infinite (only finite numbers can be sent)") from None
         for attempt in (0, 1):
             self.connect()
             try:
@@ -89,13 +93,18 @@ class Client:
                 if attempt or not isinstance(exc, (BrokenPipeError, ConnectionResetError)):
                     raise DaemonError(f"lost the daemon on {self.path}: {exc}") from None
         line, self.buf = self.buf.split(b"\n", 1)
-        return json.loads(line)
+        rep = json.loads(line)
+        if rep.get("busy") and not rep.get("ok"):
+            self.close()  # a refused connection is closed by the server: reconnect on the next request
+            self.buf = b""
+        return rep
 
-    def call(self, cmd: str, **kw: Any) -> dict:
+    def call(self, kind: str, **kw: Any) -> dict:
         """Like :meth:`request` but raises :class:`DaemonError` on an error reply."""
-        rep = self.request(cmd, **kw)
+        rep = self.request(kind, **kw)
         if not rep.get("ok"):
-            raise DaemonError(f"{cmd}: {rep.get('error', 'failed')}")
+            err = str(rep.get("error", "failed"))
+            raise DaemonError(err if err.startswith(f"{kind}:") else f"{kind}: {err}")
         return rep
 
     # convenience wrappers
@@ -111,8 +120,37 @@ class Client:
     def track(self, name: str, repeat: bool = False, **kw: Any) -> dict:
         return self.call("track", name=name, repeat=repeat, options=kw)
 
-    def track_csv(self, path: str, repeat: bool = False) -> dict:
-        return self.call("track", csv=str(Path(path).resolve()), repeat=repeat)
+    def track_csv(self, path: str, repeat: bool = False, n_axes: int | None = None) -> dict:
+        """Track a CSV trajectory (t,r_x,r_y[,r_z]): read here, with this process's file access, and sent
+        to the daemon as data (the daemon never opens a client's path)."""
+        from pzctl import trajectories as T
+
+        if n_axes is None:
+            n_axes = len(self.status().get("position_um") or {}) or 3
+        traj = T.from_csv(path, n_axes=n_axes)
+        return self.track_knots(traj.t, traj.r, repeat=repeat, name=f"csv:{Path(path).name}")
+
+    def track_knots(self, t, r, repeat: bool = False, name: str = "data") -> dict:
+        """Track knots (t [s] strictly increasing from >= 0, r [µm] (N, n_axes)), piecewise linear, sent
+        in chunks that fit the daemon's request-size limit (``track_data`` with ``more``)."""
+        import numpy as np
+
+        t = np.asarray(t, dtype=float).reshape(-1)
+        r = np.asarray(r, dtype=float)
+        r = r.reshape(t.size, -1)
+        rows = np.column_stack([t, r]).tolist()
+        limit = int(self.call("ping").get("max_request_bytes", 65536))
+        # one row as JSON is at most ~25 bytes per number: size chunks well under the limit
+        per = max(1, (limit - 256) // (26 * (r.shape[1] + 1) + 4))
+        i = 0
+        while True:
+            chunk = rows[i : i + per]
+            last = i + per >= len(rows)
+            rep = self.call("track_data", rows=chunk, more=not last,
+                            **({"repeat": repeat, "name": name} if last else {}))
+            if last:
+                return rep
+            i += per
 
     def move(self, *target: float, speed: float | None = None) -> dict:
         return self.call("move", target=list(target), speed=speed)
@@ -126,14 +164,16 @@ class Client:
     def adapt(self, on: bool) -> dict:
         return self.call("adapt", on=bool(on))
 
-    def weights_save(self, path: str) -> dict:
-        return self.call("weights_save", path=str(Path(path).resolve()))
+    # files: names relative to the daemon's weights.directory / recorder.directory (the reply's "path"
+    # says where the file is); the daemon never writes or reads a path a client chose
+    def weights_save(self, name: str) -> dict:
+        return self.call("weights_save", name=str(name))
 
-    def weights_load(self, path: str) -> dict:
-        return self.call("weights_load", path=str(Path(path).resolve()))
+    def weights_load(self, name: str) -> dict:
+        return self.call("weights_load", name=str(name))
 
-    def record_start(self, path: str) -> dict:
-        return self.call("record_start", path=str(Path(path).resolve()))
+    def record_start(self, name: str) -> dict:
+        return self.call("record_start", name=str(name))
 
     def record_stop(self) -> dict:
         return self.call("record_stop")

@@ -75,6 +75,7 @@ class DaemonConfig:
     base_dir: str
     name: str
     runtime_dir: str | None
+    state_dir: str | None  # recordings and weights default under it (null: see files.default_state_dir)
     axes: tuple[AxisConfig, ...]
     rate_hz: float
     pacing: str
@@ -98,7 +99,9 @@ class DaemonConfig:
     approach_speed_um_s: float
     driver_name: str
     driver_options: dict[str, Any]
-    recorder_dir: str
+    recorder_dir: str | None  # recorder.directory, absolute (None: <state dir>/recordings)
+    weights_dir: str | None  # weights.directory, absolute (None: <state dir>/weights)
+    max_track_rows: int
     recorder_chunk_s: float
     watchdog_timeout_s: float
     log_level: str
@@ -106,6 +109,9 @@ class DaemonConfig:
     max_request_bytes: int
     socket_mode: int
     socket_group: str | None
+    max_clients: int
+    request_timeout_s: float
+    idle_timeout_s: float
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -125,6 +131,17 @@ class DaemonConfig:
 
     def socket_path(self) -> Path:
         return self.runtime_path() / f"{self.name}.sock"
+
+    def state_path(self) -> Path:
+        from pzctl.daemon.files import default_state_dir
+
+        return Path(self.state_dir) if self.state_dir else default_state_dir()
+
+    def recorder_path(self) -> Path:
+        return Path(self.recorder_dir) if self.recorder_dir else self.state_path() / "recordings"
+
+    def weights_path(self) -> Path:
+        return Path(self.weights_dir) if self.weights_dir else self.state_path() / "weights"
 
 
 def default_runtime_dir() -> Path:
@@ -232,8 +249,8 @@ class _V:
         return v
 
 
-TOP_KEYS = {"name", "runtime_dir", "loop", "axes", "control", "model", "ident", "reference", "driver",
-            "recorder", "supervisor", "log", "server"}
+TOP_KEYS = {"name", "runtime_dir", "state_dir", "loop", "axes", "control", "model", "ident", "reference",
+            "driver", "recorder", "weights", "supervisor", "log", "server"}
 AXIS_KEYS = {"name", "v_min", "v_max", "u_center", "gain_um_per_v", "slew_v_per_s", "safe_v", "stroke_um"}
 
 
@@ -246,6 +263,13 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if not all(c.isalnum() or c in "-_." for c in name):
         raise v.err("name", name, "letters, digits, '-', '_' or '.' (it names the socket file)")
     runtime_dir = v.string(data, "runtime_dir", "", default=None, allow_none=True)
+    state_dir = v.string(data, "state_dir", "", default=None, allow_none=True)
+
+    def absdir(p: str | None) -> str | None:
+        return None if p is None else (p if os.path.isabs(p) else os.path.normpath(os.path.join(base_dir, p)))
+
+    runtime_dir = absdir(runtime_dir) if runtime_dir is not None else None
+    state_dir = absdir(state_dir)
 
     loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority", "nice",
                                          "max_missed_ms", "fault_action", "rate_check", "max_driver_errors",
@@ -327,8 +351,9 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
         ident_opts.update(ident["options"])
     feed = v.num(ident, "feed_period_s", "ident", 0.01, lo=0.001, hi=10.0)
 
-    ref = v.section(data, "reference", "", {"approach_speed_um_s"})
+    ref = v.section(data, "reference", "", {"approach_speed_um_s", "max_track_rows"})
     approach = v.num(ref, "approach_speed_um_s", "reference", 200.0, lo=0.0, lo_open=True)
+    max_track_rows = v.num(ref, "max_track_rows", "reference", 2_000_000, lo=2, hi=50_000_000, integer=True)
 
     drv = v.section(data, "driver", "", {"name", "options"}, required=True)
     dname = v.string(drv, "name", "driver")
@@ -336,9 +361,11 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if not isinstance(dopts, dict):
         raise v.err("driver.options", dopts, "a mapping of driver options")
 
-    rec = v.section(data, "recorder", "", {"dir", "chunk_s"})
-    rdir = v.string(rec, "dir", "recorder", default=".")
+    rec = v.section(data, "recorder", "", {"directory", "chunk_s"})
+    rdir = absdir(v.string(rec, "directory", "recorder", default=None, allow_none=True))
     chunk = v.num(rec, "chunk_s", "recorder", 0.25, lo=0.01, hi=60.0)
+    wsec = v.section(data, "weights", "", {"directory"})
+    wdir = absdir(v.string(wsec, "directory", "weights", default=None, allow_none=True))
 
     sup = v.section(data, "supervisor", "", {"watchdog_timeout_s"})
     wdt = v.num(sup, "watchdog_timeout_s", "supervisor", 2.0, lo=0.05, hi=600.0)
@@ -347,8 +374,12 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     level = v.choice(log, "level", "log", ("debug", "info", "warning", "error"), "info")
     fmt = v.choice(log, "format", "log", ("auto", "json", "console"), "auto")
 
-    srv = v.section(data, "server", "", {"max_request_bytes", "socket_mode", "group"})
+    srv = v.section(data, "server", "", {"max_request_bytes", "socket_mode", "group", "max_clients",
+                                         "request_timeout_s", "idle_timeout_s"})
     maxreq = v.num(srv, "max_request_bytes", "server", 65536, lo=256, hi=16 * 2**20, integer=True)
+    max_clients = v.num(srv, "max_clients", "server", 256, lo=1, hi=4096, integer=True)
+    req_timeout = v.num(srv, "request_timeout_s", "server", 10.0, lo=0.1, hi=3600.0)
+    idle_timeout = v.num(srv, "idle_timeout_s", "server", 60.0, lo=0.1, hi=86400.0)
     smode = srv.get("socket_mode", 0o660)
     if isinstance(smode, str):
         try:
@@ -360,15 +391,17 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     group = v.string(srv, "group", "server", default=None, allow_none=True)
 
     return DaemonConfig(
-        source=source, base_dir=base, name=name, runtime_dir=runtime_dir, axes=tuple(axes), rate_hz=rate,
+        source=source, base_dir=base, name=name, runtime_dir=runtime_dir, state_dir=state_dir, axes=tuple(axes),
+        rate_hz=rate,
         pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio, nice=nice,
         max_missed_ms=max_missed_ms, fault_action=fault_action, rate_check=rate_check, max_driver_errors=max_derr,
         transition_s=transition_s, mode=mode,
         decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
         ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
-        driver_options=dict(dopts), recorder_dir=rdir, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
+        driver_options=dict(dopts), recorder_dir=rdir, weights_dir=wdir,
+        max_track_rows=max_track_rows, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
         log_level=level, log_format=fmt, max_request_bytes=maxreq, socket_mode=smode, socket_group=group,
-        raw=data,
+        max_clients=max_clients, request_timeout_s=req_timeout, idle_timeout_s=idle_timeout, raw=data,
     )
 
 

@@ -33,9 +33,13 @@ from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, 
 
 
 class Recorder:
-    def __init__(self, path: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
+    """Writes to ``fd``, a new regular file the caller opened (see :class:`pzctl.daemon.files.FileArea`:
+    the recorder never opens a path itself); ``name`` is for status and logs (its extension picks the
+    format)."""
+
+    def __init__(self, fd: int, name: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
                  config_source: str = ""):
-        self.path = str(path)
+        self.path = str(name)
         self.axes = axes
         n = len(axes)
         self.n = n
@@ -45,7 +49,7 @@ class Recorder:
                         + ["k", "late_us", "state", "flags"])
         # ring row -> file column order
         self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
-        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+        self.fd = fd
         self.rows = 0
         self.t0: float | None = None
         self.pending: list[np.ndarray] = []

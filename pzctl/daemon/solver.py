@@ -39,19 +39,24 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         os.nice(5)
     weights = SeqBuffer(weights_n, name=weights_name)
     try:
+        from pzctl.daemon.model import unpack_model
         from pzctl.ident.online import OnlineIdentifier
 
         plumb = build_initial(cfg)
+        start_model = plumb.model
+        cur = weights.read_latest()
+        if cur is not None:  # a restarted solver carries on from the weights the loop runs on
+            start_model = unpack_model(plumb, cur)
         opts = dict(cfg.ident_options)
         n_k = int(opts.pop("n_k", 500))
         n_t = int(opts.pop("n_t", 10))
-        ident = OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts)
+        ident = OnlineIdentifier(plumb.grids, start_model, n_k=n_k, n_t=n_t, **opts)
     except Exception as exc:
         outq.put({"kind": "error", "error": f"solver start failed: {type(exc).__name__}: {exc}"})
         weights.close()
         return 1
     outq.put({"kind": "ready", "pid": os.getpid(), "n_k": n_k, "n_t": n_t})
-    version = int(plumb.model.version)
+    version = int(start_model.version)
     ppid = os.getppid()
     runs = failures = 0
     samples = 0

@@ -17,9 +17,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import fcntl
-import hashlib
-import json
 import math
 import multiprocessing as mp
 import os
@@ -27,44 +24,17 @@ import queue
 import signal
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
 from pzctl.daemon import loop as L
 from pzctl.daemon.config import DaemonConfig
+from pzctl.daemon.locks import InstanceLock, stage_lock
 from pzctl.daemon.logs import Throttle, get_logger
 from pzctl.daemon.notify import Notifier
-from pzctl.errors import AlreadyRunning, PzctlError, StartError
+from pzctl.errors import StartError
 
-
-class InstanceLock:
-    """An exclusive ``flock`` on a file in the runtime directory (released when the process dies)."""
-
-    def __init__(self, path: Path, what: str):
-        self.path = path
-        self.what = what
-        self.fd = -1
-
-    def acquire(self) -> None:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                other = os.read(fd, 64).decode().strip() or "?"
-            finally:
-                os.close(fd)
-            raise AlreadyRunning(f"another pzctl daemon (pid {other}) is already running on {self.what} "
-                                 f"(lock {self.path}); stop it first with 'pzctl stop'") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self.fd = fd
-
-    def release(self) -> None:
-        if self.fd >= 0:  # the file stays: unlinking a lock file races with a starting daemon
-            os.close(self.fd)
-            self.fd = -1
+SOLVER_BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0, 60.0)  # restart delays after successive solver deaths
 
 
 class LatencyStats:
@@ -155,7 +125,8 @@ class Supervisor:
         self.adapting = cfg.ident_enabled
         self.solver = {"enabled": cfg.ident_enabled, "runs": 0, "solves": 0, "failures": 0, "published": 0,
                        "last_reason": None, "last_solve_ms": None, "last_wall_ms": None, "dropped_chunks": 0,
-                       "fed_samples": 0}
+                       "fed_samples": 0, "state": "running" if cfg.ident_enabled else "disabled", "pid": None,
+                       "deaths": 0, "restarts": 0, "down_reason": None, "last_exit_code": None}
         self.swap_log: collections.deque = collections.deque(maxlen=5000)  # solver side, per published set
         self.swap_events: collections.deque = collections.deque(maxlen=5000)  # loop side, per installed set
         self.baseline: dict = {}
@@ -166,20 +137,26 @@ class Supervisor:
         self.t_started = time.monotonic()
         self.rate_est = math.nan
         self.throttle = Throttle(1.0)
+        self.drain_req = 0  # drain pass requested / completed (the drain thread is the ring's only reader)
+        self.drain_done = 0
+        self.drain_cv = threading.Condition()
+        self.solver_in = self.solver_out = None
 
     # ---- start ---------------------------------------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
         cfg = self.cfg
-        rt = cfg.runtime_path()
-        rt.mkdir(parents=True, exist_ok=True)
+        from pzctl.daemon.files import secure_dir
+
+        rt = secure_dir(cfg.runtime_path(), "runtime dir", 0o750, socket_gid(cfg))
         inst = InstanceLock(rt / f"{cfg.name}.lock", f"socket {cfg.socket_path()}")
         inst.acquire()
         self.locks.append(inst)
-        key = json.dumps([cfg.driver_name, cfg.driver_options], sort_keys=True, default=str)
-        stage = InstanceLock(rt / f"stage-{hashlib.sha1(key.encode()).hexdigest()[:12]}.lock",
-                             f"the same stage (driver {cfg.driver_name} with the same options)")
+        stage = stage_lock(cfg)
         stage.acquire()
         self.locks.append(stage)
+        from pzctl.daemon.handlers import Handlers
+
+        self.handlers = Handlers(self)  # creates/opens recorder.directory and weights.directory
 
         from pzctl.daemon.model import build_initial
         from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
@@ -202,19 +179,11 @@ class Supervisor:
                  "beats": self.beats.name, "weights": self.weights.name, "weights_n": self.weights.n}
         self.stats = LatencyStats(window_rows=int(cfg.rate_hz * 10))
         ctx = mp.get_context("spawn")
+        self.ctx = ctx
         if cfg.ident_enabled:
-            from pzctl.daemon.solver import solver_main
-
-            self.solver_in = ctx.Queue(maxsize=256)
-            self.solver_out = ctx.Queue()
-            self.solver_proc = ctx.Process(target=solver_main, name="pzctl-solver",
-                                           args=(cfg, self.weights.name, self.weights.n, self.solver_in,
-                                                 self.solver_out, cfg.cpu))
-            self.solver_proc.start()
-            msg = self._get(self.solver_out, timeout, self.solver_proc)
-            if msg.get("kind") != "ready":
-                raise StartError(msg.get("error", "solver process failed to start"))
-            self.solver["pid"] = msg["pid"]
+            err = self._spawn_solver(timeout)
+            if err:
+                raise StartError(err)
         self.conn, child = ctx.Pipe(duplex=True)
         self.loop_proc = ctx.Process(target=L.loop_main, name="pzctl-loop", args=(cfg, names, child))
         self.loop_proc.start()
@@ -264,14 +233,72 @@ class Supervisor:
             self.threads.append(t)
         from pzctl.daemon.server import ControlServer
 
-        self.server = ControlServer(str(cfg.socket_path()), self.handle, cfg.max_request_bytes, cfg.socket_mode,
-                                    cfg.socket_group, self.log)
+        h = self.handlers
+        self.server = ControlServer(str(cfg.socket_path()), h, cfg.max_request_bytes, cfg.socket_mode,
+                                    cfg.socket_group, self.log, max_clients=cfg.max_clients,
+                                    request_timeout_s=cfg.request_timeout_s, idle_timeout_s=cfg.idle_timeout_s,
+                                    is_fast=h.is_fast, on_close=h.on_close)
         self.server.start()
         self.log.info("daemon ready", socket=str(cfg.socket_path()), driver=cfg.driver_name,
                       identity=self.loop_info.get("identity"), rate_hz=cfg.rate_hz, loop_pid=self.loop_proc.pid,
                       solver_pid=self.solver_proc.pid if self.solver_proc else None,
                       realtime=self.loop_info.get("realtime"))
         self.notifier.ready(f"running at {cfg.rate_hz:g} Hz on {cfg.driver_name}")
+
+    def _spawn_solver(self, timeout: float) -> str | None:
+        """Start a solver process on fresh queues (a killed process can leave a queue's lock held);
+        None when it reported ready, else why not."""
+        from pzctl.daemon.solver import solver_main
+
+        ctx = self.ctx
+        solver_in, solver_out = ctx.Queue(maxsize=256), ctx.Queue()
+        proc = ctx.Process(target=solver_main, name="pzctl-solver",
+                           args=(self.cfg, self.weights.name, self.weights.n, solver_in, solver_out, self.cfg.cpu))
+        proc.start()
+        msg = self._get(solver_out, timeout, proc)
+        if msg.get("kind") != "ready":
+            with contextlib.suppress(Exception):
+                proc.kill()
+                proc.join(3.0)
+            return msg.get("error", "solver process failed to start")
+        self.solver_in, self.solver_out, self.solver_proc = solver_in, solver_out, proc
+        self.solver.update(pid=msg["pid"], state="running", down_reason=None)
+        return None
+
+    def solver_alive(self) -> bool:
+        p = self.solver_proc
+        return p is not None and p.is_alive() and self.solver.get("state") == "running"
+
+    def _solver_died(self) -> None:
+        """Detected in the results thread: log, show in status, restart with a back-off. The loop keeps
+        running on the weights it has (nothing is published meanwhile)."""
+        proc = self.solver_proc
+        s = self.solver
+        s["deaths"] += 1
+        if proc is not None:
+            code = proc.exitcode
+            s.update(state="down", pid=None, last_exit_code=code,
+                     down_reason=f"exited with code {code}" + (" (killed by a signal)" if code and code < 0 else ""))
+        code = s["last_exit_code"]
+        delay = SOLVER_BACKOFF_S[min(s["deaths"] - 1, len(SOLVER_BACKOFF_S) - 1)]
+        self.log.error("solver process died; the loop keeps running on the last weights; restarting",
+                       exit_code=code, deaths=s["deaths"], restart_in_s=delay)
+        self.notifier.status(f"solver down ({s['down_reason']}), restarting in {delay:g} s")
+        for q in (self.solver_in, self.solver_out):
+            with contextlib.suppress(Exception):
+                q.cancel_join_thread()
+                q.close()
+        if self.stop_event.wait(delay):
+            return
+        s["state"] = "restarting"
+        err = self._spawn_solver(120.0)
+        if err:
+            s.update(state="down", down_reason=f"restart failed: {err}")
+            self.log.error("solver restart failed", error=err)
+            self.solver_proc = None
+            return
+        s["restarts"] += 1
+        self.log.info("solver restarted", pid=s["pid"], restarts=s["restarts"])
 
     @staticmethod
     def _get(q, timeout, proc) -> dict:
@@ -327,6 +354,8 @@ class Supervisor:
         u_prev = None
         while True:
             stopping = self.loop_stopped.is_set()
+            with self.drain_cv:
+                req = self.drain_req
             rows = self.ring.drain()
             if rows.shape[0]:
                 self.stats.add(rows)
@@ -336,12 +365,12 @@ class Supervisor:
                             self.recorder.add(rows)
                         except OSError as exc:
                             self.log.error("recording failed; stopped", file=self.recorder.path, error=str(exc))
-                            self._close_recorder()
+                            self.close_recorder()
                 # A row holds y read at the start of its tick and u written at its end: y answers the
                 # u of the row before (also across a skipped tick: the output was held). The identifier
                 # gets those pairs; a chain broken by a chunk that was not fed starts with NaN (skipped).
                 fed = False
-                if self.adapting and self.solver_proc is not None:
+                if self.adapting and self.solver_alive():
                     ok = (rows[:, L.ROW_STATE] == L.ST_RUNNING) & np.isfinite(rows[:, ycols]).all(axis=1)
                     if ok.all():
                         U = np.empty((rows.shape[0], n))
@@ -356,20 +385,30 @@ class Supervisor:
                         except queue.Full:
                             self.solver["dropped_chunks"] += 1
                 u_prev = rows[-1, ucols].copy() if fed else None
-            if stopping:
-                break
-            time.sleep(period)
+            with self.drain_cv:
+                self.drain_done = req
+                self.drain_cv.notify_all()
+                if stopping:
+                    break
+                self.drain_cv.wait_for(lambda r=req: self.drain_req != r, timeout=period)
 
     def _solver_results(self) -> None:
-        while not self.stop_event.is_set() or (self.solver_proc and self.solver_proc.is_alive()):
-            try:
-                msg = self.solver_out.get(timeout=0.5)
-            except queue.Empty:
-                if self.solver_proc is None or not self.solver_proc.is_alive():
-                    break
+        t_alive = time.monotonic()
+        while not self.stop_event.is_set():
+            proc = self.solver_proc
+            if proc is None or not proc.is_alive():  # died (or a restart failed: try again, backing off)
+                self._solver_died()
+                t_alive = time.monotonic()
                 continue
-            except (EOFError, OSError):
-                break
+            if time.monotonic() - t_alive > 120.0 and self.solver["deaths"]:
+                self.solver["deaths"] = 0  # ran 2 minutes since the last restart: back-off starts over
+            try:
+                msg = self.solver_out.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError, ValueError):
+                time.sleep(0.2)
+                continue
             kind = msg.get("kind")
             if kind == "update":
                 s = self.solver
@@ -402,8 +441,9 @@ class Supervisor:
             now = time.monotonic()
             self.beats.cells[0] = time.monotonic_ns()
             hb = int(self.beats.cells[1])
-            if wd and hb != last_hb and now - last_wd >= wd / 2:
-                self.notifier.watchdog()  # only while the loop's heartbeat advances
+            serving = self.server is not None and self.server.healthy()
+            if wd and hb != last_hb and serving and now - last_wd >= wd / 2:
+                self.notifier.watchdog()  # only while the loop's heartbeat advances and the socket is served
                 self.log.debug("watchdog fed", hb=hb, last_hb=last_hb)
                 last_wd = now
                 last_hb = hb
@@ -457,147 +497,21 @@ class Supervisor:
         rep.pop("kind", None)
         return rep
 
-    # ---- requests from the control socket ------------------------------------------------------------------
-    def handle(self, req: dict) -> dict:
-        cmd = req["cmd"]
-        fn = getattr(self, "cmd_" + cmd.replace("-", "_"), None) if cmd.isidentifier() or "-" in cmd else None
-        if fn is None:
-            return {"ok": False, "error": f"unknown command {cmd!r}; known: " + ", ".join(sorted(
-                n[4:] for n in dir(self) if n.startswith("cmd_")))}
-        return fn(req)
+    def drain_now(self, timeout: float = 5.0) -> bool:
+        """Have the drain thread (the ring's only reader) pass over the ring once more and wait for it:
+        every row pushed before this call is then in the recorder. Never reads the ring itself (two
+        readers of the single-reader ring lost rows at record_stop)."""
+        t = next(x for x in self.threads if x.name == "pzctl-drain") if self.threads else None
+        if t is None or not t.is_alive():
+            return False
+        with self.drain_cv:
+            self.drain_req += 1
+            want = self.drain_req
+            self.drain_cv.notify_all()
+            return self.drain_cv.wait_for(lambda: self.drain_done >= want, timeout=timeout)
 
-    def cmd_ping(self, req):
-        return {"ok": True, "pid": os.getpid(), "name": self.cfg.name}
-
-    def cmd_status(self, req):
-        return {"ok": True, **self.status()}
-
-    def cmd_stats(self, req):
-        """Timing histograms and counters since the last ``stats_reset`` (for ``pzctl bench loop``)."""
-        st = self.status()
-        base = self.baseline
-        since = {k: st.get(k, 0) - base.get(k, 0) for k in ("ticks", "missed", "miss_events")}
-        return {"ok": True, **self.stats.summary(), "since_reset": since, "status": st,
-                "solver_log": list(self.swap_log), "swap_log": list(self.swap_events)}
-
-    def cmd_stats_reset(self, req):
-        self.stats.reset()
-        st = self.status()
-        self.baseline = {k: st.get(k, 0) for k in ("ticks", "missed", "miss_events")}
-        self.swap_log.clear()
-        self.swap_events.clear()
-        return {"ok": True}
-
-    def cmd_stop(self, req):
-        self.stop_event.set()
-        return {"ok": True, "state": "stopping"}
-
-    def cmd_hold(self, req):
-        return self.loop_call({"kind": "hold"})
-
-    def cmd_move(self, req):
-        tgt = req.get("target")
-        if not isinstance(tgt, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in tgt):
-            return {"ok": False, "error": "move: target must be a list of numbers [µm]"}
-        if len(tgt) < self.n:
-            tgt = tgt + [0.0] * (self.n - len(tgt)) if len(tgt) >= 2 else tgt
-        if len(tgt) != self.n:
-            return {"ok": False, "error": f"move: need {self.n} coordinates ({', '.join(self.cfg.axis_names)})"}
-        speed = req.get("speed")
-        if speed is not None and (not isinstance(speed, (int, float)) or not speed > 0):
-            return {"ok": False, "error": "move: speed must be a positive number [µm/s]"}
-        return self.loop_call({"kind": "move", "target": [float(v) for v in tgt], "speed": speed})
-
-    def cmd_track(self, req):
-        from pzctl.daemon.sources import build_source
-
-        try:
-            src = build_source(req, self.cfg)
-        except PzctlError as exc:
-            return {"ok": False, "error": str(exc)}
-        return self.loop_call({"kind": "track", "source": src})
-
-    def cmd_mode(self, req):
-        return self.loop_call({"kind": "mode", "mode": req.get("mode")})
-
-    def cmd_reset(self, req):
-        rep = self.loop_call({"kind": "reset"}, timeout=30.0)
-        if rep.get("ok"):
-            self.fault_text = None
-        return rep
-
-    def cmd_adapt(self, req):
-        on = req.get("on")
-        if not isinstance(on, bool):
-            return {"ok": False, "error": "adapt: 'on' must be true or false"}
-        if on and self.solver_proc is None:
-            return {"ok": False, "error": "identification is disabled in the config (ident.enabled: false)"}
-        self.adapting = on
-        self.loop_call({"kind": "adapt", "on": on})
-        return {"ok": True, "adapting": on}
-
-    def cmd_weights_save(self, req):
-        from pzctl.daemon.model import unpack_model
-
-        path = req.get("path")
-        if not isinstance(path, str) or not path:
-            return {"ok": False, "error": "weights_save: path required"}
-        buf = self.weights.read_latest()
-        model = self.plumb.model if buf is None else unpack_model(self.plumb, buf)
-        model.to_yaml(path)
-        return {"ok": True, "path": path, "version": int(model.version)}
-
-    def cmd_weights_load(self, req):
-        from pzctl.daemon.model import pack_weights
-        from pzctl.mpi.params import ModelSet
-
-        path = req.get("path")
-        if not isinstance(path, str) or not path:
-            return {"ok": False, "error": "weights_load: path required"}
-        try:
-            model = ModelSet.from_yaml(path)
-        except PzctlError as exc:
-            return {"ok": False, "error": str(exc)}
-        if model.axes != self.plumb.model.axes or model.to_vector().size != self.plumb.n_model:
-            return {"ok": False, "error": f"{path}: axes/grid sizes do not match the running model"}
-        if self.solver_proc is not None:
-            self.solver_in.put(("load", model))
-        else:
-            cur = self.weights.read_latest()
-            version = max(int(model.version), (int(cur[0]) if cur is not None else 0) + 1)
-            self.weights.publish(pack_weights(self.plumb, model, version, time.monotonic(), 0.0))
-        return {"ok": True, "path": path}
-
-    def cmd_record_start(self, req):
-        from pzctl.daemon.recorder import Recorder
-
-        path = req.get("path")
-        if not isinstance(path, str) or not path:
-            return {"ok": False, "error": "record_start: path required"}
-        with self.rec_lock:
-            if self.recorder is not None:
-                return {"ok": False, "error": f"already recording to {self.recorder.path}"}
-            try:
-                self.recorder = Recorder(path, self.cfg.axis_names, self.cfg.rate_hz, self.cfg.recorder_chunk_s,
-                                         self.cfg.source)
-            except OSError as exc:
-                return {"ok": False, "error": f"cannot record to {path}: {exc.strerror}"}
-        self.log.info("recording", file=path)
-        return {"ok": True, "path": path}
-
-    def cmd_record_stop(self, req):
-        with self.rec_lock:
-            if self.recorder is None:
-                return {"ok": False, "error": "not recording"}
-            # rows still in the ring belong to the recording
-            rows = self.ring.drain()
-            if rows.shape[0]:
-                self.stats.add(rows)
-                self.recorder.add(rows)
-            path, n = self._close_recorder()
-        return {"ok": True, "path": path, "rows": n}
-
-    def _close_recorder(self):
+    def close_recorder(self):
+        """Close the recording (caller holds rec_lock): (name, rows)."""
         rec = self.recorder
         self.recorder = None
         if rec is None:
@@ -612,7 +526,7 @@ class Supervisor:
         cfg = self.cfg
         out: dict = {"name": cfg.name, "pid": os.getpid(), "uptime_s": time.monotonic() - self.t_started,
                      "pids": {"supervisor": os.getpid(), "loop": self.loop_proc.pid if self.loop_proc else None,
-                              "solver": self.solver_proc.pid if self.solver_proc else None},
+                              "solver": self.solver.get("pid") if self.solver_alive() else None},
                      "driver": {"name": cfg.driver_name, "identity": self.loop_info.get("identity"),
                                 "paced": self.loop_info.get("paced"), "realtime": self.loop_info.get("realtime"),
                                 "rate_check": self.loop_info.get("rate_check")}}
@@ -688,7 +602,8 @@ class Supervisor:
             elif self.loop_proc.exitcode not in (0, None):
                 self.exit_code = self.exit_code or 1
         self.loop_stopped.set()
-        if self.solver_proc is not None:
+        self.stop_event.set()  # (also ends a pending solver restart)
+        if self.solver_proc is not None and self.solver_proc.is_alive():
             with contextlib.suppress(Exception):
                 self.solver_in.put(("stop",), timeout=1.0)
             self.solver_proc.join(10.0)
@@ -702,13 +617,14 @@ class Supervisor:
                 rows = self.ring.drain()
                 if rows.shape[0]:
                     self.recorder.add(rows)
-                self._close_recorder()
+                self.close_recorder()
         if self.server is not None:
             self.server.close()
-        if self.solver_proc is not None:
-            for q in (self.solver_in, self.solver_out):
-                q.cancel_join_thread()
-                q.close()
+        for q in (self.solver_in, self.solver_out):
+            if q is not None:
+                with contextlib.suppress(Exception):
+                    q.cancel_join_thread()
+                    q.close()
         for b in self.blocks:
             b.close()
         self.blocks = []
@@ -739,3 +655,15 @@ def run_daemon(cfg: DaemonConfig, log=None) -> int:
     finally:
         sup.shutdown()
     return sup.exit_code
+
+
+def socket_gid(cfg) -> int | None:
+    """The gid of server.group (None when unset or unknown)."""
+    if not cfg.socket_group:
+        return None
+    import grp
+
+    try:
+        return grp.getgrnam(cfg.socket_group).gr_gid
+    except KeyError:
+        return None

@@ -1,0 +1,371 @@
+"""The control socket's request handlers: validate every request, then act through the supervisor.
+
+Every field is checked here, before anything reaches the loop: types (a JSON ``true`` is not a number),
+finiteness, ranges (a move target inside the axis range, a speed in (0, MAX_SPEED]). Files are named
+relative to the configured directories and opened through :mod:`pzctl.daemon.files` (never a path the
+client chose, never a symlink, never a FIFO; errors do not echo file contents). Trajectories come as data:
+a client reads its own file and sends the knots (``track_data``, in chunks under the request-size limit).
+
+Replies: ``{"ok": true, ...}`` or ``{"ok": false, "error": "<kind>: <what is wrong>"}``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from pzctl.daemon import loop as L
+from pzctl.daemon.files import FileAccessError, FileArea
+from pzctl.errors import PzctlError
+
+MAX_SPEED_UM_S = 1e6  # 1 m/s: beyond any piezo stage; faster moves are slew-limited steps anyway
+MAX_WEIGHTS_BYTES = 16 * 2**20
+FAST = frozenset({"ping", "status", "stats", "stats_reset", "stop"})  # answered in the server's event loop
+
+
+class Bad(Exception):
+    """A request field is unusable; the message is the reply's error."""
+
+
+def number(req: dict, key: str, kind: str, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False, default: Any = ...) -> Any:
+    v = req.get(key, default) if default is not ... else req.get(key, ...)
+    if v is ...:
+        raise Bad(f"{kind}: '{key}' is required")
+    if v is None and default is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise Bad(f"{kind}: '{key}' must be a number, not {type(v).__name__} {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise Bad(f"{kind}: '{key}' must be finite")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise Bad(f"{kind}: '{key}' = {v:g} must be {'>' if lo_open else '>='} {lo:g}")
+    if hi is not None and v > hi:
+        raise Bad(f"{kind}: '{key}' = {v:g} must be <= {hi:g}")
+    return v
+
+
+def axis_ranges(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Reachable positions per axis [µm]: the linear image of [v_min, v_max] around u_center."""
+    lo = np.array([a.gain_um_per_v * (a.v_min - a.u_center) for a in cfg.axes])
+    hi = np.array([a.gain_um_per_v * (a.v_max - a.u_center) for a in cfg.axes])
+    return lo, hi
+
+
+class Handlers:
+    def __init__(self, sup):
+        self.sup = sup
+        self.cfg = sup.cfg
+        self.n = sup.cfg.n_axes
+        self.records = FileArea(self.cfg.recorder_path(), "recorder")
+        self.weights = FileArea(self.cfg.weights_path(), "weights")
+        self.upload_rows = 0  # rows held by unfinished track_data uploads over all connections
+        self.known = sorted(n[4:] for n in dir(self) if n.startswith("cmd_"))
+
+    @staticmethod
+    def is_fast(kind: str) -> bool:
+        return kind in FAST
+
+    def __call__(self, req: dict, session: dict) -> dict:
+        kind = req["kind"]
+        fn = getattr(self, "cmd_" + kind, None) if kind.isidentifier() else None
+        if fn is None:
+            return {"ok": False, "error": f"unknown request kind {kind!r}; known: " + ", ".join(self.known)}
+        try:
+            return fn(req, session)
+        except Bad as exc:
+            return {"ok": False, "error": str(exc)}
+        except FileAccessError as exc:
+            return {"ok": False, "error": str(exc)}
+
+    def on_close(self, session: dict) -> None:
+        up = session.pop("upload", None)
+        if up is not None:
+            self.upload_rows -= up["n"]
+
+    # ---- read-only ------------------------------------------------------------------------------------
+    def cmd_ping(self, req, session):
+        return {"ok": True, "pid": os.getpid(), "name": self.cfg.name,
+                "max_request_bytes": self.cfg.max_request_bytes}
+
+    def cmd_status(self, req, session):
+        return {"ok": True, **self.sup.status()}
+
+    def cmd_stats(self, req, session):
+        """Timing histograms and counters since the last ``stats_reset`` (for ``pzctl bench loop``)."""
+        sup = self.sup
+        st = sup.status()
+        base = sup.baseline
+        since = {k: st.get(k, 0) - base.get(k, 0) for k in ("ticks", "missed", "miss_events")}
+        return {"ok": True, **sup.stats.summary(), "since_reset": since, "status": st,
+                "solver_log": list(sup.swap_log), "swap_log": list(sup.swap_events)}
+
+    def cmd_stats_reset(self, req, session):
+        sup = self.sup
+        sup.stats.reset()
+        st = sup.status()
+        sup.baseline = {k: st.get(k, 0) for k in ("ticks", "missed", "miss_events")}
+        sup.swap_log.clear()
+        sup.swap_events.clear()
+        return {"ok": True}
+
+    def cmd_stop(self, req, session):
+        self.sup.stop_event.set()
+        return {"ok": True, "state": "stopping"}
+
+    # ---- the loop ---------------------------------------------------------------------------------------
+    def cmd_hold(self, req, session):
+        return self.sup.loop_call({"kind": "hold"})
+
+    def cmd_move(self, req, session):
+        tgt = req.get("target")
+        if not isinstance(tgt, list) or not tgt:
+            raise Bad("move: 'target' must be a list of numbers [µm]")
+        vals = [number({"v": v}, "v", "move") for v in tgt]
+        if 2 <= len(vals) < self.n:
+            vals += [0.0] * (self.n - len(vals))
+        if len(vals) != self.n:
+            raise Bad(f"move: need {self.n} coordinates ({', '.join(self.cfg.axis_names)}), got {len(tgt)}")
+        lo, hi = axis_ranges(self.cfg)
+        for i, a in enumerate(self.cfg.axes):
+            if not lo[i] <= vals[i] <= hi[i]:
+                raise Bad(f"move: axis {a.name}: {vals[i]:g} µm outside the axis range {lo[i]:g}..{hi[i]:g} µm")
+        speed = number(req, "speed", "move", lo=0.0, lo_open=True, hi=MAX_SPEED_UM_S, default=None)
+        return self.sup.loop_call({"kind": "move", "target": vals, "speed": speed})
+
+    def cmd_mode(self, req, session):
+        m = req.get("mode")
+        if m not in L.MODE_CODES:
+            raise Bad(f"mode: 'mode' must be one of {', '.join(L.MODE_CODES)}, not {m!r}")
+        return self.sup.loop_call({"kind": "mode", "mode": m})
+
+    def cmd_reset(self, req, session):
+        rep = self.sup.loop_call({"kind": "reset"}, timeout=30.0)
+        if rep.get("ok"):
+            self.sup.fault_text = None
+        return rep
+
+    def cmd_adapt(self, req, session):
+        on = req.get("on")
+        if not isinstance(on, bool):
+            raise Bad("adapt: 'on' must be true or false")
+        sup = self.sup
+        if on and not sup.cfg.ident_enabled:
+            raise Bad("adapt: identification is disabled in the config (ident.enabled: false)")
+        if on and not sup.solver_alive():
+            raise Bad(f"adapt: the solver process is down ({sup.solver.get('down_reason') or 'not running'}); "
+                      "it is restarted automatically, try again shortly (the loop runs on the last weights)")
+        sup.adapting = on
+        sup.loop_call({"kind": "adapt", "on": on})
+        return {"ok": True, "adapting": on}
+
+    # ---- trajectories --------------------------------------------------------------------------------------
+    def cmd_track(self, req, session):
+        """A named trajectory with numeric options (``{"name": "circle", "options": {...}, "repeat": b}``).
+        Files are not opened here: a client sends its own file's knots with ``track_data``."""
+        from pzctl import trajectories as T
+        from pzctl.daemon import reference as refs
+
+        if "csv" in req or "path" in req:
+            raise Bad("track: the daemon does not open client-named files; send the samples with "
+                      "track_data (Client.track_csv reads the file on the client side)")
+        name = req.get("name")
+        allowed = sorted(k for k in T.TRAJECTORIES if k != "csv")
+        if not isinstance(name, str) or name not in allowed:
+            raise Bad(f"track: 'name' must be one of {', '.join(allowed)}, not {name!r}")
+        opts = req.get("options") or {}
+        if not isinstance(opts, dict):
+            raise Bad("track: 'options' must be a mapping of trajectory parameters")
+        for k, v in opts.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise Bad(f"track: option {k!r} must be a number, not {v!r}")
+        repeat = req.get("repeat", False)
+        if not isinstance(repeat, bool):
+            raise Bad("track: 'repeat' must be true or false")
+        gains = [a.gain_um_per_v for a in self.cfg.axes]
+        try:
+            traj = T.make_trajectory(name, gains, **opts)
+        except TypeError as exc:
+            raise Bad(f"track: options do not fit trajectory {name} ({exc})") from None
+        except PzctlError as exc:
+            raise Bad(f"track: {exc}") from None
+        if getattr(traj, "n_axes", self.n) != self.n:
+            raise Bad(f"track: {name} has {traj.n_axes} axes, the daemon {self.n}")
+        src = refs.Trajectory(traj, name, repeat=repeat)
+        self._check_source(src, "track")
+        return self.sup.loop_call({"kind": "track", "source": src})
+
+    def _check_source(self, src, kind: str) -> None:
+        """A source must stay finite and inside the axis ranges: sample it (its period, at most 60 s)."""
+        span = src.period if math.isfinite(getattr(src, "period", math.inf)) else 60.0
+        span = min(max(span, 0.0), 60.0)
+        lo, hi = axis_ranges(self.cfg)
+        out = np.zeros(self.n)
+        for t in np.linspace(0.0, span, 2001):
+            src.value(float(t), out)
+            if not np.isfinite(out).all():
+                raise Bad(f"{kind}: the trajectory is not finite at t = {t:g} s")
+            bad = np.flatnonzero((out < lo - 1e-9) | (out > hi + 1e-9))
+            if bad.size:
+                i = int(bad[0])
+                raise Bad(f"{kind}: the trajectory leaves axis {self.cfg.axes[i].name}'s range "
+                          f"{lo[i]:g}..{hi[i]:g} µm ({out[i]:g} µm at t = {t:g} s)")
+
+    def cmd_track_data(self, req, session):
+        """Knots ``rows`` = [[t, r_x, r_y(, r_z)], ...] (t strictly increasing, s; r µm), in chunks:
+        ``"more": true`` on every chunk but the last; the last starts tracking (``repeat``, ``name``)."""
+        from pzctl import trajectories as T
+        from pzctl.daemon import reference as refs
+
+        rows = req.get("rows")
+        more = req.get("more", False)
+        if not isinstance(more, bool):
+            raise Bad("track_data: 'more' must be true or false")
+        if not isinstance(rows, list):
+            raise Bad("track_data: 'rows' must be a list of [t, r_x, r_y(, r_z)] rows")
+        w = self.n + 1
+        for j, row in enumerate(rows):
+            if (not isinstance(row, list) or len(row) != w
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)):
+                self._drop_upload(session)
+                raise Bad(f"track_data: row {j} must be {w} numbers [t, " + ", ".join(
+                    f"r_{a}" for a in self.cfg.axis_names) + "]")
+        arr = np.array(rows, dtype=float).reshape(-1, w)
+        if not np.isfinite(arr).all():
+            self._drop_upload(session)
+            raise Bad("track_data: non-finite value")
+        up = session.get("upload")
+        if up is None:
+            up = session["upload"] = {"parts": [], "n": 0, "t_last": -math.inf}
+        limit = self.cfg.max_track_rows
+        if up["n"] + arr.shape[0] > limit or self.upload_rows + arr.shape[0] > 4 * limit:
+            self._drop_upload(session)
+            raise Bad(f"track_data: more than {limit} rows (reference.max_track_rows)")
+        if arr.shape[0]:
+            t = arr[:, 0]
+            if t[0] <= up["t_last"] or (np.diff(t) <= 0).any():
+                self._drop_upload(session)
+                raise Bad("track_data: knot times must increase strictly (across chunks too)")
+            up["parts"].append(arr)
+            up["n"] += arr.shape[0]
+            self.upload_rows += arr.shape[0]
+            up["t_last"] = float(t[-1])
+        if more:
+            return {"ok": True, "rows": up["n"]}
+        data = np.concatenate(up["parts"]) if up["parts"] else np.zeros((0, w))
+        self._drop_upload(session)
+        repeat = req.get("repeat", False)
+        if not isinstance(repeat, bool):
+            raise Bad("track_data: 'repeat' must be true or false")
+        name = req.get("name", "data")
+        if not isinstance(name, str) or len(name) > 200:
+            raise Bad("track_data: 'name' must be a short string")
+        if data.shape[0] < 2:
+            raise Bad("track_data: need at least two knots")
+        if data[0, 0] < 0:
+            raise Bad("track_data: knot times start at t >= 0")
+        try:
+            traj = T.Tabulated(data[:, 0], data[:, 1:], name=name)
+        except PzctlError as exc:
+            raise Bad(f"track_data: {exc}") from None
+        src = refs.Trajectory(traj, name, repeat=repeat)
+        lo, hi = axis_ranges(self.cfg)
+        r = data[:, 1:]
+        bad = np.flatnonzero(((r < lo - 1e-9) | (r > hi + 1e-9)).any(axis=0))
+        if bad.size:
+            i = int(bad[0])
+            raise Bad(f"track_data: axis {self.cfg.axes[i].name} leaves its range {lo[i]:g}..{hi[i]:g} µm")
+        rep = self.sup.loop_call({"kind": "track", "source": src})
+        if rep.get("ok"):
+            rep["rows"] = int(data.shape[0])
+        return rep
+
+    def _drop_upload(self, session: dict) -> None:
+        self.on_close(session)
+
+    # ---- files ---------------------------------------------------------------------------------------------
+    def cmd_weights_save(self, req, session):
+        from pzctl.daemon.model import unpack_model
+
+        sup = self.sup
+        buf = sup.weights.read_latest()
+        model = sup.plumb.model if buf is None else unpack_model(sup.plumb, buf)
+        text = model.to_yaml().encode()
+        fd, name = self.weights.create(req.get("name"))
+        try:
+            view = memoryview(text)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return {"ok": True, "name": name, "path": self.weights.path_of(name), "version": int(model.version)}
+
+    def cmd_weights_load(self, req, session):
+        import yaml
+
+        from pzctl.daemon.model import pack_weights
+        from pzctl.mpi.params import ModelSet
+
+        sup = self.sup
+        name = req.get("name")
+        raw = self.weights.read_bytes(name, MAX_WEIGHTS_BYTES)
+        try:
+            model = ModelSet.from_dict(yaml.safe_load(raw.decode("utf-8")), str(name))
+        except Exception as exc:  # never echo the file's contents: the type (and line) only
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}" if mark is not None else ""
+            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set ({type(exc).__name__}{where})") \
+                from None
+        if model.axes != sup.plumb.model.axes or model.to_vector().size != sup.plumb.n_model:
+            raise Bad(f"weights_load: {name}: axes/grid sizes do not match the running model")
+        if sup.cfg.ident_enabled:
+            if not sup.solver_alive():
+                raise Bad(f"weights_load: the solver process is down "
+                          f"({sup.solver.get('down_reason') or 'not running'}); it is restarted automatically, "
+                          "try again shortly")
+            sup.solver_in.put(("load", model), timeout=2.0)
+        else:
+            cur = sup.weights.read_latest()
+            version = max(int(model.version), (int(cur[0]) if cur is not None else 0) + 1)
+            sup.weights.publish(pack_weights(sup.plumb, model, version, time.monotonic(), 0.0))
+        return {"ok": True, "name": name}
+
+    def cmd_record_start(self, req, session):
+        from pzctl.daemon.recorder import Recorder
+
+        sup = self.sup
+        if sup.recorder is not None:
+            raise Bad(f"record_start: already recording to {sup.recorder.path}")
+        # the file is opened (exclusive, non-blocking, regular only) before the recorder lock is taken:
+        # the drain thread and shutdown never wait for a client's file
+        fd, name = self.records.create(req.get("name"))
+        try:
+            rec = Recorder(fd, name, self.cfg.axis_names, self.cfg.rate_hz, self.cfg.recorder_chunk_s,
+                           self.cfg.source)
+        except OSError as exc:
+            os.close(fd)
+            raise Bad(f"record_start: {name}: {exc.strerror}") from None
+        with sup.rec_lock:
+            if sup.recorder is not None:
+                rec.close()
+                raise Bad(f"record_start: already recording to {sup.recorder.path}")
+            sup.recorder = rec
+        sup.log.info("recording", file=self.records.path_of(name))
+        return {"ok": True, "name": name, "path": self.records.path_of(name)}
+
+    def cmd_record_stop(self, req, session):
+        sup = self.sup
+        if sup.recorder is None:
+            raise Bad("record_stop: not recording")
+        sup.drain_now()  # rows still in the ring belong to the recording (the drain thread moves them)
+        with sup.rec_lock:
+            if sup.recorder is None:
+                raise Bad("record_stop: not recording")
+            name, n = sup.close_recorder()
+        return {"ok": True, "name": name, "path": self.records.path_of(name), "rows": n}
