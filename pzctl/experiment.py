@@ -28,6 +28,7 @@ import numpy as np
 
 from pzctl.control.decoupler import Decoupler
 from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident, open_loop
+from pzctl.metrics import nrmse_paper
 
 #: Table 1 of the paper: (row, axis) → (NRMSE, NRMSE_c, NRMSE_cd)
 PAPER: dict[tuple[str, str], tuple[float, float, float]] = {
@@ -66,9 +67,7 @@ class ExperimentSettings:
         return default_ident(self.rate_hz)
 
 
-def _nrmse(r: np.ndarray, y: np.ndarray) -> float | None:
-    nr = float(np.linalg.norm(r))
-    return float(np.linalg.norm(r - y) / nr) if nr > 0 else None
+_nrmse = nrmse_paper  # Table 1 uses the paper's (uncentred) definition
 
 
 def run_trajectory(stage, name: str, decoupler: Decoupler, s: ExperimentSettings,

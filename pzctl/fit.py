@@ -8,7 +8,7 @@ The chosen structure is then refitted on the whole training part and evaluated o
 Everything before ``train_from`` is burn-in: it drives the operator states (so the first training
 sample starts from the actuator's real history, mpi-notes pitfall 2) but does not enter the QP.
 
-NRMSE (paper, centred): ‖y − ŷ‖ / ‖y − ȳ‖ over the segment.
+NRMSE (centred, :func:`pzctl.metrics.nrmse_centred`; not the paper's uncentred one): ‖y − ŷ‖ / ‖y − ȳ‖.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from pzctl.ident.database import Database
 from pzctl.ident.grids import Grids, grids_from_stroke
 from pzctl.ident.qp import IdentQP
 from pzctl.ident.regressor import regressor
+from pzctl.metrics import nrmse_centred
 from pzctl.mpi.model import forward_axis
 from pzctl.mpi.params import AxisParams, ModelSet
 
@@ -52,9 +53,7 @@ class AxisFit:
     per_kind: dict[str, dict] = field(default_factory=dict)
 
 
-def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
-    yc = y - y.mean()
-    return float(np.linalg.norm(y - y_hat) / max(np.linalg.norm(yc), 1e-300))
+nrmse = nrmse_centred  # a fit is judged centred, so an offset in y cannot flatter it
 
 
 def _grids(u: np.ndarray, y: np.ndarray, ts: float, s: Structure, duration: float) -> Grids:

@@ -20,14 +20,9 @@ from scipy.optimize import least_squares
 from pzctl.analysis.twin import Amplifier, States, TwinModel, identify, input_chain, make_grids, states
 from pzctl.data import Record
 from pzctl.errors import ConfigError, DataError
+from pzctl.metrics import nrmse_pooled
 
-
-def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
-    """Pooled centred NRMSE over columns: sqrt(Σ e² / Σ (y − ȳ_col)²)."""
-    y = np.atleast_2d(np.asarray(y, dtype=float).T).T
-    y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float).T).T
-    yc = y - y.mean(axis=0)
-    return float(math.sqrt(np.sum((y - y_hat) ** 2) / max(np.sum(yc**2), 1e-300)))
+nrmse = nrmse_pooled  # the analysis pools the axes of a record
 
 
 @dataclass(frozen=True)
