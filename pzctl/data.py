@@ -1,4 +1,5 @@
 """Recorded data as plain arrays: the CSV format shared by ``fit``, ``analyze`` and the recorder's export.
+The file is read by :mod:`pzctl.recording` (the one reader); this module gives the columns their meaning.
 
 Format: a header row ``t,u_<axis>...,y_<axis>...[,r_<axis>...]`` then one row per sample.
 t in s, u = commanded amplifier input [V], y = measured position [µm], r = reference [µm]; axes are
@@ -13,14 +14,13 @@ Treatment of bad data is explicit, never silent:
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pzctl.errors import DataError
+from pzctl.recording import Table, parse_table, read_table
 
 AXIS_NAMES = ("x", "y", "z")
 
@@ -78,15 +78,9 @@ def read_csv(
     resample: bool = False,
     dt_tolerance: float = 0.01,
 ) -> Record:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise DataError(f"cannot read: {exc.strerror}", str(path)) from exc
-    return parse_csv(
-        text, source=str(path), min_samples=min_samples, nan_policy=nan_policy,
-        resample=resample, dt_tolerance=dt_tolerance,
-    )
+    """A recording file (CSV, or the recorder's ``.f64``) as a :class:`Record`."""
+    return record_from_table(read_table(path), min_samples=min_samples, nan_policy=nan_policy,
+                             resample=resample, dt_tolerance=dt_tolerance)
 
 
 def parse_csv(
@@ -98,14 +92,22 @@ def parse_csv(
     resample: bool = False,
     dt_tolerance: float = 0.01,
 ) -> Record:
-    rows = list(csv.reader(io.StringIO(text)))
-    # first non-comment line is the header; '#' lines are metadata (the recorder writes some)
-    start = 0
-    while start < len(rows) and (not rows[start] or rows[start][0].startswith("#")):
-        start += 1
-    if start >= len(rows):
-        raise DataError("empty file: expected a header row t,u_<axis>...,y_<axis>...", source)
-    header = [h.strip() for h in rows[start]]
+    return record_from_table(parse_table(text, source=source), min_samples=min_samples, nan_policy=nan_policy,
+                             resample=resample, dt_tolerance=dt_tolerance)
+
+
+def record_from_table(
+    table: Table,
+    *,
+    min_samples: int = 20,
+    nan_policy: str = "error",
+    resample: bool = False,
+    dt_tolerance: float = 0.01,
+) -> Record:
+    """Give a read :class:`~pzctl.recording.Table` the meaning of the shared format (see the module)."""
+    source = table.source
+    start = table.header_line - 1
+    header = list(table.columns)
     if "t" not in header:
         raise DataError(f"header (line {start + 1}) has no 't' column: {header}", source)
     axes = [a for a in AXIS_NAMES if f"u_{a}" in header or f"y_{a}" in header]
@@ -117,30 +119,7 @@ def parse_csv(
                 raise DataError(f"axis {a}: column {kind}_{a} missing from header (line {start + 1})", source)
     known = {"t"} | {f"{k}_{a}" for a in axes for k in ("u", "y", "r")}
     extra = tuple(h for h in header if h not in known)
-    body = rows[start + 1 :]
-    width = len(header)
-    data = np.full((len(body), width), np.nan)
-    keep = np.ones(len(body), dtype=bool)
-    for i, row in enumerate(body):
-        line = start + 2 + i
-        if not row or (len(row) == 1 and not row[0].strip()):
-            keep[i] = False
-            continue
-        if row[0].startswith("#"):
-            keep[i] = False
-            continue
-        if len(row) != width:
-            raise DataError(f"line {line}: {len(row)} fields, header has {width}", source)
-        for j, cell in enumerate(row):
-            cell = cell.strip()
-            if cell == "" or cell.lower() == "nan":
-                continue  # stays NaN
-            try:
-                data[i, j] = float(cell)
-            except ValueError:
-                raise DataError(f"line {line}, column {header[j]}: not a number: {cell!r}", source) from None
-    data = data[keep]
-    lines = np.arange(len(body))[keep] + start + 2
+    data, lines = table.data, table.lines
     cols = [header.index("t")] + [header.index(k) for k in sorted(known & set(header)) if k != "t"]
     bad = ~np.isfinite(data[:, cols]).all(axis=1)
     dropped = 0

@@ -41,6 +41,7 @@ from pzctl.daemon.model import build_initial
 from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
 from pzctl.daemon.sources import build_source
 from pzctl.mpi.compensator import Compensator
+from pzctl.recording import read_recording
 
 STAGE_YAML = Path(__file__).resolve().parents[1] / "config" / "xyz200m-sim.yaml"
 RATE = 1000.0
@@ -340,13 +341,6 @@ def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_sa
 
 
 # ---- the real daemon (separate processes, real pacing) --------------------------------------------------
-def _read_recording(path):
-    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
-    names = lines[0].split(",")
-    data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
-    return {n: data[:, i] for i, n in enumerate(names)}
-
-
 def _daemon_track(tmp_path, tag, driver, rate, seconds):
     import time
 
@@ -381,7 +375,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
         if proc.poll() is None:
             proc.terminate()
             proc.wait(30)
-    d = _read_recording(rec)
+    d = read_recording(rec)
     r = np.column_stack([d["r_x"], d["r_y"]])
     y = np.column_stack([d["y_x"], d["y_y"]])
     sel = slice(len(r) // 5, None)  # after the approach to the circle

@@ -8,13 +8,11 @@ inputs are errors.
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
-import numpy as np
-
-from pzctl.data import Record, parse_csv
+from pzctl.data import Record, parse_csv, record_from_table
 from pzctl.errors import DataError
+from pzctl.recording import read_f64
 
 
 def load_record(path: str | Path, *, columns: str | None = None, resample: bool = False,
@@ -22,16 +20,7 @@ def load_record(path: str | Path, *, columns: str | None = None, resample: bool 
     path = Path(path)
     kw = {"resample": resample, "nan_policy": "drop" if drop_nan else "error"}
     if path.suffix == ".f64":
-        from pzctl.daemon.recorder import read_f64
-
-        try:
-            cols, arr = read_f64(str(path))
-        except (OSError, ValueError) as exc:
-            raise DataError(f"cannot read recording: {exc}", str(path)) from exc
-        buf = io.StringIO()
-        buf.write(",".join(cols) + "\n")
-        np.savetxt(buf, arr, delimiter=",", fmt="%.17g")
-        return parse_csv(buf.getvalue(), source=str(path), **kw)
+        return record_from_table(read_f64(path), **kw)
     try:
         text = path.read_text()
     except OSError as exc:

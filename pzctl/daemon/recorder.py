@@ -12,7 +12,8 @@ t [s] is the nominal sample time since the recording started (tick index × peri
 as gaps in t and in k); r [µm] reference, u [V] commanded amplifier input after limits, y [µm] measured;
 k the loop's tick index, late_us the tick's lateness, state the loop state (1 running, 2 fault,
 3 stopping), flags = mode (0 open, 1 comp, 2 comp+dec) + 8 when a fault is latched. ``pzctl.data.read_csv``
-reads it (extra columns are ignored; use ``resample=True`` if ticks were skipped).
+reads it (extra columns are ignored; use ``resample=True`` if ticks were skipped); :mod:`pzctl.recording`
+reads both formats, a file cut by SIGKILL included.
 
 Rows are written in chunks (``recorder.chunk_s``), each chunk with one ``write(2)`` of whole lines on an
 unbuffered file, so a daemon killed with SIGKILL leaves a file that is readable up to the last chunk.
@@ -30,6 +31,7 @@ import time
 import numpy as np
 
 from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
+from pzctl.recording import read_recording as read_recording  # the one reader (re-exported for old callers)
 
 
 class Recorder:
@@ -107,41 +109,3 @@ class Recorder:
         finally:
             os.close(self.fd)
             self.fd = -1
-
-
-def read_f64(path: str) -> tuple[list[str], np.ndarray]:
-    """Read a binary ``.f64`` recording: (column names, (N, n_columns) array)."""
-    with open(path, "rb") as fh:
-        cols: list[str] = []
-        while True:
-            line = fh.readline()
-            if not line:
-                raise ValueError(f"{path}: no '# end' header line")
-            s = line.decode().strip()
-            if s.startswith("# columns:"):
-                cols = s.split(":", 1)[1].strip().split(",")
-            if s == "# end":
-                break
-        raw = fh.read()
-    w = len(cols)
-    n = len(raw) // (8 * w)
-    return cols, np.frombuffer(raw[: n * 8 * w], dtype="<f8").reshape(n, w)
-
-
-def read_recording(path: str) -> dict[str, np.ndarray]:
-    """Read a recording (``.csv`` or ``.f64``) into {column name: array}, tolerating a cut-off last line
-    (a daemon killed mid-write)."""
-    path = str(path)
-    if path.endswith(".f64"):
-        cols, arr = read_f64(path)
-        return {c: arr[:, i] for i, c in enumerate(cols)}
-    with open(path) as fh:
-        lines = [ln for ln in fh.read().split("\n") if ln and not ln.startswith("#")]
-    if not lines:
-        raise ValueError(f"{path}: no header")
-    cols = lines[0].split(",")
-    rows = [ln.split(",") for ln in lines[1:]]
-    if rows and len(rows[-1]) != len(cols):
-        rows = rows[:-1]
-    arr = np.array(rows, dtype=float).reshape(-1, len(cols))
-    return {c: arr[:, i] for i, c in enumerate(cols)}
