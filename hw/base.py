@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pzctl.errors import ConfigError
+from pzctl.errors import ConfigError, PzctlError
 
 ENTRY_POINT_GROUP = "pzctl.drivers"
 
@@ -43,8 +43,12 @@ class DriverState(enum.Enum):
     FAULT = "fault"
 
 
-class DriverError(RuntimeError):
-    """A recoverable I/O problem in one tick (bad CRC, one timeout): counted, the tick is skipped."""
+class DriverError(PzctlError, RuntimeError):
+    """A recoverable I/O problem in one tick (bad CRC, one timeout): counted, the tick is skipped.
+
+    A :class:`~pzctl.errors.PzctlError`, so the CLI shows it as one line (exit 1); still a RuntimeError
+    for callers that caught it as one.
+    """
 
 
 class DriverFault(DriverError):
@@ -204,7 +208,12 @@ class Driver(ABC):
             return fn(*args)
         except Exception as exc:
             self.fault(f"{type(exc).__name__}: {exc}")
-            raise
+            if isinstance(exc, PzctlError):
+                raise
+            # a transport's own exception (OSError, SerialException, a pymodbus or nidaqmx error) becomes a
+            # DriverFault naming the driver and the step, so callers handle one family and users read one line
+            step = getattr(fn, "__name__", "lifecycle").removeprefix("on_")
+            raise DriverFault(f"{type(self).__name__}.{step}(): {type(exc).__name__}: {exc}") from exc
 
 
 def available_drivers() -> dict[str, Any]:

@@ -25,6 +25,8 @@ from binascii import crc_hqx
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from pzctl.errors import PzctlError
+
 SYNC = b"\xa5\x5a"
 HEADER_SIZE = 6
 CRC_SIZE = 2
@@ -70,7 +72,7 @@ _SAMPLE_HEAD = struct.Struct("<HH")
 _ACK = struct.Struct("<BB")
 
 
-class ProtocolError(ValueError):
+class ProtocolError(PzctlError, ValueError):
     """A frame or payload that does not follow the protocol."""
 
 

@@ -120,3 +120,44 @@ def test_modbus_example_map_is_the_emulators_default():
     f = Path(__file__).resolve().parents[1] / "config" / "driver-modbus.yaml"
     opts = yaml.safe_load(f.read_text())["driver"]["options"]
     assert load_map(opts, "driver.options", 3) == parse_map(DEFAULT_MAP, "driver.options.registers", 3)
+
+
+def test_identify_through_a_driver_that_fails_to_activate_shows_one_line_and_closes_the_port(tmp_path):
+    """``pzctl identify -d CFG`` against a 'device' that accepts the connection but never answers: the user
+    sees one line naming the driver and the port (no traceback), and the driver is shut down (its
+    connection closed, seen by the server as EOF)."""
+    import socket
+    import subprocess
+    import threading
+
+    from daemon_helpers import config_text
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    srv.settimeout(60)
+    port = srv.getsockname()[1]
+    seen: dict[str, object] = {}
+
+    def serve():
+        conn, _ = srv.accept()
+        conn.settimeout(60)
+        n = 0
+        while chunk := conn.recv(4096):  # HELLO frames arrive, nothing is answered; b"" = closed by the client
+            n += len(chunk)
+        seen["bytes"] = n
+        seen["eof"] = True
+        conn.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    cfg = tmp_path / "d.yaml"
+    cfg.write_text(config_text(driver="serial", options={"port": f"socket://127.0.0.1:{port}",
+                                                          "handshake_timeout_s": 0.05}))
+    p = subprocess.run([sys.executable, "-m", "pzctl.cli", "identify", "--daemon-config", str(cfg)],
+                       capture_output=True, text=True, timeout=120)
+    th.join(60)
+    srv.close()
+    assert p.returncode == 1, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith("pzctl identify: error: ") and f"127.0.0.1:{port}" in lines[0], lines[0]
+    assert seen.get("eof") and seen["bytes"] > 0  # it spoke, then closed the connection
