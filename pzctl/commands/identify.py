@@ -59,9 +59,13 @@ def run(args) -> int:
 
         cfg = load_config(args.daemon_config)
         drv = load_driver(cfg.driver_name)()
-        drv.configure(driver_spec(cfg))
-        drv.activate()
-        stage = DriverStage(drv, cfg, pace=False if args.no_pace else None)
+        try:  # a driver that fails to come up is still shut down (its port closed), then the error shows
+            drv.configure(driver_spec(cfg))
+            drv.activate()
+            stage = DriverStage(drv, cfg, pace=False if args.no_pace else None)
+        except BaseException:
+            drv.shutdown()
+            raise
         args.rate = cfg.rate_hz
         source = f"{args.daemon_config} (driver {cfg.driver_name})"
     else:
