@@ -21,7 +21,7 @@ import numpy as np
 from pzctl.data import Record
 from pzctl.errors import DataError
 from pzctl.ident.database import Database
-from pzctl.ident.grids import Grids, grids_from_stroke
+from pzctl.ident.grids import Grids
 from pzctl.ident.qp import IdentQP
 from pzctl.ident.regressor import regressor
 from pzctl.mpi.model import forward_axis
@@ -58,21 +58,10 @@ def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
 
 
 def _grids(u: np.ndarray, y: np.ndarray, ts: float, s: Structure, duration: float) -> Grids:
-    lo, hi = float(u.min()), float(u.max())
-    x0 = 0.5 * (lo + hi)
-    half = 0.5 * (hi - lo) * 1.001
-    ylo, yhi = float(y.min()), float(y.max())
-    y0 = 0.5 * (ylo + yhi)
-    yh = 0.5 * (yhi - ylo) * 1.001
-    creep = s.kind == "mpi+creep"
-    taus = [t for t in (0.01, 0.1, 1.0, 10.0) if t <= 2 * duration] if creep else []
-    return grids_from_stroke(
-        half, -yh, yh, ts, x0=x0, y0=y0,
-        n_play=1 if s.kind == "linear" else s.n_play,
-        n_sup_pos=s.n_sup if s.kind in ("mpi", "mpi+creep") else 0,
-        n_sup_neg=s.n_sup if s.kind in ("mpi", "mpi+creep") else 0,
-        creep_r_frac=(0.0,) if creep else (),
-        creep_taus=taus,
+    mpi = s.kind in ("mpi", "mpi+creep")
+    return Grids.from_data(
+        u, y, ts, duration=duration, n_play=1 if s.kind == "linear" else s.n_play, n_sup=s.n_sup if mpi else 0,
+        creep_taus=(0.01, 0.1, 1.0, 10.0) if s.kind == "mpi+creep" else (),
     )
 
 

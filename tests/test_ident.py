@@ -180,3 +180,62 @@ def test_small_motion_keeps_unexcited_weights_at_the_prior_instead_of_failing():
     # and the identified model predicts this motion well
     y_hat, _ = forward_axis(oi.model["x"], u)
     assert np.linalg.norm(y_hat - y) / np.linalg.norm(y - y.mean()) < 0.01
+
+
+# ---- the one grid rule and the QP's extra free columns ---------------------------------------------------
+
+
+def test_grid_rule_from_stroke_equals_the_configured_stroke_grid():
+    from pzctl.ident import Grids
+
+    g = Grids.from_stroke(0.0, 10.0, 5.0, 20.0, TS, n_play=12, n_sup=3,
+                          creep_r_frac=(0.0, 1 / 3), creep_taus=(0.01, 0.1, 1.0, 10.0))
+    ref = grids_from_stroke(5.0, -100.0, 100.0, TS, x0=5.0)
+    assert g.same_as(ref)
+    assert g.eps_scale == pytest.approx(5.0 / 100.0 * 4 / 3)  # R / largest |S⁻¹ threshold| (3/4 of the stroke)
+
+
+def test_grid_rule_from_data_half_span_not_largest_excursion_and_creep_bounds():
+    from pzctl.ident import Grids
+
+    rng = np.random.default_rng(7)
+    u = rng.uniform(-3.0, 9.0, 500)
+    y = 4.0 * u + 1.0
+    g = Grids.from_data(u, y, 1e-3, x0=0.0, n_play=6, n_sup=(1, 2), creep_taus=(1e-3, 0.01, 0.1, 1.0))
+    assert g.x0 == 0.0 and g.half_range == pytest.approx(0.5 * np.ptp(u) * 1.001)
+    assert np.allclose(g.r_h, g.half_range * np.arange(6) / 6)
+    assert g.y0 == pytest.approx(0.5 * (y.min() + y.max()))
+    assert (g.r_s_inv < 0).sum() == 1 and (g.r_s_inv > 0).sum() == 2
+    # τ = 1 ms < 2 T_s is a gain, τ = 1 s > duration/3 (0.5 s record) would absorb drift: both dropped
+    assert np.allclose(1 / g.lam, [0.01, 0.1])
+    with pytest.raises(Exception, match="input_range"):
+        Grids.from_data(np.full(10, 2.0), y[:10], 1e-3)
+    with pytest.raises(Exception, match="input_range"):
+        Grids.from_data(np.array([0.0, np.nan, 1.0]), y[:3], 1e-3)
+
+
+def test_qp_extra_free_columns_are_solved_jointly():
+    from pzctl.ident.regressor import assemble
+    from pzctl.mpi.operators import play_bank, superposition
+
+    g, w, p = true_model(3, creep=False)
+    u = excitation(12000, 3)
+    t = np.arange(u.size) * TS
+    zh = play_bank(u - g.x0, g.r_h)
+    # an extra term inside S (y = S[H[x] + offset + c·t]) is exactly an extra free column
+    # with weight c (the sign convention of the offset column)
+    c = 0.3
+    y = p.y0 + superposition(zh @ p.w_h + p.offset + c * t, p.r_s, p.w_s)
+    phi, _ = regressor(u - g.x0, y, g)
+    base = IdentQP(g).solve(Database.from_regressor(phi, u - g.x0))
+    phi2 = assemble(zh, np.zeros((u.size, 0)), y, g, extra=t)
+    assert np.array_equal(phi2[:, : g.n_params], phi)
+    qp = IdentQP(g, n_extra=1)
+    res = qp.solve(Database.from_regressor(phi2, u - g.x0))
+    assert res.ok and res.extra is not None and res.extra.shape == (1,)
+    assert res.w.size == g.n_params
+    assert res.extra[0] == pytest.approx(c, rel=1e-4)
+    assert np.max(np.abs(res.w - w)) / np.max(np.abs(w)) <= 1e-4
+    assert res.cost < 1e-6 * base.cost  # the extra column explains what the mPI alone cannot
+    with pytest.raises(ValueError, match="columns"):
+        qp.solve(Database.from_regressor(phi, u - g.x0))

@@ -34,20 +34,22 @@ class ModelPlumbing:
         return W_HDR + self.n_model + self.n_prepared
 
 
+#: the daemon's default grid (``model.grid`` in the config overrides any of these)
+DEFAULT_GRID = {"n_sup_pos": 3, "n_sup_neg": 3, "creep_r_frac": (0.0, 1.0 / 3.0), "creep_taus": (0.01, 0.1, 1.0, 10.0)}
+
+
 def build_grids(cfg: DaemonConfig) -> list:
-    from pzctl.ident import grids as g
+    """Per-axis grids by the one grid rule (``Grids.from_stroke``) over the configured amplifier range."""
+    from pzctl.ident.grids import Grids
 
     opts = dict(cfg.model_options)
     n_play = int(opts.get("n_plays", 10))
-    grid_kw = dict(opts.get("grid") or {})
+    grid_kw = {**DEFAULT_GRID, **dict(opts.get("grid") or {})}
+    n_sup = (int(grid_kw.pop("n_sup_neg")), int(grid_kw.pop("n_sup_pos")))
     out = []
     for i, a in enumerate(cfg.axes):
-        out.append(g.grids_from_stroke(
-            (a.v_max - a.v_min) / 2.0,
-            a.gain_um_per_v * (a.v_min - a.u_center),
-            a.gain_um_per_v * (a.v_max - a.u_center),
-            1.0 / cfg.rate_hz, x0=a.u_center, n_play=n_play, path=f"axes[{i}].model", **grid_kw,
-        ))
+        out.append(Grids.from_stroke(a.v_min, a.v_max, a.u_center, a.gain_um_per_v, 1.0 / cfg.rate_hz,
+                                     n_play=n_play, n_sup=n_sup, path=f"axes[{i}].model", **grid_kw))
     return out
 
 

@@ -1,7 +1,17 @@
-"""Fixed threshold grids for identification.
+"""Threshold grids for identification: one rule for every user (daemon, offline fit, analysis, experiments).
 
 Databases can only be summed if every window used the *same* operator grids (mpi-notes §4.5, pitfall 4),
-so the grids come from the configured stroke, never from a particular window's data.
+so online the grids come from the configured stroke, never from a particular window's data; offline they
+come from the range the training data reached. Both go through :meth:`Grids.rule`:
+
+- plays r_i = R·i/n, i = 0..n−1, R = half the input range (x0 need not be its middle: a play with
+  2r beyond the peak-to-peak range only ever acts on the initial loading, so R is half the span, not
+  the largest excursion from x0);
+- inverse superposition: 0 plus thresholds evenly inside (0, y_max) and (y_min, 0) around y0;
+- creep thresholds as fractions of R × eigenvalues 1/τ, only τ ≥ 2 T_s (faster lags are a gain) and,
+  when the data's duration is given, τ ≤ duration/3 (slower lags would absorb any drift in it);
+- ``eps_scale``: the S⁻¹ slope floor ε is given relative to (input half range / output half range)
+  so one QP setting means the same on a ±5 V/±100 µm stage and a ±150 V/±20 µm actuator.
 """
 
 from __future__ import annotations
@@ -31,6 +41,7 @@ class Grids:
     ts: float
     x0: float = 0.0
     y0: float = 0.0
+    x_half: float = 0.0  # the input half range R the plays were spread over [V] (0: derive from r_h)
 
     def __post_init__(self) -> None:
         for name in ("r_h", "r_s_inv", "r_k", "lam"):
@@ -68,6 +79,80 @@ class Grids:
     def r_s_forward_linear(self, gain: float) -> np.ndarray:
         """Forward superposition thresholds of a linear S with slope ``gain`` (S⁻¹ thresholds / gain)."""
         return self.r_s_inv / gain
+
+    @property
+    def half_range(self) -> float:
+        """R, the input half range [V] (stored; for grids built elsewhere derived from r_i = R·i/n)."""
+        if self.x_half > 0:
+            return float(self.x_half)
+        if self.n_h > 1:
+            return float(self.r_h[1] * self.n_h)
+        return 1.0
+
+    @property
+    def eps_scale(self) -> float:
+        """The unit of the S⁻¹ slope floor [V/µm]: input half range / largest |S⁻¹ threshold|."""
+        return self.half_range / max(float(np.abs(self.r_s_inv).max()), 1e-12)
+
+    @classmethod
+    def rule(
+        cls,
+        x_lo: float,
+        x_hi: float,
+        y_lo: float,
+        y_hi: float,
+        ts: float,
+        *,
+        x0: float | None = None,
+        y0: float | None = None,
+        n_play: int = 12,
+        n_sup: int | tuple[int, int] = 3,
+        creep_taus: Sequence[float] = (),
+        creep_r_frac: Sequence[float] = (0.0,),
+        duration: float | None = None,
+        margin: float = 1.0,
+        path: str = "identification",
+    ) -> Grids:
+        """The one grid rule, from an input range [x_lo, x_hi] [V] and an output range [y_lo, y_hi] [µm].
+
+        x0, y0 default to the middles of the ranges. ``margin`` widens both ranges (1.001 for data ranges,
+        so the extreme samples stay strictly inside). ``n_sup``: thresholds per side, or (neg, pos).
+        The output range is kept at least 5 % of its span on each side of y0 (a record that stays on
+        one side of y0 still gets a two-sided S). Creep: see the module docstring.
+        """
+        if not (np.isfinite([x_lo, x_hi, y_lo, y_hi]).all() and x_hi > x_lo):
+            raise ConfigError(f"{path}.input_range", (x_lo, x_hi), "finite x_lo < x_hi [V]")
+        if not y_hi > y_lo:
+            raise ConfigError(f"{path}.output_range", (y_lo, y_hi), "finite y_lo < y_hi [µm]")
+        xc = 0.5 * (x_lo + x_hi) if x0 is None else float(x0)
+        yc = 0.5 * (y_lo + y_hi) if y0 is None else float(y0)
+        half = 0.5 * (x_hi - x_lo) * margin
+        span = y_hi - y_lo
+        ymin = min(y_lo - yc, -0.05 * span) * margin
+        ymax = max(y_hi - yc, 0.05 * span) * margin
+        n_neg, n_pos = (n_sup, n_sup) if isinstance(n_sup, int) else n_sup
+        taus = [t for t in creep_taus if t >= 2 * ts and (duration is None or t <= duration / 3)]
+        return grids_from_stroke(
+            half, ymin, ymax, ts, x0=xc, y0=yc, n_play=n_play, n_sup_pos=n_pos, n_sup_neg=n_neg,
+            creep_r_frac=tuple(creep_r_frac) if taus else (), creep_taus=taus, path=path,
+        )
+
+    @classmethod
+    def from_data(cls, u: np.ndarray, y: np.ndarray, ts: float, **kw) -> Grids:
+        """:meth:`rule` over the range the data reached (margin 1.001), the duration from the sample count."""
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+        kw.setdefault("margin", 1.001)
+        kw.setdefault("duration", u.size * ts)
+        return cls.rule(float(u.min()), float(u.max()), float(y.min()), float(y.max()), ts, **kw)
+
+    @classmethod
+    def from_stroke(cls, v_min: float, v_max: float, u_center: float, gain_um_per_v: float, ts: float,
+                    **kw) -> Grids:
+        """:meth:`rule` over an amplifier input range and its linear stroke, centred on u_center, y0 = 0
+        (the daemon and the experiments: fixed grids so databases can be summed)."""
+        return cls.rule(v_min, v_max, gain_um_per_v * (v_min - u_center), gain_um_per_v * (v_max - u_center),
+                        ts, x0=u_center, y0=0.0, **kw)
 
     def same_as(self, other: Grids) -> bool:
         return all(
@@ -113,4 +198,4 @@ def grids_from_stroke(
     lam = 1.0 / np.asarray(creep_taus, dtype=float) if len(r_k) else np.zeros(0)
     if len(r_k) == 0:
         lam = np.zeros(0)
-    return Grids(r_h, r_s, r_k, lam, ts, x0, y0)
+    return Grids(r_h, r_s, r_k, lam, ts, x0, y0, float(x_half_range))

@@ -39,12 +39,12 @@ class IdentUpdate:
 
 
 class _AxisIdent:
-    def __init__(self, g: Grids, n_k: int, n_t: int, delay: int, settings: QPSettings, eps_scale: float):
+    def __init__(self, g: Grids, n_k: int, n_t: int, delay: int, settings: QPSettings):
         self.g = g
         self.n_k = n_k
         self.delay = delay
         self.window = DatabaseWindow(n_t)
-        self.qp = IdentQP(g, settings, eps_scale)
+        self.qp = IdentQP(g, settings)  # the S⁻¹ slope floor scaled by g.eps_scale, as offline
         self.state = RegressorState.zeros(g)
         self.hist: np.ndarray | None = None  # inputs still in flight (x(k−d) pairs with y(k))
         self.xbuf = np.empty(n_k)
@@ -80,9 +80,7 @@ class OnlineIdentifier:
         st = settings or QPSettings(ridge=1e-9)
         self._axes = []
         for g, p in zip(grids, model.params, strict=True):
-            # S⁻¹ slope floor ε in units of V/µm: scale by the grid's input/output ranges
-            eps_scale = (g.r_h[-1] if g.n_h > 1 else 1.0) / max(abs(g.r_s_inv).max(), 1e-12)
-            ax = _AxisIdent(g, n_k, n_t, delay, st, eps_scale)
+            ax = _AxisIdent(g, n_k, n_t, delay, st)
             if p.x0 != g.x0:
                 raise ValueError(f"model x0 {p.x0} differs from grid x0 {g.x0}")
             try:

@@ -1,8 +1,10 @@
 """The identification QP, ½ wᵀAw + bᵀw with Kuhnen's inequality constraints, solved with PIQP.
 
 Constraints (mpi-notes §1.2, §2.2, §4): play weights w̃_h ≥ 0 (with w_h0 = 1 this keeps H invertible),
-partial sums of the inverse-superposition weights, outward from the zero threshold, ≥ ε (S⁻¹ and hence
-S strictly increasing), creep weights ≥ 0, offset free.
+partial sums of the inverse-superposition weights, outward from the zero threshold, ≥ ε·eps_scale (S⁻¹
+and hence S strictly increasing; ``Grids.eps_scale`` makes ε relative to input/output range, the one
+constraint scaling for every caller), creep weights ≥ 0, offset free. ``n_extra`` free columns after
+the mPI weights carry further regressors solved jointly (output-side terms of the analysis twin).
 
 Neighbouring play columns are strongly correlated, so the problem is solved in scaled variables
 w = D w̃ with D = diag(A)^−½ and a tiny ridge (relative ``ridge``) on the scaled Hessian; the scaled
@@ -29,7 +31,7 @@ from pzctl.mpi.params import AxisParams, superposition_inverse
 
 @dataclass(frozen=True)
 class QPSettings:
-    eps_sup: float = 1e-6  # ε for the S⁻¹ partial sums, relative to (x range / y range)
+    eps_sup: float = 1e-6  # ε for the S⁻¹ partial sums, relative to Grids.eps_scale (x range / y range)
     ridge: float = 1e-12  # relative to the unit diagonal of the scaled Hessian (towards the prior)
     max_cond: float = 1e13
     eps_abs: float = 1e-8  # the active-set polish refines the answer; PIQP need not be tighter
@@ -47,11 +49,13 @@ class SolveResult:
     cost: float = float("nan")  # ½ Σ E² at the solution
     cond: float = float("nan")
     iterations: int = 0
+    extra: np.ndarray | None = None  # weights of the extra free columns (IdentQP n_extra)
 
 
-def constraint_matrix(g: Grids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(G, x_l) for the unscaled variables: G w ≥ h (S⁻¹ partial sums), w ≥ x_l (plays, creep)."""
-    n = g.n_params
+def constraint_matrix(g: Grids, n_extra: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(G, x_l, x_u) for the unscaled variables: G w ≥ h (S⁻¹ partial sums), x_l ≤ w ≤ x_u (plays,
+    creep ≥ 0); ``n_extra`` free columns appended after the mPI weights."""
+    n = g.n_params + n_extra
     b = g.blocks()
     rows = []
     i0 = g.i0
@@ -101,12 +105,15 @@ def params_from_weights(g: Grids, w: np.ndarray, *, delay: int = 0) -> AxisParam
 class IdentQP:
     """Warm-started PIQP for one grid (one axis)."""
 
-    def __init__(self, g: Grids, settings: QPSettings | None = None, eps_scale: float = 1.0):
+    def __init__(self, g: Grids, settings: QPSettings | None = None, eps_scale: float | None = None, *,
+                 n_extra: int = 0):
+        # ``eps_scale`` given explicitly is the pre-``Grids.eps_scale`` way (kept until every caller moved)
         self.g = g
         self.settings = settings or QPSettings()
-        G, x_l, x_u = constraint_matrix(g)
+        self.n_extra = int(n_extra)
+        G, x_l, x_u = constraint_matrix(g, self.n_extra)
         self._G = G
-        self._h = np.full(G.shape[0], self.settings.eps_sup * eps_scale)
+        self._h = np.full(G.shape[0], self.settings.eps_sup * (g.eps_scale if eps_scale is None else eps_scale))
         self._x_l = x_l
         self._x_u = x_u
         self._solver: piqp.DenseSolver | None = None
@@ -165,21 +172,30 @@ class IdentQP:
         return xp if cost(xp) <= cost(x) + 1e-12 * (1 + abs(cost(x))) else x
 
     def solve(self, db: Database, *, delay: int = 0, validate: bool = True,
-              prior: np.ndarray | None = None) -> SolveResult:
+              prior: np.ndarray | None = None, ridge: float | np.ndarray | None = None) -> SolveResult:
         """Solve over one (summed) database. ``prior``: weights the ridge pulls towards (default 0), so
-        directions the data do not excite keep their earlier values instead of collapsing."""
+        directions the data do not excite keep their earlier values instead of collapsing. ``ridge``:
+        per-column relative ridge (default ``settings.ridge``): ½ r_j A_jj (w_j − prior_j)², i.e. a
+        fraction of that column's own data energy, so it means the same for every unit and record."""
         t0 = time.perf_counter()
         A, bvec = db.A, db.b
+        if A.shape[0] != self._G.shape[1]:
+            raise ValueError(f"database has {A.shape[0]} columns, this QP {self._G.shape[1]} "
+                             f"({self.g.n_params} mPI + {self.n_extra} extra)")
         if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
             return SolveResult(False, "non-finite database (bad samples)", None, None, time.perf_counter() - t0)
         diag = np.diag(A).copy()
         diag[diag <= 0] = 1.0
         d = 1.0 / np.sqrt(diag)
         P = A * d[:, None] * d[None, :]
-        P[np.diag_indices_from(P)] += self.settings.ridge
+        rr = np.broadcast_to(np.asarray(self.settings.ridge if ridge is None else ridge, dtype=float), d.shape)
+        P[np.diag_indices_from(P)] += rr
         c = bvec * d
         if prior is not None:
-            c = c - self.settings.ridge * (np.asarray(prior, dtype=float) / d)
+            pr = np.asarray(prior, dtype=float)
+            if pr.size < d.size:  # a prior for the mPI weights only: the extra columns pull towards 0
+                pr = np.concatenate((pr, np.zeros(d.size - pr.size)))
+            c = c - rr * (pr / d)
         cond = float(np.linalg.cond(P))
         if not np.isfinite(cond) or cond > self.settings.max_cond:
             return SolveResult(False, f"ill-conditioned (cond {cond:.3g} > {self.settings.max_cond:.3g})",
@@ -200,12 +216,16 @@ class IdentQP:
         if not np.isfinite(w).all():
             return SolveResult(False, "non-finite solution", None, None, time.perf_counter() - t0, cond=cond)
         cost = float(0.5 * w @ A @ w + bvec @ w + 0.5 * db.c)
+        n0 = self.g.n_params
+        extra = w[n0:].copy() if self.n_extra else None
+        w = w[:n0] if self.n_extra else w
         params = None
         try:
             params = params_from_weights(self.g, w, delay=delay)
             if validate:
                 params.validate()
         except ModelError as exc:
-            return SolveResult(False, f"invalid weights: {exc}", w, None, time.perf_counter() - t0, cost, cond)
+            return SolveResult(False, f"invalid weights: {exc}", w, None, time.perf_counter() - t0, cost, cond,
+                               extra=extra)
         return SolveResult(True, "ok", w, params, time.perf_counter() - t0, cost, cond,
-                           int(getattr(res.info, "iter", 0)))
+                           int(getattr(res.info, "iter", 0)), extra)

@@ -34,6 +34,24 @@ def _creep_next(g: Grids, x_last: float, z: np.ndarray) -> np.ndarray:
     return z + -np.expm1(-g.lam[None, :] * g.ts) * d
 
 
+def assemble(zh: np.ndarray, zk: np.ndarray, y: np.ndarray, g: Grids, extra: np.ndarray | None = None) -> np.ndarray:
+    """Φ from operator states: plays zh (N, n_h), creep zk (N, n_c), outputs y (N,) [µm, uncentred], and
+    optional extra free columns (N, m) after the mPI block (``IdentQP(n_extra=m)``). The one place the
+    regressor's column layout is written (``Grids.blocks``)."""
+    n = zh.shape[0]
+    m = 0 if extra is None else np.atleast_2d(np.asarray(extra, dtype=float).T).T.shape[1]
+    phi = np.empty((n, g.n_params + m))
+    b = g.blocks()
+    phi[:, b["play"]] = zh[:, 1:]
+    phi[:, b["sup"]] = -superposition_elements(np.asarray(y, dtype=float) - g.y0, g.r_s_inv)
+    if g.n_c:
+        phi[:, b["creep"]] = zk.reshape(n, -1)
+    phi[:, b["offset"]] = 1.0
+    if m:
+        phi[:, g.n_params :] = np.asarray(extra, dtype=float).reshape(n, m)
+    return phi
+
+
 def regressor(
     x: np.ndarray, y: np.ndarray, g: Grids, state: RegressorState | None = None
 ) -> tuple[np.ndarray, RegressorState]:
@@ -42,16 +60,11 @@ def regressor(
     y = np.asarray(y, dtype=float)
     st = state or RegressorState.zeros(g)
     n = x.size
-    phi = np.empty((n, g.n_params))
-    b = g.blocks()
     zh = play_bank(x, g.r_h, st.z_h)
-    phi[:, b["play"]] = zh[:, 1:]
-    phi[:, b["sup"]] = -superposition_elements(y - g.y0, g.r_s_inv)
     if g.n_c:
         zk = creep_bank(x, g.r_k, g.lam, g.ts, st.z_k)
-        phi[:, b["creep"]] = zk.reshape(n, -1)
         z_k_next = _creep_next(g, x[-1], zk[-1]) if n else st.z_k
     else:
+        zk = np.zeros((n, 0))
         z_k_next = st.z_k
-    phi[:, b["offset"]] = 1.0
-    return phi, RegressorState(zh[-1].copy() if n else st.z_h, z_k_next)
+    return assemble(zh, zk, y, g), RegressorState(zh[-1].copy() if n else st.z_h, z_k_next)
