@@ -50,6 +50,29 @@ def test_held_out_nrmse_on_measured_actuator(fit_json):
     assert ax["delay_samples"] >= 1
 
 
+@pytest.fixture(scope="module")
+def fit_whole_json(real_csv):
+    """Trained on everything before 7 s with no other option, as a user would hand the record over:
+    3.26 s of rest from an unknown history, then the sine starting with a step to −87 V."""
+    proc = subprocess.run([sys.executable, "-m", "pzctl", "fit", str(real_csv), "--train-until", "7", "--json", "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def test_held_out_nrmse_trained_on_the_whole_record_before_7s(fit_whole_json):
+    ax = fit_whole_json["axes"]["x"]
+    assert ax["nrmse_holdout"] <= 0.005, ax
+    seg = ax["segments"]
+    # the burn-in ends once the input has reached both ends of its range (+150 V at ≈3.5 s, −150 V at ≈4.0 s)
+    assert seg["burn_in_detected"] and 3.9 <= seg["burn_in_s"] <= 4.3, seg
+    assert 3.0 <= seg["rest_s"] <= 3.5, seg
+    # the expected error the CV reports is the hold-out's to within its spread (the record is stationary)
+    gap = abs(ax["expected_nrmse"] - ax["nrmse_holdout"])
+    assert gap <= max(3 * ax["expected_nrmse_se"], 0.1 * ax["nrmse_holdout"])
+    assert ax["expected_nrmse_se"] > 0
+
+
 def test_prediction_and_parameters_written(fit_json, real_csv):
     res, out = fit_json
     lines = (out / "pred.csv").read_text().splitlines()

@@ -192,7 +192,7 @@ def test_grid_rule_from_stroke_equals_the_configured_stroke_grid():
                           creep_r_frac=(0.0, 1 / 3), creep_taus=(0.01, 0.1, 1.0, 10.0))
     ref = grids_from_stroke(5.0, -100.0, 100.0, TS, x0=5.0)
     assert g.same_as(ref)
-    assert g.eps_scale == pytest.approx(5.0 / 100.0 * 4 / 3)  # R / largest |S⁻¹ threshold| (3/4 of the stroke)
+    assert g.eps_scale == pytest.approx(5.0 / 100.0)  # input half range / output half range
 
 
 def test_grid_rule_from_data_half_span_not_largest_excursion_and_creep_bounds():

@@ -6,24 +6,28 @@ import json
 import sys
 
 from pzctl.data import read_csv, write_csv
-from pzctl.fit import fit_record, predict_holdout
+from pzctl.ident.offline import fit_record, predict_holdout
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "fit", help="identify the model offline from a recording",
         description="Identify per-axis mPI models from a CSV recording (header t,u_<axis>...,y_<axis>...). "
-        "Delay and model size are chosen by validation inside the training part; the hold-out "
-        "(the rest after --train-until, or --holdout FILE) is only used for the reported figures.",
+        "Delay and model size are chosen by blocked cross-validation inside the training part (the simplest "
+        "model within one standard error of the best); the burn-in (until the input has reached both ends "
+        "of its range) only drives the operator states. The hold-out (the rest after --train-until, or "
+        "--holdout FILE) is only used for the reported figures.",
     )
     p.add_argument("data", help="CSV recording: t,u_<axis>...,y_<axis>...")
     p.add_argument("--train-from", type=float, default=None, metavar="T0",
-                   help="start of the training part [s]; earlier samples only drive the operator states")
+                   help="start of the training part [s]; earlier samples only drive the operator states "
+                   "(default: detected burn-in)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--train-until", type=float, default=None, metavar="T",
                    help="end of the training part [s]; the rest is the hold-out")
     g.add_argument("--holdout", default=None, metavar="OTHER.csv", help="another recording to predict")
     p.add_argument("--max-delay", type=int, default=50, help="largest I/O delay searched [samples]")
+    p.add_argument("--folds", type=int, default=5, help="cross-validation blocks in the training part")
     p.add_argument("--predict", default=None, metavar="OUT.csv", help="write the hold-out prediction t,y_<axis>")
     p.add_argument("--save", default=None, metavar="PARAMS.yaml", help="write the parameter set (daemon format)")
     p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
@@ -43,7 +47,7 @@ def run(args) -> int:
             print(f"  {msg}", file=sys.stderr)
 
     model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
-                             max_delay=args.max_delay, progress=progress)
+                             max_delay=args.max_delay, folds=args.folds, progress=progress)
     if args.save:
         model.to_yaml(args.save)
     if args.predict and (hold is not None or args.train_until is not None):
@@ -56,10 +60,16 @@ def run(args) -> int:
                 "model": f.structure.kind,
                 "structure": f.structure.label(),
                 "nrmse_train": f.nrmse_train,
+                # the expected error on data like the training part's, and its spread over the CV blocks
+                "expected_nrmse": f.cv.mean,
+                "expected_nrmse_se": f.cv.se,
+                "cv": f.cv.to_dict(),
+                "segments": f.segments,
                 "nrmse_holdout": f.nrmse_holdout,
                 "rmse_holdout_um": f.rmse_holdout_um,
                 "delay_samples": f.structure.delay,
                 "kinds": f.per_kind,
+                "candidates": f.candidates,
             }
             for a, f in fits.items()
         }
@@ -67,12 +77,21 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"{'axis':4s} {'model':10s} {'structure':44s} {'NRMSE train':>11s} {'NRMSE hold-out':>14s}")
+        print(f"{'axis':4s} {'model':10s} {'structure':44s} {'CV NRMSE':>17s} {'train':>8s} {'hold-out':>9s}")
         for a, f in fits.items():
-            for k, e in f.per_kind.items():
-                mark = "*" if k == f.structure.kind else " "
+            chosen = f.structure.label()
+            rows = dict(f.per_kind)
+            if chosen not in {e["structure"] for e in rows.values()}:
+                rows["chosen"] = {"structure": chosen, "cv": f.cv.to_dict(), "nrmse_train": f.nrmse_train,
+                                  "nrmse_holdout": f.nrmse_holdout}
+            for k, e in rows.items():
+                mark = "*" if e["structure"] == chosen else " "
                 ho = e.get("nrmse_holdout")
-                print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {e['nrmse_train']:11.5f} "
-                      f"{ho if ho is None else format(ho, '14.5f')}")
-        print("* chosen by validation inside the training part")
+                cv = f"{e['cv']['nrmse_mean']:.5f} ± {e['cv']['nrmse_se']:.5f}"
+                print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {cv:>17s} {e['nrmse_train']:8.5f} "
+                      f"{'-' if ho is None else format(ho, '9.5f')}")
+            seg = f.segments
+            print(f"     burn-in {seg['burn_in_s']:.3f} s{' (detected)' if seg['burn_in_detected'] else ''}, "
+                  f"rest {seg['rest_s']:.3f} s{'; ' + seg['note'] if seg['note'] else ''}")
+        print("* chosen by blocked cross-validation inside the training part (one-standard-error rule)")
     return 0

@@ -42,6 +42,7 @@ class Grids:
     x0: float = 0.0
     y0: float = 0.0
     x_half: float = 0.0  # the input half range R the plays were spread over [V] (0: derive from r_h)
+    y_half: float = 0.0  # the output half range: max(|y_min|, y_max) of the stroke [µm] (0: from r_s_inv)
 
     def __post_init__(self) -> None:
         for name in ("r_h", "r_s_inv", "r_k", "lam"):
@@ -91,8 +92,10 @@ class Grids:
 
     @property
     def eps_scale(self) -> float:
-        """The unit of the S⁻¹ slope floor [V/µm]: input half range / largest |S⁻¹ threshold|."""
-        return self.half_range / max(float(np.abs(self.r_s_inv).max()), 1e-12)
+        """The unit of the S⁻¹ slope floor [V/µm]: input half range / output half range (for grids built
+        without the stroke: the largest |S⁻¹ threshold| stands in for the output half range)."""
+        y = self.y_half if self.y_half > 0 else float(np.abs(self.r_s_inv).max())
+        return self.half_range / max(y, 1e-12)
 
     @classmethod
     def rule(
@@ -198,4 +201,4 @@ def grids_from_stroke(
     lam = 1.0 / np.asarray(creep_taus, dtype=float) if len(r_k) else np.zeros(0)
     if len(r_k) == 0:
         lam = np.zeros(0)
-    return Grids(r_h, r_s, r_k, lam, ts, x0, y0, float(x_half_range))
+    return Grids(r_h, r_s, r_k, lam, ts, x0, y0, float(x_half_range), float(max(-y_min, y_max)))

@@ -1,0 +1,415 @@
+"""Offline identification of a recording, with model selection that predicts generalisation.
+
+The same pipeline as online identification (:mod:`pzctl.ident.online`): one regressor
+(:func:`~pzctl.ident.regressor.regressor`), one grid rule (:meth:`~pzctl.ident.grids.Grids.from_data`),
+one QP with one constraint scaling (:class:`~pzctl.ident.qp.IdentQP`). What is offline-only:
+
+1. **The record's segments.** The actuator's history before the record is unknown, so are its play
+   states at t = 0. Every play is *wiped out* (its state no longer depends on the initial one) once the
+   input has visited both ends of its range: the samples until then are *burn-in* — they drive the
+   operator states but do not enter the QP nor the validation. *Rest* segments (the input still for
+   ≥ 0.1 s) carry the offset and creep, not hysteresis: after the burn-in they enter the QP with their
+   total weight capped at ``REST_WEIGHT`` of the moving samples, so a long pause cannot pull the loop
+   towards one point. ``train_from`` given: no burn-in detection, the user's start is used.
+2. **Blocked cross-validation.** The usable part is cut into ``folds`` contiguous blocks in time; each
+   candidate is fitted on all blocks but one and simulated free-running (output error, states driven
+   by the input from sample 0) over the left-out block; a fold's error is its RMS error over the
+   standard deviation of the whole training output (the pooled normalisation: a quiet block does not
+   blow up). The expected error is the mean over folds, its spread the standard error.
+3. **The simplest model within the validation noise** (one-standard-error rule): among all candidates,
+   the fewest free weights whose CV mean is within one standard error of the best.
+4. **The superposition operator regularised toward identity**: its non-central S⁻¹ weights carry a
+   relative ridge ``SUP_RIDGE`` toward 0 (a linear S), and its thresholds lie inside the output range
+   the training data reached (the grid rule), beyond which S continues with its outermost slope.
+
+The chosen structure is refitted on all usable samples and evaluated on the hold-out (the rest of the
+record after ``train_until``, or another recording) — which never takes part in any choice.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pzctl.data import Record
+from pzctl.errors import DataError
+from pzctl.ident.database import Database
+from pzctl.ident.grids import Grids
+from pzctl.ident.qp import IdentQP, QPSettings
+from pzctl.ident.regressor import regressor
+from pzctl.mpi.model import forward_axis
+from pzctl.mpi.params import AxisParams, ModelSet
+
+KINDS = ("linear", "pi", "mpi", "mpi+creep")
+
+#: offline QP: the S⁻¹ partial slopes ≥ 0.2 × (input/output range), i.e. the forward S no steeper than
+#: ≈ 5× the average gain (one badly excited threshold cannot make an almost vertical output curve)
+OFFLINE_QP = QPSettings(eps_sup=0.2, ridge=1e-9)
+#: relative ridge on the non-central S⁻¹ weights (toward a linear S): a fraction of each column's energy
+SUP_RIDGE = 1e-2
+#: rest samples together weigh at most this fraction of the moving samples in the QP
+REST_WEIGHT = 0.1
+#: creep lags offline: thresholds 0 only (an exact linear filter), τ log-spaced (the grid rule drops
+#: τ < 2 T_s and τ > duration/3)
+CREEP_TAUS = (0.01, 0.1, 1.0, 10.0)
+
+SIZES: dict[str, list[tuple[int, int]]] = {
+    "linear": [(1, 0)],
+    "pi": [(4, 0), (6, 0), (8, 0), (12, 0), (16, 0)],
+    "mpi": [(n, s) for n in (4, 8, 12, 16) for s in (1, 2, 3)],
+    "mpi+creep": [(n, s) for n in (8, 12, 16) for s in (1, 2, 3)],
+}
+
+Progress = Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class Structure:
+    kind: str
+    n_play: int
+    n_sup: int  # per side
+    delay: int
+
+    def label(self) -> str:
+        return f"{self.kind}(plays={self.n_play}, sup=±{self.n_sup}, delay={self.delay})"
+
+    def with_delay(self, d: int) -> Structure:
+        return Structure(self.kind, self.n_play, self.n_sup, d)
+
+    def grids(self, u: np.ndarray, y: np.ndarray, ts: float, duration: float) -> Grids:
+        """The grid rule over the range the training data reached."""
+        mpi = self.kind in ("mpi", "mpi+creep")
+        return Grids.from_data(
+            u, y, ts, duration=duration, n_play=1 if self.kind == "linear" else self.n_play,
+            n_sup=self.n_sup if mpi else 0, creep_taus=CREEP_TAUS if self.kind == "mpi+creep" else (),
+        )
+
+    def n_free(self, g: Grids) -> int:
+        """Free weights (the complexity the one-standard-error rule minimises)."""
+        return g.n_params
+
+
+@dataclass(frozen=True)
+class CVScore:
+    mean: float
+    se: float
+    folds: tuple[float, ...]
+
+    def to_dict(self) -> dict:
+        return {"nrmse_mean": self.mean, "nrmse_se": self.se, "folds": list(self.folds)}
+
+
+@dataclass
+class Segments:
+    """How one axis's training part [lo, hi) is used."""
+
+    lo: int
+    hi: int
+    b0: int  # first usable sample (after the burn-in)
+    rest: np.ndarray  # (N,) bool: input at rest
+    weights: np.ndarray  # (N,) QP row weights (0 outside [b0, hi))
+    folds: list[slice]
+    burn_in_detected: bool
+    note: str = ""
+
+    def to_dict(self, ts: float) -> dict:
+        sl = slice(self.lo, self.hi)
+        return {"burn_in_s": (self.b0 - self.lo) * ts, "burn_in_detected": self.burn_in_detected,
+                "rest_s": float(self.rest[sl].sum() * ts), "folds": len(self.folds), "note": self.note}
+
+
+@dataclass
+class AxisFit:
+    axis: str
+    structure: Structure
+    params: AxisParams
+    cv: CVScore
+    nrmse_train: float
+    nrmse_holdout: float | None
+    rmse_holdout_um: float | None
+    segments: dict = field(default_factory=dict)
+    per_kind: dict[str, dict] = field(default_factory=dict)
+    candidates: list[dict] = field(default_factory=list)
+
+
+def nrmse_centred(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """‖y − ŷ‖ / ‖y − ȳ‖ (to be replaced by pzctl.metrics.nrmse_centred once that is on main)."""
+    yc = y - y.mean()
+    return float(np.linalg.norm(y - y_hat) / max(float(np.linalg.norm(yc)), 1e-300))
+
+
+# ---- the record's segments -------------------------------------------------------------------------------
+
+
+def rest_mask(u: np.ndarray, ts: float, full_range: float, *, window_s: float = 0.02,
+              min_len_s: float = 0.1, rel_tol: float = 2e-3) -> np.ndarray:
+    """Samples where the input stays within ``rel_tol`` of its full range for ≥ ``min_len_s``."""
+    n = u.size
+    m = max(2, round(window_s / ts))
+    if n < 2 * m + 1:
+        return np.zeros(n, dtype=bool)
+    w = np.lib.stride_tricks.sliding_window_view(u, 2 * m + 1)
+    still = np.zeros(n, dtype=bool)
+    still[m : n - m] = np.ptp(w, axis=1) <= rel_tol * full_range
+    # keep runs of at least min_len_s
+    out = np.zeros(n, dtype=bool)
+    d = np.diff(np.concatenate(([0], still.view(np.int8), [0])))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    min_len = max(3, round(min_len_s / ts))
+    for s, e in zip(starts, ends, strict=True):
+        if e - s >= min_len:
+            out[max(0, s - m) : min(n, e + m)] = True
+    return out
+
+
+def burn_in_end(u: np.ndarray, lo: int, hi: int, tol: float = 0.02) -> int | None:
+    """First sample after the input has reached both ends of its range in [lo, hi) (within ``tol`` of
+    the range): from there on every play's state is independent of the unknown initial one. None if
+    never."""
+    seg = u[lo:hi]
+    a, b = float(seg.min()), float(seg.max())
+    t = tol * (b - a)
+    i_lo = np.flatnonzero(seg <= a + t)
+    i_hi = np.flatnonzero(seg >= b - t)
+    if not i_lo.size or not i_hi.size:
+        return None
+    return lo + max(int(i_lo[0]), int(i_hi[0])) + 1
+
+
+def segments(u: np.ndarray, ts: float, lo: int, hi: int, *, detect_burn_in: bool, n_folds: int) -> Segments:
+    full = float(np.ptp(u[lo:hi]))
+    rest = rest_mask(u, ts, full)
+    b0, detected, note = lo, False, ""
+    if detect_burn_in:
+        b = burn_in_end(u, lo, hi)
+        if b is not None and (hi - b) >= 0.4 * (hi - lo):
+            b0, detected = b, True
+        else:
+            note = ("the input reaches both ends of its range only late in the training part: "
+                    "the operator states are taken as virgin at the grid centre (no burn-in)")
+    wts = np.zeros(u.size)
+    wts[b0:hi] = 1.0
+    r = rest & (wts > 0)
+    n_rest, n_move = int(r.sum()), int(((~rest) & (wts > 0)).sum())
+    if n_rest and n_rest > REST_WEIGHT * n_move:
+        wts[r] = REST_WEIGHT * n_move / n_rest
+    n = hi - b0
+    k = max(2, min(n_folds, n // 200))
+    edges = [b0 + (n * i) // k for i in range(k + 1)]
+    folds = [slice(edges[i], edges[i + 1]) for i in range(k)]
+    return Segments(lo, hi, b0, rest, wts, folds, detected, note)
+
+
+# ---- one structure: design, fits, cross-validation --------------------------------------------------------
+
+
+class Design:
+    """The regressor of one structure (grid, delay) over a whole axis record, cut into the fold blocks'
+    databases; fits of any union of blocks are sums of those (one regressor per structure)."""
+
+    def __init__(self, u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, s: Structure):
+        self.s = s
+        span = slice(seg.lo, seg.hi)
+        self.g = s.grids(u[span], y[span], ts, (seg.hi - seg.lo) * ts)
+        x = u - self.g.x0
+        xd = np.concatenate((np.full(s.delay, x[0]), x[: x.size - s.delay])) if s.delay else x
+        phi, _ = regressor(xd[: seg.hi], y[: seg.hi], self.g)
+        sw = np.sqrt(seg.weights[: seg.hi])
+        phi *= sw[:, None]
+        xw = xd[: seg.hi] * sw
+        self.blocks = [Database.from_regressor(phi[f], xw[f]) for f in seg.folds]
+        self.qp = IdentQP(self.g, OFFLINE_QP)
+        ridge = np.full(self.g.n_params, OFFLINE_QP.ridge)
+        b = self.g.blocks()
+        sup = np.arange(b["sup"].start, b["sup"].stop)
+        ridge[sup[sup != b["sup"].start + self.g.i0]] = SUP_RIDGE
+        self.ridge = ridge
+
+    def fit(self, leave_out: int | None = None) -> AxisParams | None:
+        dbs = [d for i, d in enumerate(self.blocks) if i != leave_out]
+        tot = dbs[0]
+        for d in dbs[1:]:
+            tot = tot + d
+        res = self.qp.solve(tot, delay=self.s.delay, ridge=self.ridge)
+        return res.params if res.ok else None
+
+
+def simulate(p: AxisParams, u: np.ndarray) -> np.ndarray:
+    """Free-running output for inputs u from virgin states at the grid centre."""
+    return forward_axis(p, u)[0]
+
+
+def cross_validate(u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, s: Structure) -> tuple[CVScore, Design]:
+    d = Design(u, y, ts, seg, s)
+    sd = float(np.std(y[seg.b0 : seg.hi])) or 1.0
+    errs = []
+    for i, f in enumerate(seg.folds):
+        p = d.fit(leave_out=i)
+        if p is None:
+            errs.append(math.inf)
+            continue
+        y_hat = simulate(p, u[: f.stop])[f]
+        e = y[f] - y_hat
+        errs.append(float(np.sqrt(np.mean(e * e))) / sd if np.isfinite(e).all() else math.inf)
+    a = np.array(errs)
+    if not np.isfinite(a).all():
+        return CVScore(math.inf, math.inf, tuple(errs)), d
+    return CVScore(float(a.mean()), float(a.std(ddof=1) / math.sqrt(a.size)), tuple(errs)), d
+
+
+def select_structure(
+    u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, *, max_delay: int = 50,
+    kinds: Sequence[str] = KINDS, progress: Progress = None,
+) -> tuple[Structure, dict[Structure, tuple[CVScore, Design]]]:
+    """Delay by CV with a PI(8), then every candidate size at that delay, the one-standard-error rule,
+    then the delay once more around the chosen structure. Returns (chosen, all scored candidates)."""
+    scored: dict[Structure, tuple[CVScore, Design]] = {}
+
+    def score(s: Structure) -> CVScore:
+        if s not in scored:
+            scored[s] = cross_validate(u, y, ts, seg, s)
+            if progress:
+                sc = scored[s][0]
+                progress(f"{s.label()}: CV NRMSE {sc.mean:.5f} ± {sc.se:.5f}")
+        return scored[s][0]
+
+    def best_delay(base: Structure, lo: int, hi: int, step: int) -> int:
+        ds = {d: score(base.with_delay(d)).mean for d in range(lo, hi + 1, step)}
+        return min(ds, key=ds.get)
+
+    base = Structure("pi", 8, 0, 0)
+    step = max(1, max_delay // 10)
+    d0 = best_delay(base, 0, max_delay, step)
+    delay = best_delay(base, max(0, d0 - step + 1), min(max_delay, d0 + step - 1), 1)
+    cands = [Structure(k, n, sz, delay) for k in kinds for n, sz in SIZES[k]]
+    for s in cands:
+        score(s)
+    chosen = one_se_choice({s: scored[s] for s in cands})
+    # the delay once more with the chosen structure (hysteresis phase and latency trade a little)
+    d1 = best_delay(chosen, max(0, delay - 2), min(max_delay, delay + 2), 1)
+    if d1 != delay:
+        chosen = chosen.with_delay(d1)
+    return chosen, scored
+
+
+def one_se_choice(scored: dict[Structure, tuple[CVScore, Design]]) -> Structure:
+    """The fewest free weights among candidates whose CV mean is within one SE of the best's."""
+    ok = {s: v for s, v in scored.items() if math.isfinite(v[0].mean)}
+    if not ok:
+        raise DataError("identification failed for every candidate structure")
+    best = min(ok, key=lambda s: ok[s][0].mean)
+    limit = ok[best][0].mean + ok[best][0].se
+    within = [s for s in ok if ok[s][0].mean <= limit]
+    return min(within, key=lambda s: (s.n_free(ok[s][1].g), ok[s][0].mean))
+
+
+# ---- a record ------------------------------------------------------------------------------------------------
+
+
+def fit_record(
+    rec: Record,
+    *,
+    train_from: float | None = None,
+    train_until: float | None = None,
+    holdout: Record | None = None,
+    max_delay: int = 50,
+    folds: int = 5,
+    progress: Progress = None,
+) -> tuple[ModelSet, dict[str, AxisFit]]:
+    """Identify every axis of ``rec``; evaluate on the rest of the record or on ``holdout``."""
+    ts = rec.ts
+    n = rec.n
+    lo = 0 if train_from is None else int(np.searchsorted(rec.t, train_from))
+    hi = n if train_until is None else int(np.searchsorted(rec.t, train_until))
+    if hi - lo < 200:
+        raise DataError(f"training part has {hi - lo} samples (need >= 200): check --train-from/--train-until",
+                        rec.source)
+    if holdout is None and train_until is not None and n - hi < 50:
+        raise DataError("nothing left after --train-until to hold out", rec.source)
+    if holdout is not None and abs(holdout.ts - ts) > 1e-3 * ts:
+        raise DataError(f"hold-out sample time {holdout.ts:g} s differs from training {ts:g} s", holdout.source)
+    if folds < 2:
+        raise DataError(f"--folds {folds}: need at least 2 blocks for cross-validation", rec.source)
+    if max_delay < 0:
+        raise DataError(f"--max-delay {max_delay}: need >= 0 samples", rec.source)
+    fits: dict[str, AxisFit] = {}
+    params = []
+    for a in rec.axes:
+        u, y = rec.u[a], rec.y[a]
+        seg = segments(u, ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds)
+        if progress:
+            progress(f"axis {a}: training t=[{rec.t[lo]:.3f}, {rec.t[hi - 1]:.3f}] s, burn-in until "
+                     f"{rec.t[seg.b0]:.3f} s, {len(seg.folds)} CV blocks")
+        try:
+            chosen, scored = select_structure(u, y, ts, seg, max_delay=max_delay, progress=progress)
+        except DataError as exc:
+            raise DataError(f"axis {a}: {exc.args[0] if exc.args else exc}", rec.source) from None
+        per_kind: dict[str, dict] = {}
+        candidates = []
+        final: dict[Structure, AxisParams | None] = {}
+        for k in KINDS:
+            ks = [s for s in scored if s.kind == k and s.delay == chosen.delay]
+            ks = ks or [s for s in scored if s.kind == k]
+            if not ks:
+                continue
+            sk = min(ks, key=lambda s: scored[s][0].mean)
+            p = _refit(sk, scored, final)
+            if p is None:
+                continue
+            per_kind[k] = _entry(sk, scored[sk][0], p, rec, a, seg, hi, holdout)
+        for s, (sc, _) in scored.items():
+            candidates.append({"structure": s.label(), **sc.to_dict()})
+        p = _refit(chosen, scored, final)
+        if p is None:
+            raise DataError(f"axis {a}: the chosen structure {chosen.label()} failed on the whole training part",
+                            rec.source)
+        e = _entry(chosen, scored[chosen][0], p, rec, a, seg, hi, holdout)
+        fits[a] = AxisFit(a, chosen, p, scored[chosen][0], e["nrmse_train"], e.get("nrmse_holdout"),
+                          e.get("rmse_holdout_um"), seg.to_dict(ts), per_kind, candidates)
+        params.append(p)
+    model = ModelSet(rec.axes, tuple(params), 1, {"source": rec.source, "kind": "fit"})
+    return model, fits
+
+
+def _refit(s: Structure, scored: dict, final: dict) -> AxisParams | None:
+    """The structure fitted on every usable sample (once per structure)."""
+    if s not in final:
+        final[s] = scored[s][1].fit()
+    return final[s]
+
+
+def _entry(s: Structure, sc: CVScore, p: AxisParams, rec: Record, a: str, seg: Segments, hi: int,
+           holdout: Record | None) -> dict:
+    u, y = rec.u[a], rec.y[a]
+    y_hat = simulate(p, u[:hi])
+    out = {"structure": s.label(), "cv": sc.to_dict(),
+           "nrmse_train": nrmse_centred(y[seg.b0 : hi], y_hat[seg.b0 : hi])}
+    ho = _holdout_eval(p, rec, a, hi, holdout)
+    if ho is not None:
+        out["nrmse_holdout"], out["rmse_holdout_um"] = ho
+    return out
+
+
+def _holdout_eval(p: AxisParams, rec: Record, a: str, hi: int, holdout: Record | None):
+    if holdout is not None:
+        if a not in holdout.u:
+            return None
+        y_hat = simulate(p, holdout.u[a])
+        y = holdout.y[a]
+    else:
+        if hi >= rec.n:
+            return None
+        y_hat = simulate(p, rec.u[a])[hi:]
+        y = rec.y[a][hi:]
+    return nrmse_centred(y, y_hat), float(np.sqrt(np.mean((y - y_hat) ** 2)))
+
+
+def predict_holdout(model: ModelSet, rec: Record, hi_t: float | None, holdout: Record | None):
+    """(t, {axis: ŷ}) over the hold-out."""
+    if holdout is not None:
+        return holdout.t, {a: simulate(model[a], holdout.u[a]) for a in model.axes if a in holdout.u}
+    hi = int(np.searchsorted(rec.t, hi_t))
+    return rec.t[hi:], {a: simulate(model[a], rec.u[a])[hi:] for a in model.axes}
