@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pzctl.sim import effects as fx
 from pzctl.sim.hysteresis import PreisachBank, TwinBank
 from pzctl.sim.linear import LinearPart
 from pzctl.sim.stage_config import StageConfig, load_config
@@ -133,10 +134,9 @@ class Stage:
         hi = np.array([a.v_out_max for a in amp])
         slew = np.array([a.slew_v_per_s for a in amp])
         if eff.saturation.enabled:
-            m = mask(eff.saturation.axes)
-            lo = np.where(m, np.maximum(lo, eff.saturation.v_out_min), lo)
-            hi = np.where(m, np.minimum(hi, eff.saturation.v_out_max), hi)
-            slew = np.where(m, np.minimum(slew, eff.saturation.slew_v_per_s), slew)
+            sat = eff.saturation
+            lo, hi, slew = fx.narrowed_rails(lo, hi, slew, mask(sat.axes), sat.v_out_min, sat.v_out_max,
+                                             sat.slew_v_per_s)
             if (hi <= lo).any():
                 raise ConfigError("effects.saturation", eff.saturation.to_dict(), "rails overlapping the amplifier's")
         self._rail_lo, self._rail_hi = lo, hi
@@ -157,8 +157,7 @@ class Stage:
         self._rate_on = eff.rate_dependence.enabled
         if self._rate_on:
             rd = eff.rate_dependence
-            self._rate_a = math.exp(-self.ts / rd.tau_s)
-            self._rate_b = -math.expm1(-self.ts / rd.tau_s)
+            self._rate_a, self._rate_b = fx.rate_coefficients(self.ts, rd.tau_s)
             self._rate_k = np.where(mask(rd.axes), rd.threshold_v / rd.rate_ref_v_per_s, 0.0)
 
         # hysteresis
@@ -218,7 +217,8 @@ class Stage:
         sn = eff.sensor_nonlinearity
         if sn.enabled:
             m = mask(sn.axes)
-            self._sn = (np.where(m, sn.quadratic / sn.range_um, 0.0), np.where(m, sn.cubic / sn.range_um**2, 0.0))
+            q2, q3 = fx.sensor_coefficients(sn.quadratic, sn.cubic, sn.range_um)
+            self._sn = (np.where(m, q2, 0.0), np.where(m, q3, 0.0))
         else:
             self._sn = None
         pdist = eff.periodic_disturbance
@@ -299,11 +299,7 @@ class Stage:
         if self._all_rich:
             r = self._bank.R
             if self._rate_on:
-                t = np.subtract(x, self._xprev, out=self._tmp)
-                np.abs(t, out=t)
-                t *= self._rate_b / self.ts
-                self._rho *= self._rate_a
-                self._rho += t
+                fx.rate_rho_step(self._rho, x, self._xprev, self._rate_a, self._rate_b / self.ts, self._tmp)
                 self._xprev[:] = x
                 sc = np.multiply(self._rho, self._rate_k, out=self._scale)
                 r = np.add(r, sc[:, None], out=self._rsc)
@@ -332,8 +328,7 @@ class Stage:
         if ri.size:
             scale = None
             if self._rate_on:
-                dx = np.abs(x - self._xprev) * (self._rate_b / self.ts)
-                self._rho = self._rate_a * self._rho + dx
+                fx.rate_rho_step(self._rho, x, self._xprev, self._rate_a, self._rate_b / self.ts, self._tmp)
                 self._xprev[:] = x
                 scale = self._rho[ri] * self._rate_k[ri]
             self._bank.step(x[ri], scale, self._hr[: ri.size])
@@ -346,14 +341,14 @@ class Stage:
 
     def _output_step(self, y: np.ndarray, k: int) -> None:
         for i, j, c in self._nlc:
-            y[i] += c * self._res[j] ** 2
+            y[i] += fx.cross_coupling_term(self._res[j], c)
         t = k * self.ts
         if self._drift is not None:
             m, dr = self._drift
-            y += m * (dr.rate_um_per_s * t + dr.exp_amplitude_um * -math.expm1(-t / dr.tau_s))
+            y += m * fx.drift(t, dr.rate_um_per_s, dr.exp_amplitude_um, dr.tau_s)
         if self._sn is not None:
             q2, q3 = self._sn
-            y += y * y * (q2 + q3 * y)
+            y += fx.sensor_distortion(y, q2, q3)
         y += self._offset
         nz = self._noise
         if nz.on:
@@ -363,7 +358,7 @@ class Stage:
             nz.pos += 1
         if self._hum is not None:
             a, w, ph = self._hum
-            y += a * math.sin(w * t + ph)
+            y += fx.tone(t, a, w, ph)
         if self._quant:
             if self._qmask is None:
                 y *= self._inv_lsb
@@ -385,32 +380,9 @@ class Stage:
         return out
 
     def _slew(self, V: np.ndarray) -> np.ndarray:
-        """Slew limiting over a chunk: vectorised where the limit is inactive, sequential where it acts."""
-        rs = self._rs
-        out = V.copy()
-        n = V.shape[0]
-        prev = self._vprev.copy()
-        k = 0
-        while k < n:
-            d = np.diff(np.vstack([prev[None, :], out[k:]]), axis=0)
-            bad = np.abs(d) > rs
-            rows = np.flatnonzero(bad.any(axis=1))
-            if rows.size == 0:
-                break
-            k += int(rows[0])
-            if k > 0:
-                prev = out[k - 1].copy()
-            # sequential until every axis follows its command again
-            while k < n:
-                v = np.clip(V[k], prev - rs, prev + rs)
-                out[k] = v
-                prev = v
-                k += 1
-                if np.array_equal(v, V[k - 1]):
-                    break
-            if k < n:
-                prev = out[k - 1].copy()
-        if n:
+        """Slew limiting over a chunk (``sim.effects.slew_limit``), continuing from the last sample."""
+        out = fx.slew_limit(V, self._rs, self._vprev)
+        if V.shape[0]:
             self._vprev[:] = out[-1]
         return out
 
@@ -430,13 +402,8 @@ class Stage:
             Xr = X[:, ri]
             scale = None
             if self._rate_on:
-                from scipy.signal import lfilter
-
-                dX = np.abs(np.diff(np.vstack([self._xprev[ri][None, :], Xr]), axis=0))
-                dX *= self._rate_b / self.ts
-                rho = np.empty_like(dX)
-                for q, i in enumerate(ri):
-                    rho[:, q], _ = lfilter([1.0], [1.0, -self._rate_a], dX[:, q], zi=[self._rate_a * self._rho[i]])
+                rho = fx.rate_rho(Xr, self.ts, self.config.effects.rate_dependence.tau_s, self._xprev[ri],
+                                  self._rho[ri])
                 self._rho[ri] = rho[-1]
                 self._xprev[ri] = Xr[-1]
                 scale = rho * self._rate_k[ri]
@@ -449,20 +416,20 @@ class Stage:
         self._w[: self._ns] = self._lin.x
         Y = P.copy()
         for i, j, c in self._nlc:
-            Y[:, i] += c * P[:, j] ** 2
+            Y[:, i] += fx.cross_coupling_term(P[:, j], c)
         t = (k0 + np.arange(n_s)) * self.ts
         if self._drift is not None:
             m, dr = self._drift
-            Y += m * (dr.rate_um_per_s * t + dr.exp_amplitude_um * -np.expm1(-t / dr.tau_s))[:, None]
+            Y += m * fx.drift(t, dr.rate_um_per_s, dr.exp_amplitude_um, dr.tau_s)[:, None]
         if self._sn is not None:
             q2, q3 = self._sn
-            Y += Y * Y * (q2 + q3 * Y)
+            Y += fx.sensor_distortion(Y, q2, q3)
         Y += self._offset
         if self._noise.on:
             Y += self._noise.take(n_s)
         if self._hum is not None:
             a, w, ph = self._hum
-            Y += a * np.sin(w * t + ph)[:, None]
+            Y += fx.tone(t[:, None], a, w, ph)
         if self._quant:
             if self._qmask is None:
                 Y *= self._inv_lsb
