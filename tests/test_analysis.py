@@ -3,7 +3,7 @@
 The data come from the rich stage (Preisach hysteresis with centre-dependent density, log(t) creep,
 lead-lag coupling, structural modes, noise, quantisation), not from the nominal twin, so every test faces
 a real structural mismatch. Each hidden effect's parameters and axis are drawn from a seeded generator
-(``pzctl.analysis.scenarios.draw_effect``); tolerances are stated in ``TOL`` and in docs/analysis.md.
+(``pzctl.sim.scenarios.draw_effect``); tolerances are stated in ``TOL`` and in docs/analysis.md.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from functools import cache
 import numpy as np
 import pytest
 import yaml
+from pzctl.sim.scenarios import draw_effect, make_record
 
 from pzctl.analysis.diagnose import analyze, gain_min
-from pzctl.analysis.scenarios import draw_effect, make_record
 from pzctl.cli import main
 from pzctl.data import write_csv
 

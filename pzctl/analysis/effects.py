@@ -49,6 +49,7 @@ from pzctl.analysis.twin import (
     shifted,
     states,
 )
+from pzctl.sim import effects as fx
 
 #: relative fit-part improvement an exponential drift term must bring over a straight line
 EXP_DRIFT_GAIN = 0.10
@@ -345,7 +346,7 @@ def fit_drift(ctx: Context, i: int) -> Candidate:
     step = ctx.search_rows.step
 
     def fitted(tau: float | None) -> TwinModel | None:
-        E = t[:, None] if tau is None else np.column_stack([t, -np.expm1(-t / tau)])
+        E = t[:, None] if tau is None else np.column_stack([t, fx.drift(t, 0.0, 1.0, tau)])  # rate, exp bases
         out = identify_extra(sts[i], m0.grids[i], yt, slice(b0, nf, step), E)
         if out is None:
             return None
@@ -389,9 +390,9 @@ def fit_drift(ctx: Context, i: int) -> Candidate:
     m = _finish_mpi(ctx, m, sts, i, passes=2)
     e = m.effects["drift"]
     sse = float(np.sum((ctx.Y[b0:nf, i] - m.simulate(ctx.U, sts)[b0:nf, i]) ** 2))
+    d_end = fx.drift(float(t[-1]), e["rate_um_per_s"], e["exp_amplitude_um"], e["tau_s"])
     ev = {"residual_slope_um_per_s": float(np.polyfit(tt, ctx.resid[b0:nf, i], 1)[0]), "sse_nominal": sse0,
-          "sse_drift": sse, "drift_over_record_um": float(e["rate_um_per_s"] * t[-1]
-                                                          + e["exp_amplitude_um"] * -math.expm1(-t[-1] / e["tau_s"]))}
+          "sse_drift": sse, "drift_over_record_um": float(d_end)}
     return Candidate("drift", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m, sts, ev)
 
 

@@ -32,6 +32,7 @@ from pzctl.ident.grids import Grids, grids_from_stroke
 from pzctl.ident.qp import IdentQP, QPSettings
 from pzctl.mpi.operators import clamp_scan, creep_bank, superposition, superposition_elements
 from pzctl.mpi.params import AxisParams
+from pzctl.sim import effects as fx
 
 # ---- amplifier ------------------------------------------------------------------------------------------
 
@@ -50,35 +51,9 @@ class Amplifier:
     def narrowed(self, i: int, lo: float, hi: float, slew: float) -> Amplifier:
         """The amplifier with axis i's rails and slew tightened as the stage's saturation effect does."""
         a = {k: np.array(getattr(self, k), dtype=float) for k in ("gain", "offset", "lo", "hi", "slew", "u_center")}
-        a["lo"][i] = max(a["lo"][i], lo)
-        a["hi"][i] = min(a["hi"][i], hi)
-        a["slew"][i] = min(a["slew"][i], slew)
+        m = np.arange(a["lo"].size) == i
+        a["lo"], a["hi"], a["slew"] = fx.narrowed_rails(a["lo"], a["hi"], a["slew"], m, lo, hi, slew)
         return Amplifier(**a)
-
-
-def slew_limit(v: np.ndarray, rs: float, v_prev: float) -> np.ndarray:
-    """v(k) = clip(v_cmd(k), v(k−1) − rs, v(k−1) + rs): vectorised where the limit is inactive."""
-    out = v.copy()
-    n = v.size
-    prev = v_prev
-    k = 0
-    while k < n:
-        d = np.abs(np.diff(np.concatenate(([prev], out[k:]))))
-        bad = np.flatnonzero(d > rs * (1 + 1e-12))
-        if bad.size == 0:
-            break
-        k += int(bad[0])
-        prev = out[k - 1] if k > 0 else v_prev
-        while k < n:
-            vk = min(max(v[k], prev - rs), prev + rs)
-            out[k] = vk
-            prev = vk
-            k += 1
-            if vk == v[k - 1]:
-                break
-        if k < n:
-            prev = out[k - 1]
-    return out
 
 
 def input_chain(U: np.ndarray, amp: Amplifier, ts: float, delay: np.ndarray | None = None) -> np.ndarray:
@@ -93,7 +68,7 @@ def input_chain(U: np.ndarray, amp: Amplifier, ts: float, delay: np.ndarray | No
             u = np.concatenate((np.full(min(d, n_s), amp.u_center[i]), u[: max(n_s - d, 0)]))
         v = np.clip(amp.gain[i] * u + amp.offset[i], amp.lo[i], amp.hi[i])
         vc = float(np.clip(amp.gain[i] * amp.u_center[i] + amp.offset[i], amp.lo[i], amp.hi[i]))
-        v = slew_limit(v, float(amp.slew[i] * ts), vc)
+        v = fx.slew_limit(v, float(amp.slew[i] * ts), vc)
         out[:, i] = (v - amp.offset[i]) / amp.gain[i]
     return out
 
@@ -114,10 +89,7 @@ def rate_increment(x: np.ndarray, ts: float, gain: float, k_per_s: float, tau_s:
     """The stage's rate-dependent threshold increment, in input units [V]: every play threshold grows by
     threshold_v·ρ/rate_ref [V_amp] (k = threshold_v/rate_ref [s]), ρ = low-pass(|dv/dt|) [V_amp/s] with
     v = gain·x, i.e. by k·ρ/gain in input units."""
-    a = math.exp(-ts / tau_s)
-    b = -math.expm1(-ts / tau_s)
-    dx = np.abs(np.diff(np.concatenate(([0.0], x)))) * (abs(gain) * b / ts)
-    rho = lfilter([1.0], [1.0, -a], dx)
+    rho = fx.rate_rho(abs(gain) * np.asarray(x, dtype=float), ts, tau_s)  # ρ of v = gain·x, from rest
     return k_per_s * rho / abs(gain)
 
 
@@ -437,21 +409,20 @@ class TwinModel:
         e = self.effects.get("cross_coupling")
         if e:
             for key, c in e["coefficients_per_um"].items():
-                Y[:, idx[key[0]]] += c * P[:, idx[key[1]]] ** 2
+                Y[:, idx[key[0]]] += fx.cross_coupling_term(P[:, idx[key[1]]], c)
         e = self.effects.get("drift")
         if e:
-            d = e["rate_um_per_s"] * t + e["exp_amplitude_um"] * -np.expm1(-t / e["tau_s"])
+            d = fx.drift(t, e["rate_um_per_s"], e["exp_amplitude_um"], e["tau_s"])
             Y += self.mask("drift")[None, :] * d[:, None]
         e = self.effects.get("sensor_nonlinearity")
         if e:
             m = self.mask("sensor_nonlinearity")
-            q2 = np.where(m, e["quadratic"] / e["range_um"], 0.0)
-            q3 = np.where(m, e["cubic"] / e["range_um"] ** 2, 0.0)
-            Y = Y + Y * Y * (q2 + q3 * Y)
+            q2, q3 = fx.sensor_coefficients(e["quadratic"], e["cubic"], e["range_um"])
+            Y = Y + fx.sensor_distortion(Y, np.where(m, q2, 0.0), np.where(m, q3, 0.0))
         Y = Y + self.offset
         e = self.effects.get("periodic_disturbance")
         if e:
-            tone = e["amplitude_um"] * np.sin(2 * np.pi * e["freq_hz"] * t + math.radians(e["phase_deg"]))
+            tone = fx.tone(t, e["amplitude_um"], 2 * np.pi * e["freq_hz"], math.radians(e["phase_deg"]))
             Y = Y + self.mask("periodic_disturbance")[None, :] * tone[:, None]
         return Y
 

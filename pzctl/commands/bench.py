@@ -12,6 +12,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "pzctl.commands.bench_core",
     "pzctl.commands.bench_loop",
     "pzctl.commands.bench_io",
+    "pzctl.bench.analyze",
 )
 
 
