@@ -43,6 +43,7 @@ def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simula
     raw = yaml.safe_load((ROOT / "config" / "pzctl-sim.yaml").read_text())
     raw["name"] = "e2e"
     raw["runtime_dir"] = str(tmp_path / "rt")
+    raw["state_dir"] = str(tmp_path / "state")
     raw["loop"]["rate_hz"] = RATE
     raw["loop"]["max_missed_ms"] = 3.6e6  # a loaded CI machine must not fault the run
     raw["loop"]["cpu"] = None
@@ -52,8 +53,8 @@ def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simula
     with DaemonProc(tmp_path, yaml.safe_dump(raw), name="e2e") as d, d.client() as c:
         s = c.status()
         assert s["state"] == "running" and s["driver"]["name"] == "sim" and "simulated" in s["driver"]["identity"]
-        rec = tmp_path / "circle.csv"
-        c.record_start(str(rec))
+        rec = tmp_path / "state" / "recordings" / "circle.csv"
+        c.record_start(rec.name)
         c.track("circle")
         period = 1.0 / 0.3
         t_total = (settings.warmup_periods + settings.periods) * period + 0.5  # + the approach ramp

@@ -70,6 +70,7 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
     name = f"bench{os.getpid()}{'s' if solver else 'n'}"
     raw["name"] = name
     raw["runtime_dir"] = str(workdir / "rt")
+    raw["state_dir"] = str(workdir / "state")
     raw.setdefault("loop", {})["rate_hz"] = args.rate
     raw["loop"]["max_missed_ms"] = 3.6e6  # measure, do not fault
     if args.sched_fifo:
@@ -117,9 +118,8 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
     try:
         with Client(sock, timeout=30) as c:
             c.track(args.trajectory)
-            rec = workdir / f"{name}.csv"
             if not args.no_record:
-                c.record_start(str(rec))
+                c.record_start(f"{name}.csv")
             th = threading.Thread(target=poller, daemon=True)
             th.start()
             time.sleep(args.warmup)

@@ -59,6 +59,11 @@ def run(args) -> int:
     raw = yaml.safe_load(cfg_path.read_text())
     raw["name"] = "pzctl-demo"
     raw["runtime_dir"] = str(Path(tmp.name) / "run")
+    raw["state_dir"] = str(Path(tmp.name) / "state")
+    # the daemon writes only inside recorder.directory: point this instance's at where the recording goes
+    rec = Path(args.record).resolve() if args.record else Path(tmp.name) / "demo.f64"
+    rec.unlink(missing_ok=True)  # (the daemon never overwrites; the user asked for this file)
+    raw.setdefault("recorder", {})["directory"] = str(rec.parent)
     raw.setdefault("loop", {})["rate_hz"] = args.rate
     opts = raw.get("driver", {}).get("options", {})
     if isinstance(opts.get("stage_config"), str) and not Path(opts["stage_config"]).is_absolute():
@@ -67,11 +72,10 @@ def run(args) -> int:
     demo_cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     args.config = str(demo_cfg)
     _pzctl("start", "-c", args.config)
-    rec = Path(args.record) if args.record else Path(tmp.name) / "demo.f64"
     try:
         with Client.for_config(args.config) as c:
             c.mode(args.mode)
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             c.track(args.trajectory)
             t0 = time.monotonic()
             live = sys.stdout.isatty() and not args.json
