@@ -73,15 +73,18 @@ def test_malformed_unknown_and_oversized_requests_get_errors_and_change_nothing(
         raw.settimeout(30)
         raw.connect(d.sock)
         f = raw.makefile("rwb")
-        for line in (b"this is not json", b"[1, 2, 3]", b'{"cmd": 5}', b'{"cmd": "launch_missiles"}',
-                     b'{"cmd": "move", "target": "far away"}', b'{"cmd": "move", "target": [1e9, 0, 0]}',
-                     b'{"cmd": "mode", "mode": "turbo"}', b'{"cmd": "mode", "mode": "comp+dec"}',
-                     b'{"cmd": "adapt", "on": "maybe"}'):
+        for line in (b"this is not json", b"[1, 2, 3]", b'{"kind": 5}', b'{"kind": "launch_missiles"}',
+                     b'{"kind": "move", "target": "far away"}', b'{"kind": "move", "target": [1e9, 0, 0]}',
+                     b'{"kind": "mode", "mode": "turbo"}', b'{"kind": "mode", "mode": "comp+dec"}',
+                     b'{"kind": "adapt", "on": "maybe"}', b'{"kind": "move", "target": [NaN, 0, 0]}',
+                     b'{"kind": "move", "target": [1, 0, 0], "speed": Infinity}',
+                     b'{"kind": "move", "target": [1, 0, 0], "speed": true}',
+                     b'{"kind": "move", "target": [true, 0, 0]}', b'{"cmd": "status"}'):
             f.write(line + b"\n")
             f.flush()
             rep = json.loads(f.readline())
             assert rep["ok"] is False and rep["error"], line
-        f.write(b'{"cmd": "move", "target": [' + b"1," * 40000 + b"1]}\n")
+        f.write(b'{"kind": "move", "target": [' + b"1," * 40000 + b"1]}\n")
         f.flush()
         rep = json.loads(f.readline())
         assert rep["ok"] is False and "too large" in rep["error"]
@@ -201,3 +204,235 @@ def test_start_reports_why_the_daemon_failed(tmp_path):
                        timeout=180, env=daemon_env())
     assert p.returncode != 0
     assert "did not become ready" in p.stderr and "cannot open the stage" in p.stderr
+
+
+# ---- issue 9: each case of "What was measured", against a real daemon process ------------------------------
+def _pzctl(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "pzctl", *args], capture_output=True, text=True, timeout=timeout,
+                          env=daemon_env())
+
+
+def test_zero_length_repeated_at_rest_and_infinite_speed_moves_neither_crash_nor_step_the_outputs(tmp_path):
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        pids = c.status()["pids"]
+        c.record_start("moves.f64")
+        assert c.move(0.0, 0.0, 0.0)["ok"]  # at rest: a zero-length move
+        for _ in range(2):  # the same move twice: the second is zero-length
+            p = _pzctl("move", "--socket", d.sock, "5", "0", "0")
+            assert p.returncode == 0, p.stderr
+        wait_for(lambda: abs(c.status()["reference_um"]["x"] - 5.0) < 1e-9)
+        p = _pzctl("move", "--socket", d.sock, "1", "0", "0", "--speed", "Infinity")
+        assert p.returncode != 0 and "infinite" in p.stderr and "Traceback" not in p.stderr
+        for speed in (True, 0, -1.0, 1e300, "fast"):
+            rep = c.request("move", target=[1.0, 0.0, 0.0], speed=speed)
+            assert rep["ok"] is False and "speed" in rep["error"], (speed, rep)
+        cur = c.status()["reference_um"]
+        assert c.move(cur["x"], cur["y"], cur["z"], speed=1e6)["ok"]  # to the current reference, fastest
+        assert c.move(-3.0, 2.0, 0.0, speed=1e6)["ok"]
+        wait_for(lambda: abs(c.status()["position_um"]["x"] + 3.0) < 1e-3)
+        s = c.status()
+        assert s["state"] == "running" and s["fault"] is None and s["pids"] == pids
+        assert len(pids_alive(list(pids.values()))) == 3
+        out = c.record_stop()
+    data = read_recording(out["path"])
+    du = np.abs(np.diff(np.column_stack([data[f"u_{a}"] for a in "xyz"]), axis=0))
+    assert du.max() <= 2000.0 / 1000 * (1 + 1e-9)  # never a step beyond the slew limit
+    assert (np.diff(data["k"]) == 1).all() or (np.diff(data["k"]) >= 1).all()
+
+
+def test_clients_name_files_only_inside_the_configured_directories(tmp_path):
+    recdir = tmp_path / "state" / "recordings"
+    wdir = tmp_path / "state" / "weights"
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        victim = tmp_path / "victim.txt"
+        victim.write_text("precious\n")
+        (recdir / "evil.csv").symlink_to(victim)
+        (recdir / "exists.csv").write_text("keep me\n")
+        os.mkfifo(recdir / "fifo.csv")
+        (recdir / "sub").symlink_to(tmp_path)
+        for name, why in ((str(victim), "absolute"), ("../victim.txt", ".."), ("evil.csv", "symbolic link"),
+                          ("exists.csv", "exists"), ("fifo.csv", "regular"), ("sub/victim.txt", "link"),
+                          ("", "required")):
+            t0 = time.monotonic()
+            rep = c.request("record_start", name=name)
+            assert rep["ok"] is False and why in rep["error"], (name, rep)
+            assert time.monotonic() - t0 < 5.0  # a FIFO is refused, not waited on
+        assert victim.read_text() == "precious\n" and (recdir / "exists.csv").read_text() == "keep me\n"
+        assert c.status()["recording"] is None
+        # weights: saved inside weights.directory with a safe mode, loaded from there only
+        rep = c.weights_save("w1.yaml")
+        assert rep["path"] == str(wdir / "w1.yaml") and (os.stat(wdir / "w1.yaml").st_mode & 0o777) == 0o640
+        assert c.weights_load("w1.yaml")["ok"]
+        assert not c.request("weights_save", name="w1.yaml")["ok"]  # never overwritten
+        (wdir / "secret.yaml").write_text("TOPSECRET: [the, first, line]\nmore: 1\n")
+        rep = c.request("weights_load", name="secret.yaml")
+        assert rep["ok"] is False and "TOPSECRET" not in rep["error"] and "first" not in rep["error"]
+        (wdir / "link.yaml").symlink_to(wdir / "w1.yaml")
+        assert "symbolic link" in c.request("weights_load", name="link.yaml")["error"]
+        assert not c.request("weights_load", path=str(wdir / "w1.yaml"))["ok"]
+        # trajectories come as data: the daemon opens no client path, by any field
+        csv = tmp_path / "traj.csv"
+        csv.write_text("t,r_x,r_y\n0,0,0\n0.5,4,1\n1.0,0,2\n")
+        for req in ({"csv": str(csv)}, {"name": "csv", "options": {"path": str(csv)}},
+                    {"path": str(victim)}):
+            rep = c.request("track", **req)
+            assert rep["ok"] is False, req
+        assert c.track_csv(str(csv))["ok"]
+        wait_for(lambda: c.status()["reference"] == "track")
+        # a long trajectory goes in chunks under the request-size limit (64 KiB)
+        t = np.linspace(0.0, 40.0, 40_001)
+        r = np.column_stack([5 * np.sin(t), 5 * np.cos(t), 0 * t])
+        rep = c.track_knots(t, r, name="long")
+        assert rep["ok"] and rep["rows"] == t.size
+        rep = c.request("track_data", rows=[[0.0, 1e6, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+        assert not rep["ok"] and "range" in rep["error"]
+        assert c.status()["state"] == "running"
+
+
+def test_the_server_serves_many_clients_refuses_beyond_its_cap_in_json_and_times_out_slow_requests(tmp_path):
+    import concurrent.futures
+
+    text = _cfg(tmp_path) + "server: {max_clients: 100, request_timeout_s: 1.0}\n"
+    with DaemonProc(tmp_path, text) as d:
+        def poll(_):
+            with d.client() as c:
+                return sum(bool(c.status()["ok"]) for _ in range(3))
+
+        with concurrent.futures.ThreadPoolExecutor(max_workers=90) as ex:
+            assert sum(ex.map(poll, range(90))) == 270  # 90 concurrent clients (>= 64), every request served
+        idle = []
+        for _ in range(100):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(30)
+            s.connect(d.sock)
+            s.sendall(b'{"kind": "ping"}\n')
+            assert json.loads(s.makefile("rb").readline())["ok"]  # accepted and served
+            idle.append(s)
+        extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        extra.settimeout(30)
+        extra.connect(d.sock)  # the backlog takes it (no EAGAIN) ...
+        rep = json.loads(extra.makefile("rb").readline())  # ... and the server refuses it in JSON
+        assert rep["ok"] is False and rep["busy"] and "max_clients" in rep["error"]
+        extra.close()
+        for s in idle[:10]:
+            s.close()
+        with d.client() as c:
+            wait_for(lambda: c.request("status").get("ok"), timeout=10)
+            # a request line that never ends is answered with a timeout and closed
+            slow = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            slow.settimeout(30)
+            slow.connect(d.sock)
+            slow.sendall(b'{"kind": "sta')
+            rep = json.loads(slow.makefile("rb").readline())
+            assert rep["ok"] is False and "timed out" in rep["error"]
+            assert slow.recv(10) == b""
+            s = c.status()
+            assert s["state"] == "running" and s["fault"] is None
+            srv = s["server"]
+            assert srv["refused"] >= 1 and srv["timeouts"] >= 1 and srv["loop_errors"] == 0
+        for s in idle[10:]:
+            s.close()
+
+
+def test_a_fifo_never_blocks_the_drain_or_stop(tmp_path):
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        os.mkfifo(tmp_path / "state" / "recordings" / "f.f64")
+        assert not c.request("record_start", name="f.f64")["ok"]
+        t = c.status()["ticks"]
+        wait_for(lambda: c.status()["ticks"] > t + 100, timeout=10)
+        c.stop()
+        assert d.wait(60) == 0
+
+
+def _start_fails(tmp_path, text, name="bad"):
+    cfg = tmp_path / f"{name}.yaml"
+    cfg.write_text(text)
+    p = _pzctl("daemon", "-c", str(cfg))
+    return p.returncode, p.stdout + p.stderr
+
+
+def test_runtime_dir_owner_mode_and_symlinked_lock_files_are_refused(tmp_path):
+    rt = tmp_path / "rt"
+    rt.mkdir(mode=0o700)
+    rt.chmod(0o777)
+    code, out = _start_fails(tmp_path, _cfg(tmp_path))
+    assert code == 1 and "writable by every user" in out and "Traceback" not in out
+    rt.chmod(0o700)
+    if os.geteuid() == 0:
+        os.chown(rt, 65534, 65534)
+        code, out = _start_fails(tmp_path, _cfg(tmp_path))
+        assert code == 1 and "owned by uid 65534" in out
+        os.chown(rt, 0, 0)
+    victim = tmp_path / "victim"
+    victim.write_text("precious\n")
+    (rt / "test.lock").symlink_to(victim)
+    code, out = _start_fails(tmp_path, _cfg(tmp_path))
+    assert code == 1 and "symbolic link" in out
+    assert victim.read_text() == "precious\n"
+    (rt / "test.lock").unlink()
+    real = tmp_path / "realrt"
+    real.mkdir(mode=0o700)
+    (tmp_path / "rt2").symlink_to(real)
+    code, out = _start_fails(tmp_path, _cfg(tmp_path).replace(str(rt), str(tmp_path / "rt2")))
+    assert code == 1 and "symbolic link" in out
+
+
+def test_two_daemons_with_different_runtime_dirs_cannot_drive_one_stage(tmp_path):
+    from pzctl.daemon.config import load_yaml_lines, parse_config
+    from pzctl.daemon.locks import stage_identity, stage_lock
+
+    master, slave = os.openpty()
+    try:
+        port = os.ttyname(slave)
+        alias = tmp_path / "ttyPZ0"
+        alias.symlink_to(port)
+        text = config_text(runtime_dir=tmp_path / "rt_a", driver="serial", options={"port": port}, rate=1000)
+        d, lines = load_yaml_lines(text, "a.yaml")
+        held = stage_lock(parse_config(d, lines, "a.yaml", str(tmp_path)))
+        held.acquire()  # "the first daemon" holds the stage
+        try:
+            other = config_text(runtime_dir=tmp_path / "rt_b", driver="serial", options={"port": str(alias)},
+                                rate=1000).replace("name: test", "name: other")
+            d2, l2 = load_yaml_lines(other, "b.yaml")
+            assert stage_identity(parse_config(d2, l2, "b.yaml", ".")) == stage_identity(
+                parse_config(d, lines, "a.yaml", "."))  # a symlink to the device is the same stage
+            code, out = _start_fails(tmp_path, other, "b")
+            assert code == 1 and "same stage" in out and port in out
+        finally:
+            held.release()
+    finally:
+        os.close(master)
+        os.close(slave)
+    # two simulated stages share no hardware: both run
+    (tmp_path / "a").mkdir()
+    with DaemonProc(tmp_path / "a", _cfg(tmp_path / "a")) as a, \
+            DaemonProc(tmp_path, _cfg(tmp_path).replace("name: test", "name: second"), name="second") as b:
+        with a.client() as ca, b.client() as cb:
+            assert ca.status()["state"] == "running" and cb.status()["state"] == "running"
+
+
+def test_a_killed_solver_is_detected_logged_shown_and_restarted_while_the_loop_runs_on(tmp_path):
+    text = _cfg(tmp_path) + "supervisor: {watchdog_timeout_s: 5.0, solver_restart_s: 4.0}\n"
+    text = text.replace("supervisor: {watchdog_timeout_s: 5.0}\n", "")
+    with DaemonProc(tmp_path, text) as d, d.client() as c:
+        s = c.status()
+        old = s["pids"]["solver"]
+        assert old and s["solver"]["state"] == "running"
+        c.weights_save("w.yaml")
+        os.kill(old, signal.SIGKILL)
+        s = wait_for(lambda: (lambda s: s if s["solver"]["state"] != "running" else None)(c.status()), timeout=10)
+        assert s["pids"]["solver"] is None and s["solver"]["deaths"] == 1 and "-9" in s["solver"]["down_reason"]
+        t0 = time.monotonic()
+        rep = c.request("adapt", on=True)
+        assert rep["ok"] is False and "solver process is down" in rep["error"]
+        rep = c.request("weights_load", name="w.yaml")
+        assert rep["ok"] is False and "down" in rep["error"] and time.monotonic() - t0 < 3.0
+        assert c.request("adapt", on=False)["ok"]  # freezing needs no solver
+        ticks = c.status()["ticks"]
+        s = wait_for(lambda: (lambda s: s if s["solver"]["restarts"] == 1 else None)(c.status()), timeout=120)
+        new = s["pids"]["solver"]
+        assert new and new != old and pids_alive([new]) == [new]
+        assert s["state"] == "running" and s["fault"] is None and s["ticks"] > ticks
+        assert c.adapt(True)["ok"] and c.weights_load("w.yaml")["ok"]
+    log = d.log_text()
+    assert "solver process died" in log and "solver restarted" in log

@@ -185,6 +185,15 @@ def _f(v, fmt="{:.1f}") -> str:
     return fmt.format(v)
 
 
+def _solver_state(so: dict) -> str:
+    st = so.get("state", "running")
+    if st in ("down", "restarting"):
+        return f"{st.upper()} ({so.get('down_reason')}; {so.get('deaths', 0)} deaths, {so.get('restarts', 0)} restarts)"
+    if st == "disabled":
+        return "disabled"
+    return f"{'on' if so.get('adapting') else 'off'} (pid {so.get('pid')})"
+
+
 def format_status(s: dict) -> str:
     ax = list((s.get("position_um") or {}).keys())
     tm = s.get("timing") or {}
@@ -201,7 +210,7 @@ def format_status(s: dict) -> str:
         f"missed {s.get('missed')} ({s.get('miss_events')} events), driver errors {s.get('driver_errors')}",
         f"lateness   p50 {_f(late.get('p50'))}  p99 {_f(late.get('p99'))}  max {_f(late.get('max'))} µs "
         f"(last 10 s); tick compute p50 {_f(comp.get('p50'))} p99 {_f(comp.get('p99'))} µs",
-        f"solver     {'on' if so.get('adapting') else 'off'}: {so.get('runs', 0)} databases, "
+        f"solver     {_solver_state(so)}: {so.get('runs', 0)} databases, "
         f"{so.get('solves', 0)} solves, {so.get('failures', 0)} failures, "
         f"last QP {_f(so.get('last_solve_ms'), '{:.2f}')} ms"
         + (f" ({so.get('last_reason')})" if so.get("last_reason") not in (None, "ok") else ""),

@@ -104,6 +104,7 @@ class DaemonConfig:
     max_track_rows: int
     recorder_chunk_s: float
     watchdog_timeout_s: float
+    solver_restart_s: float  # first back-off before restarting a dead solver (doubles, at most 60 s)
     log_level: str
     log_format: str
     max_request_bytes: int
@@ -367,8 +368,9 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     wsec = v.section(data, "weights", "", {"directory"})
     wdir = absdir(v.string(wsec, "directory", "weights", default=None, allow_none=True))
 
-    sup = v.section(data, "supervisor", "", {"watchdog_timeout_s"})
+    sup = v.section(data, "supervisor", "", {"watchdog_timeout_s", "solver_restart_s"})
     wdt = v.num(sup, "watchdog_timeout_s", "supervisor", 2.0, lo=0.05, hi=600.0)
+    solver_restart = v.num(sup, "solver_restart_s", "supervisor", 1.0, lo=0.0, hi=600.0)
 
     log = v.section(data, "log", "", {"level", "format"})
     level = v.choice(log, "level", "log", ("debug", "info", "warning", "error"), "info")
@@ -400,6 +402,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
         ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
         driver_options=dict(dopts), recorder_dir=rdir, weights_dir=wdir,
         max_track_rows=max_track_rows, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
+        solver_restart_s=solver_restart,
         log_level=level, log_format=fmt, max_request_bytes=maxreq, socket_mode=smode, socket_group=group,
         max_clients=max_clients, request_timeout_s=req_timeout, idle_timeout_s=idle_timeout, raw=data,
     )

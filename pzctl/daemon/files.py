@@ -94,7 +94,14 @@ class FileArea:
         try:
             fd = os.open(parts[-1], flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode, dir_fd=dfd)
         except OSError as exc:
-            raise FileAccessError(f"{self.what}: {name}: {_reason(exc)}") from None
+            why = _reason(exc)
+            with contextlib.suppress(OSError):  # say what is in the way (without following it)
+                st = os.lstat(parts[-1], dir_fd=dfd)
+                if stat.S_ISLNK(st.st_mode):
+                    why = "is a symbolic link (not followed)"
+                elif not stat.S_ISREG(st.st_mode):
+                    why = "is not a regular file (FIFO, device or directory refused)"
+            raise FileAccessError(f"{self.what}: {name}: {why}") from None
         finally:
             os.close(dfd)
         st = os.fstat(fd)

@@ -34,7 +34,7 @@ from pzctl.daemon.logs import Throttle, get_logger
 from pzctl.daemon.notify import Notifier
 from pzctl.errors import StartError
 
-SOLVER_BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0, 60.0)  # restart delays after successive solver deaths
+SOLVER_BACKOFF_MAX_S = 60.0  # restart delays: supervisor.solver_restart_s, doubling per death, at most this
 
 
 class LatencyStats:
@@ -280,7 +280,7 @@ class Supervisor:
             s.update(state="down", pid=None, last_exit_code=code,
                      down_reason=f"exited with code {code}" + (" (killed by a signal)" if code and code < 0 else ""))
         code = s["last_exit_code"]
-        delay = SOLVER_BACKOFF_S[min(s["deaths"] - 1, len(SOLVER_BACKOFF_S) - 1)]
+        delay = min(SOLVER_BACKOFF_MAX_S, self.cfg.solver_restart_s * 2 ** min(s["deaths"] - 1, 10))
         self.log.error("solver process died; the loop keeps running on the last weights; restarting",
                        exit_code=code, deaths=s["deaths"], restart_in_s=delay)
         self.notifier.status(f"solver down ({s['down_reason']}), restarting in {delay:g} s")
@@ -563,6 +563,7 @@ class Supervisor:
             "recording": ({"file": self.recorder.path, "rows": self.recorder.rows + self.recorder.pending_rows}
                           if self.recorder else None),
             "ring_lost_rows": self.ring.lost,
+            "server": self.server.stats() if self.server is not None else None,
             "status_age_s": time.monotonic() - g["t_mono"],
             **vec,
         })
