@@ -73,3 +73,77 @@ def test_unparsable_yaml_names_the_line(tmp_path):
     with pytest.raises(ConfigError) as ei:
         load_config(p)
     assert ei.value.where.startswith(str(p))
+
+
+# ---- issue 9: `config check` runs every check `start` runs; bad files give one line, never a traceback ----
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "pzctl", *args], capture_output=True, text=True, timeout=120)
+
+
+def _bad_cases(tmp_path):
+    base = config_text(rate=2000)
+    a_file = tmp_path / "not_a_dir"
+    a_file.write_text("x")
+    ww = tmp_path / "ww"
+    ww.mkdir()
+    ww.chmod(0o777)
+    return {
+        "stage file missing": (base.replace("options: {}", 'options: {"stage_config": "nope.yaml"}'),
+                               "driver.options.stage_config", "options:"),
+        "unknown ident.options": (base.replace("n_k: 200, n_t: 5}", "n_k: 200, n_t: 5, options: {bogus: 1}}"),
+                                  "ident.options.bogus", "ident:"),
+        "group missing": (base + "server: {group: no-such-group-pz}\n", "server.group", "server:"),
+        "runtime dir is a file": (base.replace("runtime_dir: null", f"runtime_dir: {a_file}"), "runtime_dir",
+                                  "runtime_dir:"),
+        "runtime dir world-writable": (base.replace("runtime_dir: null", f"runtime_dir: {ww}"), "runtime_dir",
+                                       "runtime_dir:"),
+        "duplicate key": (base.replace("loop:\n", "loop:\n  rate_hz: 1000\n"), "loop.rate_hz", "rate_hz: 2000"),
+        "recursive alias": ("name: &a [*a]\n", "name[0]", "name:"),
+        "alias bomb": ("a: &a [1,1,1,1,1,1,1,1,1,1]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
+                       "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c,*c]\n"
+                       "e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d,*d]\nf: [*e,*e,*e,*e,*e,*e,*e,*e,*e,*e]\n", None, None),
+    }
+
+
+@pytest.mark.parametrize("case", ["stage file missing", "unknown ident.options", "group missing",
+                                  "runtime dir is a file", "runtime dir world-writable", "duplicate key",
+                                  "recursive alias", "alias bomb"])
+def test_config_check_catches_what_start_would_refuse_with_key_path_and_line(tmp_path, case):
+    text, path, needle = _bad_cases(tmp_path)[case]
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    if path is not None:
+        assert ei.value.path == path, str(ei.value)
+        assert ei.value.where == f"{p}:{_line_of(text, needle)}", str(ei.value)
+
+
+def test_bad_files_give_one_line_from_check_and_from_start_never_a_traceback(tmp_path):
+    import os
+
+    cases = _bad_cases(tmp_path)
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"name: x\n\x00\xff\xfe\x89PNG\r\n")
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    stage = _write(tmp_path, cases["stage file missing"][0])
+    for f in (binary, fifo, stage):
+        for cmd in (("config", "check", str(f)), ("daemon", "-c", str(f))):
+            r = _run(*cmd)
+            assert r.returncode == 2, (cmd, r.stderr)
+            lines = r.stderr.strip().splitlines()
+            assert len(lines) == 1 and "Traceback" not in r.stderr and str(f) in lines[0], (cmd, r.stderr)
+    assert "driver.options.stage_config" in _run("daemon", "-c", str(stage)).stderr
+
+
+def test_a_world_writable_socket_mode_is_warned_about(tmp_path):
+    text = config_text(rate=2000) + 'server: {socket_mode: "0777"}\n'
+    p = _write(tmp_path, text)
+    r = _run("config", "check", str(p))
+    assert r.returncode == 0 and "warning" in r.stderr and "0777" in r.stderr
+    assert f"{p}:{_line_of(text, 'socket_mode')}" in r.stderr
+
+
+def test_the_shipped_config_holds_on_a_hiccup_and_faults_only_on_a_long_stall():
+    cfg = load_config(ROOT / "config" / "pzctl-sim.yaml")
+    assert cfg.fault_action == "hold" and cfg.max_missed_ms <= 50.0 and cfg.rate_check == "refuse"

@@ -13,12 +13,25 @@ def register(sub) -> None:
 
 
 def cmd_check(args) -> int:
-    from pzctl.daemon.config import load_config
+    """Every check ``pzctl daemon`` runs before it starts (load_config's preflight: files, driver and
+    ident options, group, directories), plus the initial model; warnings go to stderr."""
+    import sys
 
-    cfg = load_config(args.file)
+    from pzctl.daemon.config import load_config, preflight
     from pzctl.daemon.model import build_initial
 
+    cfg = load_config(args.file)
+    for w in preflight(cfg, _lines(args.file)):
+        print(f"warning: {w}", file=sys.stderr)
     build_initial(cfg)  # grids and the initial model must be buildable too
     print(f"{args.file}: ok ({cfg.n_axes} axes {','.join(cfg.axis_names)}, {cfg.rate_hz:g} Hz, driver "
           f"{cfg.driver_name}, mode {cfg.mode}, socket {cfg.socket_path()})")
     return 0
+
+
+def _lines(path: str) -> dict[str, int]:
+    from pathlib import Path
+
+    from pzctl.daemon.config import load_yaml_lines, read_config_text
+
+    return load_yaml_lines(read_config_text(Path(path)), path)[1]

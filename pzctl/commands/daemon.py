@@ -60,13 +60,16 @@ def register(sub) -> None:
 
 
 def cmd_daemon(args) -> int:
-    from pzctl.daemon.config import load_config
+    from pzctl.daemon.config import load_config, preflight
     from pzctl.daemon.logs import configure_logging, get_logger
     from pzctl.daemon.supervisor import run_daemon
 
-    cfg = load_config(args.config)  # ConfigError -> exit 2, before anything touches hardware
+    cfg = load_config(args.config)  # ConfigError -> exit 2, before anything touches hardware (preflight too)
     configure_logging(cfg.log_level, cfg.log_format)
-    return run_daemon(cfg, log=get_logger("pzctl.daemon"))
+    log = get_logger("pzctl.daemon")
+    for w in preflight(cfg):
+        log.warning(w)
+    return run_daemon(cfg, log=log)
 
 
 def cmd_start(args) -> int:

@@ -20,6 +20,8 @@ from pzctl.errors import ConfigError
 
 MODES = ("open", "comp", "comp+dec")
 PACING = ("auto", "software", "hardware")
+MAX_NODES = 100_000
+MAX_CONFIG_BYTES = 4 * 2**20
 FAULT_ACTIONS = ("hold", "ramp")
 RATE_CHECKS = ("refuse", "warn", "off")
 
@@ -33,27 +35,55 @@ def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}" if mark else source
         raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
+    except RecursionError:
+        raise ConfigError("<file>", "(unparsable)", "YAML nested less deeply", source) from None
     lines: dict[str, int] = {}
     if node is None:
         return {}, lines
     loader = yaml.SafeLoader("")
+    budget = [MAX_NODES]
+    active: set[int] = set()
+
+    def at(n: yaml.Node) -> str:
+        return f"{source}:{n.start_mark.line + 1}"
 
     def conv(n: yaml.Node, path: str) -> Any:
         lines[path] = n.start_mark.line + 1
-        if isinstance(n, yaml.MappingNode):
-            out = {}
-            for k, v in n.value:
-                key = loader.construct_object(k, deep=True)
-                sub = f"{path}.{key}" if path else str(key)
-                lines[sub] = k.start_mark.line + 1
-                out[key] = conv(v, sub)
-                lines[sub] = k.start_mark.line + 1
-            return out
-        if isinstance(n, yaml.SequenceNode):
-            return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
-        return loader.construct_object(n, deep=True)
+        budget[0] -= 1
+        if budget[0] < 0:  # an alias "bomb" expands to more nodes than any config has
+            raise ConfigError(path or "<top>", "(alias expansion)", f"at most {MAX_NODES} YAML nodes", at(n))
+        if id(n) in active:
+            raise ConfigError(path or "<top>", "(recursive alias)", "YAML without a recursive alias", at(n))
+        if isinstance(n, (yaml.MappingNode, yaml.SequenceNode)):
+            active.add(id(n))
+        try:
+            if isinstance(n, yaml.MappingNode):
+                out = {}
+                for k, v in n.value:
+                    if not isinstance(k, yaml.ScalarNode):
+                        raise ConfigError(path or "<top>", "(complex key)", "plain scalar keys", at(k))
+                    key = loader.construct_object(k, deep=True)
+                    sub = f"{path}.{key}" if path else str(key)
+                    if key in out:
+                        raise ConfigError(sub, key, f"each key once (also at line {lines[sub]})", at(k))
+                    lines[sub] = k.start_mark.line + 1
+                    out[key] = conv(v, sub)
+                    lines[sub] = k.start_mark.line + 1
+                return out
+            if isinstance(n, yaml.SequenceNode):
+                return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
+            try:
+                return loader.construct_object(n, deep=True)
+            except yaml.YAMLError as exc:
+                raise ConfigError(path or "<top>", n.value, f"a valid YAML value ({getattr(exc, 'problem', exc)})",
+                                  at(n)) from None
+        finally:
+            active.discard(id(n))
 
-    return conv(node, ""), lines
+    try:
+        return conv(node, ""), lines
+    except RecursionError:
+        raise ConfigError("<top>", "(too deep)", "YAML nested less deeply", source) from None
 
 
 # ---- the validated config ---------------------------------------------------------------------------
@@ -411,15 +441,87 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
 def load_config(path: str | os.PathLike, check_driver: bool = True) -> DaemonConfig:
     """Read, parse and validate a daemon config; with ``check_driver`` also the driver's own options."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError("<file>", str(path), f"a readable config file ({exc.strerror})") from None
+    text = read_config_text(path)
     data, lines = load_yaml_lines(text, str(path))
     cfg = parse_config(data, lines, str(path), str(path.resolve().parent))
     if check_driver:
         check_driver_options(cfg, lines)
+        preflight(cfg, lines)
     return cfg
+
+
+def read_config_text(path: Path) -> str:
+    """A config file's text: a regular file (a FIFO or device is refused without blocking), UTF-8, no NUL."""
+    import stat
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"a readable config file ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError("<file>", str(path), "a regular file (not a FIFO, device or directory)")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError("<file>", str(path), f"a config file of at most {MAX_CONFIG_BYTES} bytes")
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    finally:
+        os.close(fd)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError("<file>", "(binary data)", "a UTF-8 text YAML file", f"{path}:{line}") from None
+    if "\0" in text:
+        line = text[: text.index("\0")].count("\n") + 1
+        raise ConfigError("<file>", "(binary data)", "a text YAML file without NUL bytes", f"{path}:{line}")
+    return text
+
+
+def preflight(cfg: DaemonConfig, lines: dict[str, int] | None = None) -> list[str]:
+    """The checks ``pzctl daemon`` needs before it starts, without starting anything (``pzctl config
+    check`` runs them too): files named by driver options exist, ``ident.options`` are arguments the
+    identifier takes, ``server.group`` exists, the runtime, recorder and weights directories are usable.
+    Raises ConfigError (key path, file:line); returns warnings (world-writable socket mode)."""
+    import grp
+    import inspect
+
+    v = _V(cfg.source, lines or {})
+    for key, val in cfg.driver_options.items():
+        if isinstance(val, str) and val.endswith((".yaml", ".yml", ".csv", ".json")):
+            if not os.path.isfile(cfg.resolve(val)):
+                raise v.err(f"driver.options.{key}", val, "an existing file (relative to the config)")
+    if cfg.ident_enabled and cfg.ident_options:
+        try:
+            from pzctl.ident.online import OnlineIdentifier
+
+            params = inspect.signature(OnlineIdentifier.__init__).parameters
+        except (ImportError, ValueError, TypeError):
+            params = None
+        if params is not None:
+            for k in cfg.ident_options:
+                if k not in params or k in ("self", "grids", "model"):
+                    known = sorted(p for p in params if p not in ("self", "grids", "model"))
+                    raise v.err(f"ident.options.{k}", cfg.ident_options[k],
+                                "an OnlineIdentifier argument: " + ", ".join(known))
+    if cfg.socket_group:
+        try:
+            grp.getgrnam(cfg.socket_group)
+        except KeyError:
+            raise v.err("server.group", cfg.socket_group, "an existing group (getent group)") from None
+    from pzctl.daemon.files import check_dir
+
+    for key, p in (("runtime_dir", cfg.runtime_path()), ("recorder.directory", cfg.recorder_path()),
+                   ("weights.directory", cfg.weights_path())):
+        why = check_dir(p, strict=key == "runtime_dir")
+        if why:
+            raise v.err(key, str(p), f"a usable directory ({why})")
+    warnings = []
+    if cfg.socket_mode & 0o002:
+        warnings.append(f"{v.where('server.socket_mode')}: server.socket_mode {cfg.socket_mode:04o} lets every "
+                        "local user drive the stage; use 0660 with server.group")
+    return warnings
 
 
 def find_driver_class(name: str):

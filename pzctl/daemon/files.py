@@ -198,3 +198,33 @@ def default_state_dir() -> Path:
         return Path("/var/lib/pzctl")
     xdg = os.environ.get("XDG_STATE_HOME")
     return (Path(xdg) if xdg else Path.home() / ".local" / "state") / "pzctl"
+
+
+def check_dir(path: str | os.PathLike, strict: bool = False) -> str | None:
+    """Why ``path`` is not usable as a daemon directory (None: it is), creating nothing. Missing: the
+    nearest existing parent must be writable. ``strict`` (the runtime dir): also the owner/mode rules of
+    :func:`secure_dir`."""
+    p = Path(path)
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        q = p.parent
+        while not q.exists() and q != q.parent:
+            q = q.parent
+        if not os.access(q, os.W_OK | os.X_OK):
+            return f"missing, and {q} is not writable to create it"
+        return None
+    except OSError as exc:
+        return exc.strerror
+    if stat.S_ISLNK(st.st_mode) and strict:
+        return "a symbolic link"
+    if not p.is_dir():
+        return "not a directory"
+    if not os.access(p, os.W_OK | os.X_OK):
+        return "not writable by this user"
+    if strict:
+        if st.st_uid != os.geteuid():
+            return f"owned by uid {st.st_uid}, not by this user"
+        if st.st_mode & stat.S_IWOTH:
+            return f"writable by every user (mode {stat.S_IMODE(st.st_mode):04o})"
+    return None
