@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import threading
 from multiprocessing import Pipe
 from pathlib import Path
 
@@ -86,9 +85,14 @@ class FakeClock:
     def __init__(self, step_ns=20_000):
         self.t = 10**12
         self.step = step_ns
+        self.calls = 0
+        self.watch = None
 
     def __call__(self):
         self.t += self.step
+        self.calls += 1
+        if self.watch is not None:
+            self.watch()
         return self.t
 
 
@@ -144,17 +148,25 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
         src = build_source({"name": "circle", "options": {"freq_hz": 2.0}, "repeat": True}, cfg)
         assert loop.command({"kind": "track", "source": src})["ok"]
         rows = []
-        # drain the ring while the loop runs (it holds fewer rows than the run produces)
-        res = {}
-        th = threading.Thread(target=lambda: res.setdefault("rc", loop.run()))
-        th.start()
-        while th.is_alive():
-            rows.append(ring.drain())
-            th.join(0.02)
-            if loop.state == L.ST_FAULT and loop.safe_reached:
-                loop.stop_requested = True  # what an operator would do after reading the fault
+        # Drain the ring from the loop's own clock, every 256 clock calls (each tick makes at least one
+        # call, so at most 256 rows arrive between drains; the ring holds 8192). This test used to drain
+        # from a second thread every 20 ms: under load that thread was starved while the fake-clock loop,
+        # paced by nothing real after the device vanished, ran tens of thousands of ticks a second, so the
+        # ring overwrote rows (ring.lost > 0) and the recorded k had a gap, 3 runs in 5. The daemon's drain
+        # is not exposed to this (real-time pacing, a 4 s ring), so the fix is in the test.
+        clock = loop.clock
+
+        def watch():
+            if clock.calls % 256 == 0:
+                rows.append(ring.drain())
+                if loop.state == L.ST_FAULT and loop.safe_reached:
+                    loop.stop_requested = True  # what an operator would do after reading the fault
+
+        clock.watch = watch
+        rc = loop.run()
+        clock.watch = None
         rows.append(ring.drain())
-        rc = res["rc"]
+        assert ring.lost == 0, f"{ring.lost} rows overwritten in the ring before they were drained"
         stats = drv.stats()
         drv.shutdown()
     finally:
