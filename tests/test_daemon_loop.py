@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from multiprocessing import Pipe
 
 import numpy as np
@@ -468,3 +469,273 @@ def test_rate_check_reports_an_unsustainable_rate():
         assert bad["sustainable"] is False and bad["compute_p50_us"] >= 300
     finally:
         close(loop)
+
+
+# ---- the stateful property test (issue 9): random command sequences against the loop, fake clock -----------
+import threading  # noqa: E402
+
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule  # noqa: E402
+
+from pzctl import trajectories as T  # noqa: E402
+
+
+class SteppedDriver(LinearDriver):
+    """Pauses the loop thread after every write until the test allows more ticks (so the test thread and
+    the loop take turns: commands go through the pipe and are handled in the loop's housekeeping)."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.keep_writes = True
+        self.allowed = 0
+        self.go = threading.Event()
+        self.paused = threading.Event()
+        self.abort = False
+        self.stall_ns = 0
+        self.clock = None
+
+    def write(self, volts):
+        super().write(volts)
+        if self.writes >= self.allowed:
+            self.paused.set()
+            while not self.go.wait(30.0):
+                if self.abort:
+                    break
+            self.go.clear()
+            if self.abort:
+                raise RuntimeError("test aborted")
+        if self.stall_ns:
+            self.clock.jump(self.stall_ns)  # the next tick starts this late
+            self.stall_ns = 0
+
+
+SPEEDS = st.sampled_from([None, 0.0, -1.0, math.nan, math.inf, 1e-300, 1e300, True, "x", 1.0, 50.0, 5000.0,
+                          1e6])
+# edge values (zero, the limits ±14 µm, just outside, NaN, inf, huge) and ordinary ones; sampled_from keeps
+# a step cheap enough for >= 10 000 steps per run
+COORD = st.sampled_from([0.0, -0.0, 14.0, -14.0, 14.000001, -14.000001, 1e-300, 3.0, -7.5, 9.99, 40.0, math.nan,
+                         math.inf, -math.inf, 1e300])
+WILD = [[[math.nan, 0.0, 0.0]], [[1e300, -1e300, 0.0], [0.0, 0.0, 0.0]], [[math.inf, 1.0, 2.0], [3.0, 4.0, 5.0]],
+        [[0.0, 0.0, 0.0], [20.0, -20.0, 5.0]], [[-math.inf, math.nan, 1e6]]]
+
+
+class LoopMachine(RuleBasedStateMachine):
+    """After every step: the loop thread runs, every written voltage is finite, in range and within the
+    slew limit of the one before, every command got one consistent reply, state matches fault."""
+
+    @initialize(action=st.sampled_from(["hold", "ramp"]))
+    def setup(self, action):
+        self.loop = make_loop(n_stop=10**12, fault_action=action, max_missed_ms=5, clock_step=50_000)
+        self.drv = drv = SteppedDriver()
+        lp = self.loop
+        old = lp.driver
+        drv.configure(L.driver_spec(lp._test["cfg"]))
+        drv.activate()
+        drv.clock = lp._test["clock"]
+        drv.loop = lp
+        lp.driver = drv
+        old.shutdown()
+        self.conn = lp._test["conn"]
+        self.cfg = lp._test["cfg"]
+        self.vmin = np.array([a.v_min for a in self.cfg.axes])
+        self.vmax = np.array([a.v_max for a in self.cfg.axes])
+        self.dv = np.array([a.slew_v_per_s for a in self.cfg.axes]) / self.cfg.rate_hz
+        lo = [a.gain_um_per_v * (a.v_min - a.u_center) for a in self.cfg.axes]
+        hi = [a.gain_um_per_v * (a.v_max - a.u_center) for a in self.cfg.axes]
+        self.lo, self.hi = np.array(lo), np.array(hi)
+        self.checked = 0
+        self.prev_u = np.array([a.safe_v for a in self.cfg.axes])
+        self.next_id = 1
+        self.rows_k = -1
+        self.result = {}
+        self.thread = threading.Thread(target=lambda: self.result.setdefault("rc", self._run()), daemon=True)
+        self.thread.start()
+        self.ticks(5)
+
+    def _run(self):
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # numpy on the NaN/inf references
+                return self.loop.run()
+        except Exception as exc:  # recorded: the invariant fails on it
+            self.result["exc"] = exc
+            return -1
+
+    def teardown(self):
+        if not hasattr(self, "drv"):
+            return
+        self.drv.abort = True
+        self.drv.go.set()
+        self.thread.join(10)
+        close(self.loop)
+
+    # ---- driving the loop ----
+    def ticks(self, n):
+        d = self.drv
+        d.allowed = d.writes + n
+        d.paused.clear()
+        d.go.set()
+        assert d.paused.wait(30), "the loop did not come back (hung or died)"
+
+    def send(self, msg):
+        """The supervisor's path, between two ticks: the message goes into the command pipe and the loop's
+        own command handler (housekeeping's) takes it, with the loop thread parked; then 1-2 ticks run."""
+        mid = self.next_id
+        self.next_id += 1
+        self.conn.send({**msg, "id": mid})
+        self.loop._hk_commands()
+        rep = None
+        while self.conn.poll():
+            ev = self.conn.recv()
+            if ev.get("kind") == "reply" and ev.get("id") == mid:
+                rep = ev
+        assert rep is not None, f"no reply to {msg}"
+        assert isinstance(rep.get("ok"), bool), rep
+        assert rep["ok"] or isinstance(rep.get("error"), str), rep
+        self.ticks(1 + mid % 2)
+        return rep
+
+    def faulted(self):
+        return self.loop.fault != L.F_NONE
+
+    # ---- rules ----
+    @rule(n=st.integers(1, 20))
+    def run_ticks(self, n):
+        self.ticks(n)
+
+    @rule(x=COORD, y=COORD, z=COORD, speed=SPEEDS)
+    def move(self, x, y, z, speed):
+        f0 = self.faulted()
+        rep = self.send({"kind": "move", "target": [x, y, z], "speed": speed})
+        tgt = np.array([x, y, z])
+        valid = (np.isfinite(tgt).all() and (tgt >= self.lo).all() and (tgt <= self.hi).all()
+                 and (speed is None or (not isinstance(speed, (bool, str)) and math.isfinite(speed) and speed > 0)))
+        if f0 and self.faulted():
+            assert not rep["ok"] and "reset" in rep["error"]
+        elif not f0:
+            assert rep["ok"] == bool(valid), (tgt, speed, rep)
+
+    @rule(speed=SPEEDS)
+    def move_to_current(self, speed):
+        r = self.loop.r.copy()
+        rep = self.send({"kind": "move", "target": r.tolist(), "speed": speed})
+        good = speed is None or (not isinstance(speed, (bool, str)) and math.isfinite(speed) and speed > 0)
+        good = good and bool(((r >= self.lo) & (r <= self.hi)).all())  # (a wild track may leave the range)
+        if not self.faulted() and good:
+            assert rep["ok"], rep
+
+    @rule()
+    def hold(self):
+        rep = self.send({"kind": "hold"})
+        assert rep["ok"] != self.faulted() or self.loop.state == L.ST_STARTING
+
+    @rule(mode=st.sampled_from(["open", "comp", "comp+dec", "turbo", None]))
+    def mode(self, mode):
+        rep = self.send({"kind": "mode", "mode": mode})
+        assert rep["ok"] == (mode in ("open", "comp"))
+        if rep["ok"]:
+            assert L.MODE_NAMES[self.loop.mode] == mode
+
+    @rule(on=st.sampled_from([True, False, 0, "yes"]))
+    def adapt(self, on):
+        assert self.send({"kind": "adapt", "on": on})["ok"]
+
+    @rule(name=st.sampled_from(sorted(k for k in T.TRAJECTORIES if k not in ("csv", "moves"))),
+          repeat=st.booleans())
+    def track(self, name, repeat):
+        gains = [a.gain_um_per_v for a in self.cfg.axes]
+        src = refs.Trajectory(T.make_trajectory(name, gains), name, repeat=repeat)
+        rep = self.send({"kind": "track", "source": src})
+        assert rep["ok"] != self.faulted()
+
+    @rule(vals=st.sampled_from(WILD))
+    def track_wild(self, vals):
+        rep = self.send({"kind": "track", "source": Wild(vals, self.loop.ts)})
+        assert rep["ok"] != self.faulted()
+
+    @rule(scale=st.sampled_from([0.9, 1.0, 1.1, 2.0]))
+    def weights(self, scale):
+        from pzctl.mpi.params import ModelSet
+
+        plumb = self.loop._test["plumb"]
+        m = plumb.model
+        params = tuple(p.with_weights(w_s=np.asarray(p.w_s) * scale) for p in m.params)
+        self.loop._test["weights"].publish(pack_weights(plumb, ModelSet(m.axes, params, self.next_id, m.meta),
+                                                        self.next_id, 0.0, 0.001))
+        self.ticks(8)
+
+    @rule(kind=st.sampled_from(["nan", "range", "errors", "stall_short", "stall_long"]), n=st.integers(1, 30))
+    def inject(self, kind, n):
+        d = self.drv
+        if kind == "nan":
+            d.nan_after, d.nan_count = d.reads, n
+        elif kind == "range":
+            d.uc = d.uc - 100.0
+            self.ticks(n)
+            d.uc = d.uc + 100.0
+        elif kind == "errors":
+            d.error_every = 2
+            self.ticks(n)
+            d.error_every = None
+        elif kind == "stall_short":
+            d.stall_ns = int(self.loop.period_ns * min(n, 20))  # < 5 ms: holds, no fault
+        else:
+            d.stall_ns = int(6e6 + n * 1e5)  # > loop.max_missed_ms = 5 ms: a fault
+        self.ticks(3)
+
+    @rule()
+    def record(self):
+        rows = self.loop._test["ring"].drain()
+        if rows.shape[0]:
+            k = rows[:, L.ROW_K]
+            assert (np.diff(k) >= 1).all() and (self.rows_k < 0 or k[0] > self.rows_k)
+            self.rows_k = k[-1]
+            assert np.isfinite(rows[:, L.ROW_FIXED : L.ROW_FIXED + 2 * self.loop.n]).all()  # r and u
+
+    @precondition(lambda self: self.faulted())
+    @rule()
+    def reset(self):
+        self.ticks(5)
+        rep = self.send({"kind": "reset"})
+        if rep["ok"]:
+            assert not self.faulted() and self.loop.state == L.ST_RUNNING
+
+    # ---- after every step ----
+    steps = 0  # over all examples (the suite asserts it ran >= 10 000)
+
+    @invariant()
+    def loop_runs_and_outputs_are_safe(self):
+        if not hasattr(self, "drv"):
+            return
+        LoopMachine.steps += 1
+        assert "exc" not in self.result, repr(self.result.get("exc"))
+        assert self.thread.is_alive()
+        w = self.drv.written
+        U = np.array(w[self.checked :]) if len(w) > self.checked else np.zeros((0, 3))
+        if U.shape[0]:
+            assert np.isfinite(U).all()
+            assert (U >= self.vmin - 1e-12).all() and (U <= self.vmax + 1e-12).all()
+            prev = np.vstack([self.prev_u, U[:-1]])
+            assert (np.abs(U - prev) <= self.dv * (1 + 1e-9) + 1e-12).all()
+            self.prev_u = U[-1]
+            self.checked = len(w)
+            if len(w) > 20000:  # keep memory flat over long runs
+                del w[: len(w) - 1]
+                self.checked = 1
+        lp = self.loop
+        assert (lp.fault != L.F_NONE) == (lp.state == L.ST_FAULT)
+        assert np.isfinite(lp.r).all()
+        if lp.fault and lp.fault_hold and lp.safe_reached:
+            assert np.array_equal(lp.uprev, self.prev_u)
+
+
+def test_random_command_sequences_never_crash_the_loop_or_break_its_limits():
+    """>= 10 000 random steps per run (hypothesis RuleBasedStateMachine, fake clock, ~20-30 s here)."""
+    from hypothesis.stateful import run_state_machine_as_test
+
+    LoopMachine.steps = 0
+    run_state_machine_as_test(LoopMachine, settings=settings(
+        max_examples=int(os.environ.get("PZCTL_STATEFUL_EXAMPLES", "130")), stateful_step_count=100,
+        deadline=None, suppress_health_check=list(HealthCheck)))
+    assert LoopMachine.steps >= 10_000 or os.environ.get("PZCTL_STATEFUL_EXAMPLES"), LoopMachine.steps
