@@ -27,72 +27,104 @@ allocates inside the library; no logging or locks of pzctl's own are on it.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pzctl.hw import _options as opt
-from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec
+from pzctl.hw.base import (
+    DeviceInfo,
+    Driver,
+    DriverError,
+    DriverFault,
+    DriverSpec,
+    ErrorBudget,
+    Reconnect,
+    ReconnectOptions,
+)
 from pzctl.hw.modbus_map import RegisterMap, decode_raw, encode_raw, load_map
 
 from pzctl.errors import ConfigError
+from pzctl.validate import PLAIN
 
 _KNOWN = ("transport", "host", "port", "serial_port", "baudrate", "parity", "stopbits", "bytesize",
           "device_id", "timeout_s", "max_consecutive_errors", "batch", "reconnect", "registers",
           "register_map", "library_logging")
 
 
+@dataclass(frozen=True)
+class ModbusOptions:
+    """``driver.options`` of the Modbus driver, parsed once (the defaults live here only)."""
+
+    map: RegisterMap
+    map_path: str  # where the map came from, for messages
+    transport: str = "tcp"
+    host: str = "127.0.0.1"
+    port: int = 502
+    serial_port: str | None = None
+    baudrate: int = 115200
+    parity: str = "N"
+    stopbits: int = 1
+    bytesize: int = 8
+    device_id: int = 1
+    timeout_s: float = 0.05
+    max_consecutive_errors: int = 10
+    batch: str = "auto"
+    library_logging: bool = False
+    reconnect: ReconnectOptions = ReconnectOptions(attempts=5)  # noqa: RUF009 - frozen, so sharing is safe
+
+    @property
+    def where(self) -> str:
+        return f"{self.host}:{self.port}" if self.transport == "tcp" else str(self.serial_port)
+
+
 class ModbusDriver(Driver):
     """Modbus TCP/RTU driver (entry point ``modbus``)."""
 
-    paced = False
+    options: ModbusOptions
 
     @classmethod
-    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> None:
-        o = opt.mapping(options, path)
-        opt.no_unknown(o, path, _KNOWN)
-        transport = opt.get_str(o, "transport", path, "tcp", choices=("tcp", "rtu"))
+    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> ModbusOptions:
+        v = PLAIN
+        o = v.mapping(options, path, _KNOWN, none_is_empty=False)
+        D = ModbusOptions
+        transport = v.string(o, "transport", path, D.transport, choices=("tcp", "rtu"))
+        rtu: dict[str, Any] = {}
         if transport == "tcp":
-            opt.get_str(o, "host", path, "127.0.0.1")
-            opt.get_num(o, "port", path, 502, lo=1, hi=65535, integer=True)
+            tcp = {"host": v.string(o, "host", path, D.host),
+                   "port": v.integer(o, "port", path, D.port, lo=1, hi=65535)}
         else:
-            opt.get_str(o, "serial_port", path)
-            opt.get_num(o, "baudrate", path, 115200, lo=300, integer=True)
-            opt.get_str(o, "parity", path, "N", choices=("N", "E", "O"))
-            opt.get_num(o, "stopbits", path, 1, lo=1, hi=2, integer=True)
-            opt.get_num(o, "bytesize", path, 8, lo=7, hi=8, integer=True)
-        opt.get_num(o, "device_id", path, 1, lo=0, hi=247, integer=True)
-        opt.get_num(o, "timeout_s", path, 0.05, lo=0, lo_open=True, hi=60)
-        opt.get_num(o, "max_consecutive_errors", path, 10, lo=1, integer=True)
-        opt.get_str(o, "batch", path, "auto", choices=("auto", "separate"))
-        opt.get_bool(o, "library_logging", path, False)
-        rc = opt.mapping(o.get("reconnect", {}), f"{path}.reconnect")
-        opt.no_unknown(rc, f"{path}.reconnect", ("attempts", "interval_s"))
-        opt.get_num(rc, "attempts", f"{path}.reconnect", 5, lo=0, integer=True)
-        opt.get_num(rc, "interval_s", f"{path}.reconnect", 0.5, lo=0, hi=3600)
-        load_map(o, path, n_axes)
+            tcp = {}
+            rtu = {"serial_port": v.string(o, "serial_port", path),
+                   "baudrate": v.integer(o, "baudrate", path, D.baudrate, lo=300),
+                   "parity": v.string(o, "parity", path, D.parity, choices=("N", "E", "O")),
+                   "stopbits": v.integer(o, "stopbits", path, D.stopbits, lo=1, hi=2),
+                   "bytesize": v.integer(o, "bytesize", path, D.bytesize, lo=7, hi=8)}
+        m = load_map(o, path, n_axes)
+        mpath = f"{path}.registers" if "registers" in o else f"{o.get('register_map')}: registers"
+        return ModbusOptions(
+            map=m, map_path=mpath, transport=transport, **tcp, **rtu,
+            device_id=v.integer(o, "device_id", path, D.device_id, lo=0, hi=247),
+            timeout_s=v.num(o, "timeout_s", path, D.timeout_s, lo=0, lo_open=True, hi=60),
+            max_consecutive_errors=v.integer(o, "max_consecutive_errors", path, D.max_consecutive_errors, lo=1),
+            batch=v.string(o, "batch", path, D.batch, choices=("auto", "separate")),
+            library_logging=v.boolean(o, "library_logging", path, D.library_logging),
+            reconnect=ReconnectOptions.parse(o, path, D.reconnect.attempts, v),
+        )
 
     # ---- lifecycle -------------------------------------------------------------------------------
-    def on_configure(self, spec: DriverSpec) -> None:
-        o = spec.options
-        path = spec.config_path
-        self.map: RegisterMap = load_map(o, path, spec.n_axes)
-        mpath = f"{path}.registers" if "registers" in o else f"{o.get('register_map')}: registers"
+    def on_configure(self, spec: DriverSpec, options: ModbusOptions) -> None:
+        o = options
+        self.map = o.map
         for i in range(spec.n_axes):
-            self.map.check_range(self.map.setpoint, spec.v_min[i], spec.v_max[i], f"{mpath}.setpoint")
-        self.transport = o.get("transport", "tcp")
-        self.host = o.get("host", "127.0.0.1")
-        self.port = int(o.get("port", 502))
-        self.device_id = int(o.get("device_id", 1))
-        self.timeout_s = float(o.get("timeout_s", 0.05))
-        self.max_errors = int(o.get("max_consecutive_errors", 10))
-        rc = o.get("reconnect", {})
-        self.reconnect_attempts = int(rc.get("attempts", 5))
-        self.reconnect_interval_s = float(rc.get("interval_s", 0.5))
-        self.use_fc23 = o.get("batch", "auto") == "auto" and self.map.fc23_possible()
-        self._o = dict(o)
-        if not o.get("library_logging", False):
+            self.map.check_range(self.map.setpoint, spec.v_min[i], spec.v_max[i], f"{o.map_path}.setpoint")
+        self.transport = o.transport
+        self.host = o.host
+        self.port = o.port
+        self.device_id = o.device_id
+        self.timeout_s = o.timeout_s
+        self.use_fc23 = o.batch == "auto" and self.map.fc23_possible()
+        if not o.library_logging:
             # pymodbus logs (and hex-dumps) every timeout from inside the request: keep that out of the
             # real-time tick; our counters and DriverError messages carry the same information
             import logging
@@ -105,32 +137,27 @@ class ModbusDriver(Driver):
         self._pos = np.zeros(spec.n_axes)
         self._safe = np.array(spec.safe_volts, dtype=np.float64)
         self._last = self._safe.copy()
-        self._client = None
-        self.where = (f"{self.host}:{self.port}" if self.transport == "tcp"
-                      else str(o.get("serial_port")))
+        self._client: Any = None
+        self.where = o.where
         self.n_reads = self.n_writes = 0
         self.exceptions = 0  # Modbus exception responses
         self.timeouts = 0
         self.io_errors = 0
-        self.disconnects = 0
-        self.reconnects = 0
-        self.consecutive_errors = 0
         self.requests = 0
         self.last_exception_code: int | None = None
-        self._down_since: float | None = None
-        self._tries = 0
+        self.budget = ErrorBudget(o.max_consecutive_errors, "modbus", self.where)
+        self.link = Reconnect(o.reconnect, "modbus", f"connection to {self.where}", self.clock)
         self._have_pos = False
 
-    def _make_client(self):
+    def _make_client(self) -> Any:
         from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
-        if self.transport == "tcp":
-            return ModbusTcpClient(self.host, port=self.port, timeout=self.timeout_s, retries=0,
+        o = self.options
+        if o.transport == "tcp":
+            return ModbusTcpClient(o.host, port=o.port, timeout=o.timeout_s, retries=0,
                                    reconnect_delay=0.0, reconnect_delay_max=0.0)
-        o = self._o
-        return ModbusSerialClient(str(o["serial_port"]), baudrate=int(o.get("baudrate", 115200)),
-                                  parity=o.get("parity", "N"), stopbits=int(o.get("stopbits", 1)),
-                                  bytesize=int(o.get("bytesize", 8)), timeout=self.timeout_s, retries=0,
+        return ModbusSerialClient(str(o.serial_port), baudrate=o.baudrate, parity=o.parity, stopbits=o.stopbits,
+                                  bytesize=o.bytesize, timeout=o.timeout_s, retries=0,
                                   reconnect_delay=0.0, reconnect_delay_max=0.0)
 
     def on_activate(self) -> DeviceInfo:
@@ -149,7 +176,7 @@ class ModbusDriver(Driver):
             raise DriverFault(f"modbus: device {self.device_id} at {self.where} does not serve the "
                               f"register map: {exc}") from None
         self._have_pos = True
-        self.consecutive_errors = 0
+        self.budget.ok()
         ident = f"modbus {self.transport} device {self.device_id} at {self.where}"
         assert self.spec is not None
         per_tick = 1 if self.use_fc23 else len(self._wruns) + len(self._rruns)
@@ -174,9 +201,8 @@ class ModbusDriver(Driver):
     def stats(self) -> dict[str, Any]:
         return {"reads": self.n_reads, "writes": self.n_writes, "requests": self.requests,
                 "exception_responses": self.exceptions, "last_exception_code": self.last_exception_code,
-                "timeouts": self.timeouts, "io_errors": self.io_errors, "disconnects": self.disconnects,
-                "reconnects": self.reconnects, "consecutive_errors": self.consecutive_errors,
-                "fc23_batched": self.use_fc23}
+                "timeouts": self.timeouts, "io_errors": self.io_errors, "fc23_batched": self.use_fc23,
+                **self.link.stats(), **self.budget.stats()}
 
     # ---- transactions ------------------------------------------------------------------------------
     def _call(self, fn, *args, **kw):
@@ -207,28 +233,13 @@ class ModbusDriver(Driver):
         return rr
 
     def _lost(self, exc: BaseException) -> None:
-        if self._down_since is None:
-            self.disconnects += 1
-            self._down_since = time.monotonic()
-            self._tries = 0
         if self._client is not None:
             self._client.close()
-        if self.reconnect_attempts <= 0:
-            raise DriverFault(f"modbus: connection to {self.where} lost ({exc}); reconnect disabled")
-        raise DriverError(f"modbus: connection to {self.where} lost ({exc}); reconnecting")
+        self.link.lost(exc)
 
-    def _maybe_reconnect(self) -> None:
-        now = time.monotonic()
-        if now - self._down_since < self.reconnect_interval_s * max(1, self._tries):
-            raise DriverError(f"modbus: {self.where} down; waiting to reconnect")
-        self._tries += 1
-        if self._client is not None and self._client.connect():
-            self._down_since = None
-            self.reconnects += 1
-            return
-        if self._tries >= self.reconnect_attempts:
-            raise DriverFault(f"modbus: {self.where} unreachable; {self._tries} reconnect attempts failed")
-        raise DriverError(f"modbus: reconnect attempt {self._tries} to {self.where} failed")
+    def _connect(self) -> None:
+        if self._client is None or not self._client.connect():
+            raise DriverError(f"modbus: cannot connect to {self.where}")
 
     def _fill_write(self, volts) -> None:
         m = self.map
@@ -276,21 +287,12 @@ class ModbusDriver(Driver):
                 raise DriverError(f"modbus: short read ({len(rr.registers)} of {run.count} registers)")
             self._decode(run, rr.registers, out)
 
-    def _error(self, exc: DriverError):
-        if isinstance(exc, DriverFault):
-            raise exc
-        self.consecutive_errors += 1
-        if self.consecutive_errors >= self.max_errors:
-            raise DriverFault(f"modbus: {self.consecutive_errors} failed ticks in a row with {self.where} "
-                              f"(last: {exc})") from None
-        raise exc
-
     # ---- real time -------------------------------------------------------------------------------
     def read(self, out: np.ndarray) -> None:
         self.n_reads += 1
         try:
-            if self._down_since is not None:
-                self._maybe_reconnect()
+            if self.link.down:
+                self.link.attempt(self._connect)
             if self.use_fc23:
                 if not self._have_pos:  # the previous tick's transaction failed: fetch a fresh reading
                     self._write_positions_fc23(self._last)
@@ -299,12 +301,12 @@ class ModbusDriver(Driver):
             else:
                 self._read_positions(out)
         except DriverError as exc:
-            self._error(exc)
-        self.consecutive_errors = 0
+            self.budget.fail(exc)
+        self.budget.ok()
 
     def write(self, volts: np.ndarray) -> None:
         self.n_writes += 1
-        if self._down_since is not None:
+        if self.link.down:
             return  # read() reports and handles the outage
         try:
             if self.use_fc23:
@@ -314,7 +316,7 @@ class ModbusDriver(Driver):
             else:
                 self._write_setpoints(volts)
         except DriverError as exc:
-            self._error(exc)
+            self.budget.fail(exc)
 
 
 __all__ = ["ConfigError", "ModbusDriver"]

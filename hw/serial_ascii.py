@@ -25,13 +25,16 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from pzctl.hw import _options as opt
-from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec
+from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec, ErrorBudget
+from pzctl.hw.transport import SerialTransport, Transport
 
 from pzctl.errors import ConfigError
+from pzctl.validate import PLAIN
 
 DEFAULT_COMMANDS = {"write": "SVA {axis} {volts:.6f}", "write_all": None, "read": "POS? {axis}",
                     "read_all": None, "identify": "*IDN?", "error_query": "ERR?", "stop": "STP"}
@@ -58,30 +61,39 @@ def _check_template(t: Any, key: str, path: str, kind: str, n: int) -> None:
         raise ConfigError(f"{path}.{key}", t, f"a template using {fields} (bad field: {exc})") from None
 
 
+@dataclass(frozen=True)
+class AsciiOptions:
+    """``driver.options`` of the text serial driver, parsed once (the defaults live here only)."""
+
+    port: str
+    baudrate: int = 115200
+    terminator: str = "\n"
+    axis_ids: tuple[str, ...] | None = None  # None: the axis names
+    timeout_s: float = 0.1
+    max_consecutive_errors: int = 5
+    reply_scale: float = 1.0
+    commands: Mapping[str, str | None] = field(default_factory=lambda: dict(DEFAULT_COMMANDS))
+
+
 class AsciiSerialDriver(Driver):
     """Text-protocol serial driver (entry point ``serial-ascii``)."""
 
-    paced = False
+    options: AsciiOptions
 
     @classmethod
-    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> None:
-        o = opt.mapping(options, path)
-        opt.no_unknown(o, path, ("port", "baudrate", "terminator", "axis_ids", "timeout_s",
-                                 "max_consecutive_errors", "commands", "reply_scale"))
-        opt.get_str(o, "port", path)
-        opt.get_num(o, "baudrate", path, 115200, lo=300, integer=True)
-        opt.get_str(o, "terminator", path, "\n")
+    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> AsciiOptions:
+        v = PLAIN
+        o = v.mapping(options, path, ("port", "baudrate", "terminator", "axis_ids", "timeout_s",
+                                      "max_consecutive_errors", "commands", "reply_scale"), none_is_empty=False)
+        D = AsciiOptions
+        ids = None
         if "axis_ids" in o:
-            ids = opt.get_list(o, "axis_ids", path, n_axes)
+            ids = v.seq(o, "axis_ids", path, n_axes)
             for i, a in enumerate(ids):
                 if not isinstance(a, str | int) or isinstance(a, bool):
                     raise ConfigError(f"{path}.axis_ids[{i}]", a, "a string or integer axis id")
-        opt.get_num(o, "timeout_s", path, 0.1, lo=0, lo_open=True, hi=60)
-        opt.get_num(o, "max_consecutive_errors", path, 5, lo=1, integer=True)
-        opt.get_num(o, "reply_scale", path, 1.0)
-        c = opt.mapping(o.get("commands", {}), f"{path}.commands")
         cp = f"{path}.commands"
-        opt.no_unknown(c, cp, tuple(DEFAULT_COMMANDS))
+        c = v.mapping(o.get("commands", {}), cp, tuple(DEFAULT_COMMANDS))
         cmds = {**DEFAULT_COMMANDS, **c}
         _check_template(cmds["write"], "write", cp, "axis", n_axes)
         _check_template(cmds["read"], "read", cp, "query", n_axes)
@@ -93,21 +105,33 @@ class AsciiSerialDriver(Driver):
             raise ConfigError(f"{cp}.write", None, "a write or write_all template")
         if cmds["read"] is None and cmds["read_all"] is None:
             raise ConfigError(f"{cp}.read", None, "a read or read_all template")
+        return AsciiOptions(
+            port=v.string(o, "port", path),
+            baudrate=v.integer(o, "baudrate", path, D.baudrate, lo=300),
+            terminator=v.string(o, "terminator", path, D.terminator),
+            axis_ids=None if ids is None else tuple(str(a) for a in ids),
+            timeout_s=v.num(o, "timeout_s", path, D.timeout_s, lo=0, lo_open=True, hi=60),
+            max_consecutive_errors=v.integer(o, "max_consecutive_errors", path, D.max_consecutive_errors, lo=1),
+            reply_scale=v.num(o, "reply_scale", path, D.reply_scale),
+            commands=MappingProxyType(cmds),
+        )
 
-    def on_configure(self, spec: DriverSpec) -> None:
-        o = spec.options
-        self.port = o["port"]
-        self.baudrate = int(o.get("baudrate", 115200))
-        self.term = o.get("terminator", "\n").encode("ascii")
-        self.axis_ids = [str(a) for a in o.get("axis_ids", spec.axes)]
-        self.timeout_s = float(o.get("timeout_s", 0.1))
-        self.max_errors = int(o.get("max_consecutive_errors", 5))
-        self.scale = float(o.get("reply_scale", 1.0))
-        self.cmds = {**DEFAULT_COMMANDS, **o.get("commands", {})}
+    def make_transport(self, o: AsciiOptions) -> Transport:
+        return SerialTransport(o.port, o.baudrate, label="serial-ascii", require_fd=False)
+
+    def on_configure(self, spec: DriverSpec, options: AsciiOptions) -> None:
+        o = options
+        self.port = o.port
+        self.term = o.terminator.encode("ascii")
+        self.axis_ids = list(o.axis_ids or spec.axes)
+        self.timeout_s = o.timeout_s
+        self.scale = o.reply_scale
+        self.cmds = dict(o.commands)
         self._safe = np.array(spec.safe_volts, dtype=np.float64)
-        self._ser = None
+        self._tr = self.make_transport(o)
         self.n_reads = self.n_writes = 0
-        self.timeouts = self.parse_errors = self.consecutive_errors = 0
+        self.timeouts = self.parse_errors = 0
+        self.budget = ErrorBudget(o.max_consecutive_errors, "serial-ascii", self.port)
         self.identity = ""
         # the read commands never change: encode them once
         c = self.cmds
@@ -115,10 +139,10 @@ class AsciiSerialDriver(Driver):
                            [c["read"].format(axis=a).encode("ascii") + self.term for a in self.axis_ids])
 
     def _send(self, line: str) -> None:
-        self._ser.write(line.encode("ascii") + self.term)
+        self._tr.write(line.encode("ascii") + self.term)
 
     def _reply(self) -> bytes:
-        r = self._ser.read_until(self.term)
+        r = self._tr.read_until(self.term, self.timeout_s)
         if not r.endswith(self.term):
             self.timeouts += 1
             raise DriverError(f"serial-ascii: no reply from {self.port} within {self.timeout_s:g} s"
@@ -130,14 +154,7 @@ class AsciiSerialDriver(Driver):
         return self._reply()
 
     def on_activate(self) -> DeviceInfo:
-        import serial
-
-        try:
-            self._ser = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.timeout_s,
-                                              write_timeout=1.0)
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise DriverFault(f"serial-ascii: cannot open {self.port!r}: {exc}") from exc
-        self._ser.reset_input_buffer()
+        self._tr.open()
         try:
             if self.cmds["identify"]:
                 self.identity = self._query(self.cmds["identify"].format()).decode("ascii", "replace")
@@ -146,62 +163,50 @@ class AsciiSerialDriver(Driver):
                 if err not in (b"0", b"+0", b"0,\"No error\""):
                     raise DriverFault(f"serial-ascii: device reports error {err!r} on connect")
             self._write(self._safe)
-        except DriverError as exc:
-            self._close()
+        except (DriverError, OSError) as exc:
+            self._tr.close()
+            if isinstance(exc, DriverFault):
+                raise
             raise DriverFault(f"serial-ascii: device at {self.port} does not answer the configured "
                               f"commands: {exc}") from None
         assert self.spec is not None
+        self.budget.ok()
         return DeviceInfo(identity=self.identity or f"ascii device at {self.port}", axes=self.spec.axes,
                           paced=False, extra={"port": self.port, "commands": dict(self.cmds)})
 
     def on_deactivate(self) -> None:
-        if self._ser is None:
+        if not self._tr.is_open:
             return
         try:
             self._write(self._safe)
             if self.cmds["stop"]:
                 self._send(self.cmds["stop"].format())
-            self._ser.flush()
-        except Exception:
+        except (DriverError, OSError):  # best effort: the device may already be gone
             pass
 
-    def _close(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            finally:
-                self._ser = None
-
     def on_shutdown(self) -> None:
-        self._close()
+        if hasattr(self, "_tr"):
+            self._tr.close()
 
     def stats(self) -> dict[str, Any]:
         return {"reads": self.n_reads, "writes": self.n_writes, "timeouts": self.timeouts,
-                "parse_errors": self.parse_errors, "consecutive_errors": self.consecutive_errors}
+                "parse_errors": self.parse_errors, **self.budget.stats()}
 
-    def _error(self, exc: Exception) -> None:
-        self.consecutive_errors += 1
-        if self.consecutive_errors >= self.max_errors:
-            raise DriverFault(f"serial-ascii: {self.consecutive_errors} failed ticks in a row with "
-                              f"{self.port} (last: {exc})") from None
-        raise exc if isinstance(exc, DriverError) else DriverError(str(exc))
-
-    def _write(self, volts) -> None:
+    def _write(self, volts: np.ndarray) -> None:
         c = self.cmds
         if c["write_all"]:
             self._send(c["write_all"].format(**{f"v{i}": float(v) for i, v in enumerate(volts)}))
         else:
             w = c["write"]
+            assert w is not None
             for a, v in zip(self.axis_ids, volts, strict=True):
                 self._send(w.format(axis=a, volts=float(v)))
 
     def read(self, out: np.ndarray) -> None:
-        import serial
-
         self.n_reads += 1
         try:
             if len(self._read_cmds) == 1 and self.cmds["read_all"]:
-                self._ser.write(self._read_cmds[0])
+                self._tr.write(self._read_cmds[0])
                 nums = _NUM.findall(self._reply())
                 if len(nums) < len(out):
                     self.parse_errors += 1
@@ -210,7 +215,7 @@ class AsciiSerialDriver(Driver):
                     out[i] = float(nums[-len(out) + i]) * self.scale
             else:
                 for cmd in self._read_cmds:  # pipelined: all queries out, then all replies in
-                    self._ser.write(cmd)
+                    self._tr.write(cmd)
                 for i in range(len(out)):
                     nums = _NUM.findall(self._reply())
                     if not nums:
@@ -218,19 +223,15 @@ class AsciiSerialDriver(Driver):
                         raise DriverError(f"serial-ascii: no number in the reply for axis {self.axis_ids[i]}")
                     out[i] = float(nums[-1]) * self.scale
         except DriverError as exc:
-            self._ser.reset_input_buffer()
-            self._error(exc)
-        except (serial.SerialException, OSError) as exc:
+            self._tr.reset_input()
+            self.budget.fail(exc)
+        except OSError as exc:
             raise DriverFault(f"serial-ascii: device at {self.port} disappeared ({exc})") from None
-        self.consecutive_errors = 0
+        self.budget.ok()
 
     def write(self, volts: np.ndarray) -> None:
-        import serial
-
         self.n_writes += 1
         try:
             self._write(volts)
-        except (serial.SerialException, OSError) as exc:
+        except OSError as exc:
             raise DriverFault(f"serial-ascii: device at {self.port} disappeared ({exc})") from None
-
-

@@ -15,35 +15,45 @@ software pacer sets the rate, and ``ts = 1/rate`` so simulated time follows the 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pzctl.hw import _options as opt
 from pzctl.hw.base import DeviceInfo, Driver, DriverFault, DriverSpec
 
 from pzctl.errors import ConfigError
+from pzctl.validate import PLAIN
 
 DEFAULT_STAGE = "config/xyz200m-sim.yaml"
 
 
+@dataclass(frozen=True)
+class SimOptions:
+    """``driver.options`` of the simulated stage, parsed once."""
+
+    stage_config: str = DEFAULT_STAGE
+    seed: int = 0
+    overrides: Mapping[str, Any] | None = None
+
+
 class SimDriver(Driver):
-    paced = False
+    options: SimOptions
 
     @classmethod
-    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> None:
-        o = opt.mapping(options, path)
-        opt.no_unknown(o, path, ("stage_config", "seed", "overrides"))
-        opt.get_str(o, "stage_config", path, DEFAULT_STAGE)
-        opt.get_num(o, "seed", path, 0, lo=0, integer=True)
-        if "overrides" in o and o["overrides"] is not None:
-            opt.mapping(o["overrides"], f"{path}.overrides")
+    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> SimOptions:
+        v = PLAIN
+        o = v.mapping(options, path, ("stage_config", "seed", "overrides"), none_is_empty=False)
+        D = SimOptions
+        ov = o.get("overrides")
+        return SimOptions(stage_config=v.string(o, "stage_config", path, D.stage_config),
+                          seed=v.integer(o, "seed", path, D.seed, lo=0),
+                          overrides=dict(v.mapping(ov, f"{path}.overrides")) or None if ov is not None else None)
 
-    def on_configure(self, spec: DriverSpec) -> None:
-        o = spec.options
-        self.stage_config = o.get("stage_config", DEFAULT_STAGE)
-        self.seed = int(o.get("seed", 0))
-        self.overrides = o.get("overrides") or None
-        self.stage = None
+    def on_configure(self, spec: DriverSpec, options: SimOptions) -> None:
+        self.stage_config = options.stage_config
+        self.seed = options.seed
+        self.overrides = options.overrides
+        self.stage: Any = None
         self._y = np.zeros(spec.n_axes)
         self._safe = np.array(spec.safe_volts, dtype=np.float64)
         self.steps = 0

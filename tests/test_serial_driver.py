@@ -159,7 +159,7 @@ def test_device_that_stops_answering_faults_and_goes_safe(emu):
     emu.inject("silent")
     out = np.zeros(3)
     errors = 0
-    with pytest.raises(DriverFault, match="3 ticks in a row"):
+    with pytest.raises(DriverFault, match="3 failed ticks in a row"):
         for _ in range(10):
             try:
                 d.read(out)

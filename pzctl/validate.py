@@ -1,0 +1,261 @@
+"""The one validator: checked getters for every user-written mapping (driver options, stage files, daemon
+configs), all raising :class:`~pzctl.errors.ConfigError` in one form::
+
+    <file>:<line>: <key.path[i]>: got <value>, expected <what>
+
+A :class:`Validator` carries the source (file name) and, when the mapping came from YAML, the line of
+every key path (:func:`load_yaml_lines`); the line given is that of the key itself or, when the key is
+missing, of its nearest enclosing section. Without a source the ``where`` part is left out, and a caller
+that knows it later (``pzctl config check`` for driver options) adds it with :meth:`Validator.locate`.
+
+Every getter takes the containing mapping, the key and the mapping's own path, so a message names the
+full path (``driver.options.reconnect.attempts``). ``default=REQUIRED`` (the default) makes a key
+mandatory.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, Final
+
+import yaml
+
+from pzctl.errors import ConfigError
+
+
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+#: marks a key that has no default
+REQUIRED: Final[Any] = _Required()
+
+
+def join(path: str, key: str | int) -> str:
+    """``path`` + ``key`` as a key path: ``a.b``, ``a[2]``; a top-level key is just its name."""
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else str(key)
+
+
+def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
+    """Parse YAML; return (data, {key path: 1-based line}). Unparsable YAML is a ConfigError at its line."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{source}:{mark.line + 1}" if mark else source
+        raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
+    lines: dict[str, int] = {}
+    if node is None:
+        return {}, lines
+    loader = yaml.SafeLoader("")
+
+    def conv(n: yaml.Node, path: str) -> Any:
+        lines[path] = n.start_mark.line + 1
+        if isinstance(n, yaml.MappingNode):
+            out = {}
+            for k, v in n.value:
+                key = loader.construct_object(k, deep=True)  # type: ignore[no-untyped-call]
+                sub = join(path, str(key))
+                out[key] = conv(v, sub)
+                lines[sub] = k.start_mark.line + 1  # the key's line, not its value's (a block value starts below)
+            return out
+        if isinstance(n, yaml.SequenceNode):
+            return [conv(v, join(path, i)) for i, v in enumerate(n.value)]
+        return loader.construct_object(n, deep=True)  # type: ignore[no-untyped-call]
+
+    return conv(node, ""), lines
+
+
+def _parent(path: str) -> str:
+    if path.endswith("]"):
+        return path[: path.rindex("[")]
+    return path.rsplit(".", 1)[0] if "." in path else ""
+
+
+class Validator:
+    """Checked getters that name the key path and, when known, file:line."""
+
+    def __init__(self, source: str | None = None, lines: Mapping[str, int] | None = None):
+        self.source = source
+        self.lines: Mapping[str, int] = lines or {}
+
+    # ---- where -------------------------------------------------------------------------------------
+    def where(self, path: str) -> str | None:
+        """``file:line`` of ``path`` (or of its nearest enclosing key), ``file`` alone, or None."""
+        if self.source is None:
+            return None
+        p = path
+        while p and p not in self.lines:
+            p = _parent(p)
+        line = self.lines.get(p)
+        return f"{self.source}:{line}" if line else self.source
+
+    def err(self, path: str, value: object, expected: str) -> ConfigError:
+        return ConfigError(path, value, expected, self.where(path))
+
+    def locate(self, exc: ConfigError) -> ConfigError:
+        """``exc`` with this validator's file:line added when it has none (errors raised without a source)."""
+        if exc.where or self.source is None:
+            return exc
+        return ConfigError(exc.path, exc.value, exc.expected, self.where(exc.path))
+
+    # ---- structure ---------------------------------------------------------------------------------
+    def mapping(self, value: Any, path: str, allowed: Sequence[str] | None = None,
+                none_is_empty: bool = True) -> Mapping[str, Any]:
+        """``value`` as a mapping (None → {} unless ``none_is_empty`` is false); unknown keys refused."""
+        if value is None and none_is_empty:
+            return {}
+        if not isinstance(value, Mapping):
+            raise self.err(path or "<top>", value, "a mapping")
+        if allowed is not None:
+            self.no_unknown(value, path, allowed)
+        return value
+
+    def section(self, d: Mapping[str, Any], key: str, path: str, allowed: Sequence[str] | None = None,
+                required: bool = False) -> Mapping[str, Any]:
+        """The sub-mapping ``d[key]`` (missing or null → {} unless required)."""
+        sub = join(path, key)
+        if key not in d or d[key] is None:
+            if required:
+                raise self.err(sub, None, "a mapping (section is required)")
+            return {}
+        return self.mapping(d[key], sub, allowed)
+
+    def no_unknown(self, d: Mapping[str, Any], path: str, allowed: Sequence[str]) -> None:
+        for k in d:
+            if k not in allowed:
+                raise self.err(join(path, str(k)), d[k], "one of the known keys: " + ", ".join(sorted(allowed)))
+
+    # ---- scalars -----------------------------------------------------------------------------------
+    def _get(self, d: Mapping[str, Any], key: str, path: str, default: Any, what: str) -> tuple[bool, Any]:
+        if key not in d:
+            if default is REQUIRED:
+                raise self.err(join(path, key), None, f"{what} (key is required)")
+            return False, default
+        return True, d[key]
+
+    def num(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED, *,
+            lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
+            allow_none: bool = False, yaml_text: bool = False) -> Any:
+        """A finite number as float, in [lo, hi] (open ends on request). ``yaml_text`` accepts "5e4",
+        which PyYAML (YAML 1.1) reads as a string."""
+        found, v = self._get(d, key, path, default, "a number")
+        if not found:
+            return default
+        return self.check_num(v, join(path, key), lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open,
+                              allow_none=allow_none, yaml_text=yaml_text)
+
+    def check_num(self, v: Any, path: str, *, lo: float | None = None, hi: float | None = None,
+                  lo_open: bool = False, hi_open: bool = False, allow_none: bool = False,
+                  yaml_text: bool = False) -> Any:
+        if v is None and allow_none:
+            return None
+        if yaml_text and isinstance(v, str):
+            try:
+                v = float(v)
+            except ValueError:
+                raise self.err(path, v, "a number") from None
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.err(path, v, "a number")
+        if not math.isfinite(v):
+            raise self.err(path, v, "a finite number")
+        self._range(v, path, "a number", lo, hi, lo_open, hi_open)
+        return float(v)
+
+    def integer(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED, *,
+                lo: int | None = None, hi: int | None = None, allow_none: bool = False,
+                whole_floats: bool = False) -> Any:
+        """An integer in [lo, hi]; ``whole_floats`` accepts 3.0 (YAML written by a program)."""
+        found, v = self._get(d, key, path, default, "an integer")
+        if not found:
+            return default
+        p = join(path, key)
+        if v is None and allow_none:
+            return None
+        if whole_floats and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.err(p, v, "an integer")
+        self._range(v, p, "an integer", lo, hi, False, False)
+        return v
+
+    def _range(self, v: float, path: str, kind: str, lo: float | None, hi: float | None, lo_open: bool,
+               hi_open: bool) -> None:
+        bad_lo = lo is not None and (v <= lo if lo_open else v < lo)
+        bad_hi = hi is not None and (v >= hi if hi_open else v > hi)
+        if bad_lo or bad_hi:
+            rng = []
+            if lo is not None:
+                rng.append(f"{'>' if lo_open else '>='} {lo:g}")
+            if hi is not None:
+                rng.append(f"{'<' if hi_open else '<='} {hi:g}")
+            raise self.err(path, v, f"{kind} " + " and ".join(rng))
+
+    def string(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED, *,
+               choices: Sequence[str] | None = None, allow_none: bool = False, allow_empty: bool = False) -> Any:
+        """A string (non-empty unless ``allow_empty``), one of ``choices`` if given."""
+        found, v = self._get(d, key, path, default, "a string")
+        if not found:
+            return default
+        p = join(path, key)
+        if v is None and allow_none:
+            return None
+        if choices is not None:
+            if v not in choices:
+                raise self.err(p, v, "one of " + ", ".join(repr(c) for c in choices))
+            return v
+        if not isinstance(v, str) or (not v and not allow_empty):
+            raise self.err(p, v, "a string" if allow_empty else "a non-empty string")
+        return v
+
+    def boolean(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED) -> Any:
+        found, v = self._get(d, key, path, default, "true or false")
+        if not found:
+            return default
+        if not isinstance(v, bool):
+            raise self.err(join(path, key), v, "true or false")
+        return v
+
+    # ---- lists -------------------------------------------------------------------------------------
+    def seq(self, d: Mapping[str, Any], key: str, path: str, n: int | None = None,
+            default: Any = REQUIRED) -> Any:
+        """A list (``n`` entries, one per axis, when given)."""
+        what = "a list" + (f" of {n} entries (one per axis)" if n else "")
+        found, v = self._get(d, key, path, default, what)
+        if not found:
+            return default
+        if isinstance(v, str | bytes) or not isinstance(v, Sequence) or (n is not None and len(v) != n):
+            raise self.err(join(path, key), v, what)
+        return list(v)
+
+    def per_axis_num(self, d: Mapping[str, Any], key: str, path: str, n: int, default: float,
+                     **kw: Any) -> tuple[float, ...]:
+        """A number applied to every axis, or a list with one number per axis."""
+        if key not in d:
+            return (float(default),) * n
+        v = d[key]
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            return (self.check_num(v, join(path, key), **kw),) * n
+        vals = self.seq(d, key, path, n)
+        return tuple(self.check_num(x, join(join(path, key), i), **kw) for i, x in enumerate(vals))
+
+    def numlist(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED, *,
+                lo: float | None = None, min_len: int = 1) -> tuple[float, ...]:
+        """A list of at least ``min_len`` finite numbers (a lone number is a list of one)."""
+        found, v = self._get(d, key, path, default, "a list of numbers")
+        p = join(path, key)
+        if v is None:
+            raise self.err(p, v, "a list of numbers")
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            v = [v]
+        if not isinstance(v, list | tuple) or len(v) < min_len:
+            raise self.err(p, v, f"a list of at least {min_len} numbers")
+        return tuple(self.check_num(e, join(p, i), lo=lo) for i, e in enumerate(v))
+
+
+#: a validator with no file: for checks run on plain mappings (driver options before the daemon adds file:line)
+PLAIN = Validator()
