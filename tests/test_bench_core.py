@@ -17,7 +17,10 @@ def test_bench_tick_reports_percentiles_and_reference():
     for key in ("tick", "reference"):
         s = res[key]
         assert s["n"] == 3000 and 0 < s["p50_us"] <= s["p99_us"] <= s["p99_9_us"] <= s["max_us"]
-    assert res["ratio_p50"] > 0 and res["sizes"]["weights_per_axis"] == 27
+    # the ratio is what it says: the reference tick's median over the product tick's, from the same run
+    assert res["ratio_p50"] == res["reference"]["p50_us"] / res["tick"]["p50_us"]
+    assert res["sizes"]["weights_per_axis"] == 27
+    assert res["targets"]["p50_met"] == (res["tick"]["p50_us"] <= res["targets"]["p50_us"])
 
 
 def test_bench_qp_solvers_agree():

@@ -3,18 +3,14 @@ list of (command, response) pairs that must all be consumed, in order, with noth
 
 from __future__ import annotations
 
-import os
-import pty
-import select
-import threading
 import time
-import tty
 
 import numpy as np
 import pytest
 
 pytest.importorskip("serial")
 
+from memory_transport import LineDevice, MemoryTransport
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
 from pzctl.hw.serial_ascii import AsciiSerialDriver
 from pzctl.sim.serial_device import SerialDeviceEmulator
@@ -34,51 +30,15 @@ def spec(port, **opts):
                       options={"port": port, "timeout_s": 1.0, **opts})
 
 
-class ScriptedDevice:
-    """The master side of a pty, answering exactly a scripted list of (command, response) pairs."""
-
-    def __init__(self, pairs: list[tuple[str, str | None]], terminator: bytes = b"\n"):
-        self.pairs = list(pairs)
-        self.term = terminator
-        self.unexpected: list[str] = []
-        self.master, self.slave = pty.openpty()
-        tty.setraw(self.slave)
-        tty.setraw(self.master)
-        self.path = os.ttyname(self.slave)
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self):
-        buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self.master], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                buf += os.read(self.master, 4096)
-            except OSError:
-                continue
-            while self.term in buf:
-                line, buf = buf.split(self.term, 1)
-                cmd = line.decode()
-                if self.pairs and self.pairs[0][0] == cmd:
-                    _, resp = self.pairs.pop(0)
-                    if resp is not None:
-                        os.write(self.master, resp.encode() + self.term)
-                else:
-                    self.unexpected.append(cmd)
-
-    def wait_consumed(self, timeout=10.0):
-        deadline = time.monotonic() + timeout
-        while self.pairs and time.monotonic() < deadline:
-            time.sleep(0.01)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(5)
-        os.close(self.master)
-        os.close(self.slave)
+def mem_driver(pairs, **opts):
+    """The driver over an in-memory transport whose device answers exactly ``pairs`` (command, reply) in order."""
+    dev = LineDevice(pairs)
+    tr = MemoryTransport(dev)
+    d = AsciiSerialDriver()
+    d.clock = tr.sim
+    d.make_transport = lambda o: tr
+    d.configure(spec("mem://scripted", **opts))
+    return d, dev, tr
 
 
 def test_scripted_pairs_are_all_consumed_in_order():
@@ -90,47 +50,46 @@ def test_scripted_pairs_are_all_consumed_in_order():
              ("POS? A", "1.500"), ("POS? B", "-2.25"), ("POS? C", "POS C = 7e1"),
              ("MOV A 1.000", None), ("MOV B 2.500", None), ("MOV C 9.999", None),
              ("MOV A 0.000", None), ("MOV B 0.000", None), ("MOV C 0.000", None), ("HLT", None)]
-    dev = ScriptedDevice(pairs)
-    try:
-        d = AsciiSerialDriver()
-        d.configure(spec(dev.path, **opts))
-        info = d.activate()
-        assert info.identity == "ACME PZ-3 fw 2.1"
-        out = np.zeros(3)
-        d.read(out)
-        np.testing.assert_allclose(out, [1.5, -2.25, 70.0])
-        d.write(np.array([1.0, 2.5, 9.999]))
-        d.shutdown()
-        dev.wait_consumed()
-        assert dev.pairs == [], f"not consumed: {dev.pairs}"
-        assert dev.unexpected == []
-    finally:
-        dev.close()
+    d, dev, tr = mem_driver(pairs, **opts)
+    info = d.activate()
+    assert info.identity == "ACME PZ-3 fw 2.1"
+    out = np.zeros(3)
+    d.read(out)
+    np.testing.assert_allclose(out, [1.5, -2.25, 70.0])
+    d.write(np.array([1.0, 2.5, 9.999]))
+    d.shutdown()
+    assert list(dev.pairs) == [], f"not consumed: {dev.pairs}"
+    assert dev.unexpected == []
+    assert not tr.is_open and tr.closes == 1
 
 
 def test_a_device_that_does_not_answer_is_counted_then_faults():
-    dev = ScriptedDevice([("POS", "1 2 3")])
-    try:
-        d = AsciiSerialDriver()
-        d.configure(spec(dev.path, timeout_s=0.05, max_consecutive_errors=2,
-                         commands={"identify": None, "error_query": None, "read": None, "read_all": "POS",
-                                   "write": None, "write_all": "SET {v0} {v1} {v2}"}))
-        d.activate()
-        out = np.zeros(3)
+    d, dev, tr = mem_driver([("POS", "1 2 3")], timeout_s=0.05, max_consecutive_errors=2,
+                            commands={"identify": None, "error_query": None, "read": None, "read_all": "POS",
+                                      "write": None, "write_all": "SET {v0} {v1} {v2}"})
+    d.activate()
+    out = np.zeros(3)
+    d.read(out)
+    np.testing.assert_allclose(out, [1, 2, 3])
+    t0 = tr.sim()
+    with pytest.raises(DriverError) as ei:
         d.read(out)
-        np.testing.assert_allclose(out, [1, 2, 3])
-        with pytest.raises(DriverError) as ei:
-            d.read(out)
-        assert not isinstance(ei.value, DriverFault)
-        with pytest.raises(DriverFault, match="2 failed ticks in a row"):
-            d.read(out)
-        assert d.stats()["timeouts"] == 2
-        d.fault("no answer")
-        assert d.state is DriverState.FAULT
-        d.reset()
-        assert dev.unexpected[:1] == ["SET 0.0 0.0 0.0"]
-    finally:
-        dev.close()
+    assert not isinstance(ei.value, DriverFault)
+    assert tr.sim() - t0 == pytest.approx(0.05)  # it waited its timeout, no longer
+    with pytest.raises(DriverFault, match="2 failed ticks in a row"):
+        d.read(out)
+    assert d.stats()["timeouts"] == 2
+    d.fault("no answer")
+    assert d.state is DriverState.FAULT
+    d.reset()
+    assert dev.unexpected[:1] == ["SET 0.0 0.0 0.0"]
+
+
+def test_a_device_reporting_an_error_on_connect_is_refused_and_closed():
+    d, _dev, tr = mem_driver([("*IDN?", "X"), ("ERR?", "-113")])
+    with pytest.raises(DriverFault, match="reports error b'-113' on connect"):
+        d.activate()
+    assert d.state is DriverState.FAULT and not tr.is_open
 
 
 def test_against_the_ascii_emulator_tracks_the_plant():

@@ -1,5 +1,6 @@
-"""SerialDriver over a real pty pair: the emulated front-end serves the master side, the driver opens the
-slave's device path (/dev/pts/N, or a stable symlink to it) exactly as it would open /dev/ttyACM0."""
+"""SerialDriver end to end over a real pty pair (the emulated front-end serves the master side, the driver opens
+the slave's device path, /dev/pts/N or a stable symlink to it, exactly as it would open /dev/ttyACM0), and the
+protocol itself over the in-memory transport (scripted exchanges, simulated time: tests named ``test_mem_*``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 pytest.importorskip("serial")
 
+from memory_transport import BinaryFrontEnd, MemoryTransport
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
 from pzctl.hw.serial_driver import SerialDriver
 from pzctl.sim.serial_device import SerialDeviceEmulator
@@ -310,4 +312,96 @@ def test_bench_io_reports_its_figures():
     res = json.loads(r.stdout)
     assert res["ticks"] == 200 and res["driver_errors"] == 0
     assert {"p50_us", "p99_us", "max_us"} <= set(res["io_per_tick"])
-    assert res["missed_ticks"] >= 0 and res["achieved_rate_hz"] > 0
+    # every period of the measured interval is a tick or a counted miss (within the first/last tick's slack)
+    missed, ticks, dur, rate = res["missed_ticks"], res["ticks"], res["duration_s"], res["rate_target_hz"]
+    assert abs(dur * rate - (ticks + missed)) <= 2.5, res
+    assert res["missed_pct"] == round(100.0 * missed / (ticks + missed), 4)
+    assert res["achieved_rate_hz"] == round(ticks / dur, 1) or abs(res["achieved_rate_hz"] - ticks / dur) < 1.0
+    st = res["driver_stats"]
+    assert st["reads"] == st["writes"] >= ticks and st["timeouts"] == 0 and st["crc_errors"] == 0
+
+
+# ---- the protocol over the in-memory transport: scripted exchanges, simulated time -------------------------
+def mem_driver(dev=None, **opts):
+    dev = dev or BinaryFrontEnd(plant, 3, v_min=(-1.0,) * 3, v_max=(11.0,) * 3)
+    tr = MemoryTransport(dev)
+    d = SerialDriver()
+    d.clock = tr.sim
+    d.make_transport = lambda o: tr
+    options = {"port": "mem://frontend", "timeout_s": 0.02, "handshake_timeout_s": 0.05, **opts}
+    d.configure(DriverSpec(axes=AXES, rate_hz=500.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3, safe_volts=SAFE,
+                           options=options))
+    return d, dev, tr
+
+
+def test_mem_activation_is_hello_start_then_one_safe_setpoint_and_ticks_are_exact():
+    d, dev, _tr = mem_driver()
+    info = d.activate()
+    assert dev.log == ["HELLO", "START", "SETPOINT"]
+    assert info.identity == "mem-frontend v1" and info.extra["clock"] == "host"
+    np.testing.assert_array_equal(dev.u, SAFE)
+    out = np.zeros(3)
+    for k in range(20):
+        d.read(out)
+        expect = plant(np.array(SAFE if k == 0 else [1.0, 2.0, 0.5 * (k - 1)], dtype=np.float32))
+        np.testing.assert_allclose(out, expect, rtol=1e-6)
+        d.write(np.array([1.0, 2.0, 0.5 * k]))
+    d.shutdown()
+    assert dev.log[-2:] == ["SETPOINT", "STOP"] and not dev.streaming
+    np.testing.assert_array_equal(dev.u, SAFE)
+
+
+def test_mem_damaged_and_missing_answers_are_counted_per_kind():
+    d, dev, tr = mem_driver(max_consecutive_errors=5)
+    d.activate()
+    out = np.zeros(3)
+    d.read(out)
+    dev.script.extend(["corrupt", "silent", "error", "truncate"])
+    d.write(np.ones(3))
+    results = []
+    for _ in range(4):
+        t0 = tr.sim()
+        try:
+            d.read(out)
+            results.append("ok")
+        except DriverFault:
+            raise
+        except DriverError:
+            results.append(f"err {tr.sim() - t0:.2f}")
+        d.write(np.ones(3))
+    # a CRC-damaged answer is known lost at once; a missing or truncated one costs the whole timeout;
+    # an ERROR frame instead of the SAMPLE is counted as a device error and the tick times out
+    assert results == ["err 0.00", "err 0.02", "err 0.02", "err 0.02"]
+    st = d.stats()
+    assert st["crc_errors"] == 1 and st["lost_samples"] == 1 and st["timeouts"] == 3
+    assert st["device_errors"] == 1 and st["errors"] == 4 and st["consecutive_errors"] == 4
+    d.read(out)  # the next answer is good: the run of errors ends
+    assert d.stats()["consecutive_errors"] == 0
+    np.testing.assert_allclose(out, plant(np.ones(3)), rtol=1e-6)
+    d.shutdown()
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"n_axes": 2}, "2 axes"),
+    ({"v_max": (11.0, 8.0, 11.0)}, r"axis y.*narrower"),
+    ({"max_rate_hz": 100.0}, "above the device maximum"),
+    ({"version": 9}, "protocol version 9"),
+])
+def test_mem_identity_checks_refuse_a_wrong_device(kw, match):
+    n = kw.pop("n_axes", 3)
+    dev_kw = {"v_min": (-1.0,) * n, "v_max": (11.0,) * n, **kw}
+    dev_kw["v_max"] = dev_kw["v_max"][:n]
+    d, dev, tr = mem_driver(BinaryFrontEnd(plant, n, **dev_kw))
+    with pytest.raises(DriverFault, match=match):
+        d.activate()
+    assert d.state is DriverState.FAULT and "START" not in dev.log  # refused before streaming
+    d.shutdown()
+    assert not tr.is_open
+
+
+def test_mem_a_device_error_reply_to_hello_is_a_fault_naming_it():
+    dev = BinaryFrontEnd(plant, 3, v_min=(-1.0,) * 3, v_max=(11.0,) * 3)
+    dev.script.append("error")
+    d, _, _ = mem_driver(dev)
+    with pytest.raises(DriverFault, match="reports error 07: scripted device error"):
+        d.activate()
