@@ -33,14 +33,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.signal import lfilter
 
 from pzctl.data import Record
 from pzctl.errors import DataError
 from pzctl.ident.database import Database
 from pzctl.ident.grids import Grids
 from pzctl.ident.qp import IdentQP, QPSettings
-from pzctl.ident.regressor import regressor
-from pzctl.mpi.model import forward_axis
+from pzctl.ident.regressor import RegressorState, regressor
+from pzctl.mpi.model import AxisState, forward_axis
 from pzctl.mpi.params import AxisParams, ModelSet
 
 KINDS = ("linear", "pi", "mpi", "mpi+creep")
@@ -53,8 +54,10 @@ SUP_RIDGE = 1e-2
 #: rest samples together weigh at most this fraction of the moving samples in the QP
 REST_WEIGHT = 0.1
 #: creep lags offline: thresholds 0 only (an exact linear filter), τ log-spaced (the grid rule drops
-#: τ < 2 T_s and τ > duration/3)
+#: τ < 2 T_s and τ > duration/3; :func:`excited_taus` those the record does not move)
 CREEP_TAUS = (0.01, 0.1, 1.0, 10.0)
+#: a creep lag is identifiable only if its state moves: its std over the usable samples ≥ this × the input's
+CREEP_EXCITATION = 0.25
 
 SIZES: dict[str, list[tuple[int, int]]] = {
     "linear": [(1, 0)],
@@ -79,12 +82,13 @@ class Structure:
     def with_delay(self, d: int) -> Structure:
         return Structure(self.kind, self.n_play, self.n_sup, d)
 
-    def grids(self, u: np.ndarray, y: np.ndarray, ts: float, duration: float) -> Grids:
+    def grids(self, u: np.ndarray, y: np.ndarray, ts: float, duration: float,
+              taus: Sequence[float] = CREEP_TAUS) -> Grids:
         """The grid rule over the range the training data reached."""
         mpi = self.kind in ("mpi", "mpi+creep")
         return Grids.from_data(
             u, y, ts, duration=duration, n_play=1 if self.kind == "linear" else self.n_play,
-            n_sup=self.n_sup if mpi else 0, creep_taus=CREEP_TAUS if self.kind == "mpi+creep" else (),
+            n_sup=self.n_sup if mpi else 0, creep_taus=taus if self.kind == "mpi+creep" else (),
         )
 
     def n_free(self, g: Grids) -> int:
@@ -114,11 +118,13 @@ class Segments:
     folds: list[slice]
     burn_in_detected: bool
     note: str = ""
+    delay_from: str = ""
 
     def to_dict(self, ts: float) -> dict:
         sl = slice(self.lo, self.hi)
         return {"burn_in_s": (self.b0 - self.lo) * ts, "burn_in_detected": self.burn_in_detected,
-                "rest_s": float(self.rest[sl].sum() * ts), "folds": len(self.folds), "note": self.note}
+                "rest_s": float(self.rest[sl].sum() * ts), "folds": len(self.folds), "note": self.note,
+                "delay_from": self.delay_from}
 
 
 @dataclass
@@ -203,7 +209,96 @@ def segments(u: np.ndarray, ts: float, lo: int, hi: int, *, detect_burn_in: bool
     return Segments(lo, hi, b0, rest, wts, folds, detected, note)
 
 
+# ---- the latency, where it is identifiable independently of the hysteresis model -------------------------
+
+
+def turning_points(u: np.ndarray, min_move: float) -> list[int]:
+    """Indices of the input's extrema, each followed by a move of at least ``min_move`` the other way."""
+    out: list[int] = []
+    k_ext, ext, direction = 0, float(u[0]), 0
+    for k in range(1, u.size):
+        v = float(u[k])
+        if direction == 0:
+            if abs(v - u[0]) >= min_move:
+                direction = 1 if v > u[0] else -1
+                k_ext, ext = k, v
+        elif direction == 1:
+            if v > ext:
+                k_ext, ext = k, v
+            elif ext - v >= min_move:
+                out.append(k_ext)
+                direction, k_ext, ext = -1, k, v
+        else:
+            if v < ext:
+                k_ext, ext = k, v
+            elif v - ext >= min_move:
+                out.append(k_ext)
+                direction, k_ext, ext = 1, k, v
+    return out
+
+
+def turning_point_latency(u: np.ndarray, y: np.ndarray, lo: int, hi: int, max_delay: int, *,
+                          frac: float = 0.03, min_turns: int = 3) -> tuple[int | None, int]:
+    """The I/O latency [samples] from the input's turning points in [lo, hi): (delay or None, turns used).
+
+    Any rate-independent hysteresis with finite branch slopes reverses with its input, so near a turning
+    point u_e at k_e the output is y(k) ≈ c + g₁ Δu + g₂ Δu² with Δu = u(k − d) − u_e and separate (g₁, g₂)
+    before and after the turn (the branch slopes differ). The delay d minimising the summed residual of
+    these local fits (within ``frac`` of the input range of each extremum; the median over the turning
+    points' own best delays) does not depend on the loop
+    model, whereas a delay chosen by the fit error of a too-simple model absorbs its shape error (a delay
+    shears the loop) and then fails at another rate. Lags (amplifier, sensor, creep at the turn) count
+    in as they look at the record's rates. None with fewer than ``min_turns`` usable turning points."""
+    rng = float(np.ptp(u[lo:hi]))
+    if rng <= 0:
+        return None, 0
+    seg_u = u[lo:hi]
+    wins = []
+    for k0 in turning_points(seg_u, 0.2 * rng):
+        near = np.abs(seg_u - seg_u[k0]) <= frac * rng
+        a = k0
+        while a > 0 and near[a - 1]:
+            a -= 1
+        b = k0
+        while b < seg_u.size - 1 and near[b + 1]:
+            b += 1
+        if k0 - a >= 4 and b - k0 >= 4 and a + lo - max_delay >= 0:
+            wins.append((lo + a, lo + k0, lo + b))
+    if len(wins) < min_turns:
+        return None, len(wins)
+    cost = np.zeros((len(wins), max_delay + 1))
+    for i, (a, k0, b) in enumerate(wins):
+        kk = np.arange(a, b + 1)
+        yk = y[kk]
+        for d in range(max_delay + 1):
+            du = u[kk - d] - u[k0]
+            after = (kk - d) > k0
+            X = np.column_stack([np.ones(kk.size), du * ~after, du**2 * ~after, du * after, du**2 * after])
+            coef = np.linalg.lstsq(X, yk, rcond=None)[0]
+            r = yk - X @ coef
+            cost[i, d] = float(r @ r)
+    # each turning point votes for its own best delay; the median ignores the few whose window holds a
+    # kink (a nested small loop, a superposition threshold) that the local quadratic cannot follow
+    return round(float(np.median(np.argmin(cost, axis=1)))), len(wins)
+
+
 # ---- one structure: design, fits, cross-validation --------------------------------------------------------
+
+
+def excited_taus(u: np.ndarray, ts: float, seg: Segments, taus: Sequence[float] = CREEP_TAUS) -> tuple[float, ...]:
+    """The creep lags the record can inform: a lag whose state (the input low-passed at τ, from rest at
+    the first input) barely moves over the usable samples is a constant there — collinear with the
+    offset, its weight set by noise — and would extrapolate as a slow drift on any record whose mean
+    input moves (a 0.3 Hz sine says nothing about τ = 10 s)."""
+    x = np.asarray(u[: seg.hi], dtype=float)
+    sx = float(np.std(x[seg.b0 :])) or 1.0
+    out = []
+    for tau in taus:
+        a = math.exp(-ts / tau)
+        z = lfilter([1 - a], [1, -a], x, zi=[a * x[0]])[0]
+        if float(np.std(z[seg.b0 :])) >= CREEP_EXCITATION * sx:
+            out.append(tau)
+    return tuple(out)
 
 
 class Design:
@@ -213,10 +308,11 @@ class Design:
     def __init__(self, u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, s: Structure):
         self.s = s
         span = slice(seg.lo, seg.hi)
-        self.g = s.grids(u[span], y[span], ts, (seg.hi - seg.lo) * ts)
+        taus = excited_taus(u, ts, seg) if s.kind == "mpi+creep" else ()
+        self.g = s.grids(u[span], y[span], ts, (seg.hi - seg.lo) * ts, taus)
         x = u - self.g.x0
         xd = np.concatenate((np.full(s.delay, x[0]), x[: x.size - s.delay])) if s.delay else x
-        phi, _ = regressor(xd[: seg.hi], y[: seg.hi], self.g)
+        phi, _ = regressor(xd[: seg.hi], y[: seg.hi], self.g, initial_state(self.g, float(xd[0])))
         sw = np.sqrt(seg.weights[: seg.hi])
         phi *= sw[:, None]
         xw = xd[: seg.hi] * sw
@@ -237,9 +333,18 @@ class Design:
         return res.params if res.ok else None
 
 
+def initial_state(g: Grids, x_first: float) -> RegressorState:
+    """The operator states assumed before a record: plays virgin at the grid centre (the first sample
+    then loads them monotonically), creep at rest at the first input (a record starts from rest, not
+    from a jump: creep states at the centre would start a slow transient the actuator never made)."""
+    return RegressorState(np.zeros(g.n_h), np.full((g.r_k.size, g.lam.size), x_first))
+
+
 def simulate(p: AxisParams, u: np.ndarray) -> np.ndarray:
-    """Free-running output for inputs u from virgin states at the grid centre."""
-    return forward_axis(p, u)[0]
+    """Free-running output for inputs u from :func:`initial_state` (the same as the regressor's)."""
+    u = np.asarray(u, dtype=float)
+    st = AxisState(np.zeros(p.n_h), np.full((p.r_k.size, p.lam.size), float(u[0]) - p.x0))
+    return forward_axis(p, u, st)[0]
 
 
 def cross_validate(u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, s: Structure) -> tuple[CVScore, Design]:
@@ -264,8 +369,9 @@ def select_structure(
     u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, *, max_delay: int = 50,
     kinds: Sequence[str] = KINDS, progress: Progress = None,
 ) -> tuple[Structure, dict[Structure, tuple[CVScore, Design]]]:
-    """Delay by CV with a PI(8), then every candidate size at that delay, the one-standard-error rule,
-    then the delay once more around the chosen structure. Returns (chosen, all scored candidates)."""
+    """The delay from the input's turning points (:func:`turning_point_latency`; by CV with a PI(8) when
+    the record has too few), then every candidate size at that delay by blocked CV and the
+    one-standard-error rule. Returns (chosen, all scored candidates)."""
     scored: dict[Structure, tuple[CVScore, Design]] = {}
 
     def score(s: Structure) -> CVScore:
@@ -280,19 +386,26 @@ def select_structure(
         ds = {d: score(base.with_delay(d)).mean for d in range(lo, hi + 1, step)}
         return min(ds, key=ds.get)
 
-    base = Structure("pi", 8, 0, 0)
-    step = max(1, max_delay // 10)
-    d0 = best_delay(base, 0, max_delay, step)
-    delay = best_delay(base, max(0, d0 - step + 1), min(max_delay, d0 + step - 1), 1)
+    d_tp, turns = turning_point_latency(u, y, seg.b0, seg.hi, max_delay)
+    if d_tp is not None:
+        delay, how = d_tp, f"turning points ({turns})"
+    else:  # too few turning points: the delay by CV with a PI(8), coarse then refined
+        base = Structure("pi", 8, 0, 0)
+        step = max(1, max_delay // 10)
+        d0 = best_delay(base, 0, max_delay, step)
+        delay = best_delay(base, max(0, d0 - step + 1), min(max_delay, d0 + step - 1), 1)
+        how = f"cross-validation (only {turns} usable turning points)"
+    if progress:
+        progress(f"delay {delay} samples from {how}")
+    seg.delay_from = how
+    if "mpi+creep" in kinds and not excited_taus(u, ts, seg):
+        kinds = [k for k in kinds if k != "mpi+creep"]  # no creep lag the record moves: it would be mPI
+        if progress:
+            progress("no creep lag excited by the record: mpi+creep not considered")
     cands = [Structure(k, n, sz, delay) for k in kinds for n, sz in SIZES[k]]
     for s in cands:
         score(s)
-    chosen = one_se_choice({s: scored[s] for s in cands})
-    # the delay once more with the chosen structure (hysteresis phase and latency trade a little)
-    d1 = best_delay(chosen, max(0, delay - 2), min(max_delay, delay + 2), 1)
-    if d1 != delay:
-        chosen = chosen.with_delay(d1)
-    return chosen, scored
+    return one_se_choice({s: scored[s] for s in cands}), scored
 
 
 def one_se_choice(scored: dict[Structure, tuple[CVScore, Design]]) -> Structure:
