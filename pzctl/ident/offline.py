@@ -41,6 +41,7 @@ from pzctl.ident.database import Database
 from pzctl.ident.grids import Grids
 from pzctl.ident.qp import IdentQP, QPSettings
 from pzctl.ident.regressor import RegressorState, regressor
+from pzctl.metrics import nrmse_centred
 from pzctl.mpi.model import AxisState, forward_axis
 from pzctl.mpi.params import AxisParams, ModelSet
 
@@ -139,12 +140,6 @@ class AxisFit:
     segments: dict = field(default_factory=dict)
     per_kind: dict[str, dict] = field(default_factory=dict)
     candidates: list[dict] = field(default_factory=list)
-
-
-def nrmse_centred(y: np.ndarray, y_hat: np.ndarray) -> float:
-    """‖y − ŷ‖ / ‖y − ȳ‖ (to be replaced by pzctl.metrics.nrmse_centred once that is on main)."""
-    yc = y - y.mean()
-    return float(np.linalg.norm(y - y_hat) / max(float(np.linalg.norm(yc)), 1e-300))
 
 
 # ---- the record's segments -------------------------------------------------------------------------------
