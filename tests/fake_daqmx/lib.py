@@ -240,12 +240,13 @@ class FakeDAQmx:
         self.calls: list[tuple[str, tuple]] = []  # (name, decoded args) of every call
         self.events: list[tuple[float, str, Any]] = []  # what happened on the pins / timers
         self._last_error = ""
-        self._inject: list[tuple[str, int, str | None, int]] = []
+        self._inject: list[tuple[str, int, str | None, int, bool]] = []
+        self.hidden: set[str] = set()  # functions this runtime lacks (an older NI-DAQmx)
         self.ai_input: dict[str, float] = {}  # volts on AI pins; default: loopback of AO k to AI k
 
     # ---- the CDLL face -------------------------------------------------------------------------------
     def __getattr__(self, name: str) -> FakeFunction:
-        if name.startswith("_") or name not in PROTOTYPES:
+        if name.startswith("_") or name not in PROTOTYPES or name in self.hidden:
             raise AttributeError(f"function '{name}' not found")  # what ctypes.CDLL says
         fn = self._functions.get(name)
         if fn is None:
@@ -281,18 +282,24 @@ class FakeDAQmx:
         decoded.extend(args[len(fixed):])
         self.calls.append((name, tuple(decoded)))
         self._settle()
-        for j, (fname, code, task_name, times) in enumerate(self._inject):
+        injected = None
+        for j, (fname, code, task_name, times, after) in enumerate(self._inject):
             if fname == name and (task_name is None or self._task_name_of(decoded) == task_name):
                 if times <= 1:
                     del self._inject[j]
                 else:
-                    self._inject[j] = (fname, code, task_name, times - 1)
-                return self._err(code, "injected by the test")
+                    self._inject[j] = (fname, code, task_name, times - 1, after)
+                if not after:
+                    return self._err(code, "injected by the test")
+                injected = code
+                break
         handler = getattr(self, "_" + name[len("DAQmx"):], None)
         if handler is None:
             raise NotImplementedError(f"fake DAQmx: {name} is a real function the model does not implement")
         code = handler(*decoded)
         self._settle()
+        if injected is not None and code == 0:
+            return injected if injected > 0 else self._err(injected, "injected by the test")
         return code
 
     def _task_name_of(self, decoded: list) -> str | None:
@@ -306,9 +313,11 @@ class FakeDAQmx:
         self.t += dt
         self._settle()
 
-    def inject(self, function: str, code: int, task: str | None = None, times: int = 1) -> None:
-        """The next ``times`` calls of ``function`` (on the task named ``task``) return ``code``."""
-        self._inject.append((function, code, task, times))
+    def inject(self, function: str, code: int, task: str | None = None, times: int = 1,
+               after: bool = False) -> None:
+        """The next ``times`` calls of ``function`` (on the task named ``task``) return ``code``: instead of
+        doing anything, or (``after``) once the call did its work and succeeded (a warning with data)."""
+        self._inject.append((function, code, task, times, after))
 
     def kill_process(self) -> None:
         """The process owning every task dies (``kill -9``): DAQmx forgets its tasks, stops nothing; a
