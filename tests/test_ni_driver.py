@@ -19,6 +19,7 @@ holds at the loop rate, that the watchdog really drives the lines. See docs/ni-b
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
@@ -458,7 +459,7 @@ def test_finding_reactivation_clears_old_tasks_first(rig):
     assert rig.lib.tasks == {}
 
 
-def test_finding_reactivation_after_a_failed_activation(rig):
+def test_reactivation_after_a_failed_activation(rig):
     rig.lib.inject("DAQmxStartTask", E_RESOURCE_RESERVED, task="pzctl_ai")
     d = rig.driver()
     with pytest.raises(DriverFault):
@@ -504,8 +505,6 @@ def test_finding_expiry_in_a_run_faults_and_an_operator_reset_recovers(rig):
 
 
 def test_finding_restart_after_kill_refuses_until_the_operator_clears(rig, capsys):
-    from pzctl.hw.ni_driver import _clear_watchdog_cli
-
     d = rig.driver()
     d.activate()
     tick(d, (3.0, 3.0, 3.0))
@@ -518,6 +517,8 @@ def test_finding_restart_after_kill_refuses_until_the_operator_clears(rig, capsy
     assert "expired" in restarted.fault_reason
     assert not events(rig.lib, "wd_cleared") and not events(rig.lib, "device_reset")
     assert rig.outputs_safe()  # the refusal did not touch the lines
+    from pzctl.hw.ni_driver import _clear_watchdog_cli
+
     assert _clear_watchdog_cli(["clear-watchdog", rig.dev]) == 0  # the operator, after checking the stage
     if rig.dev.startswith("cDAQ"):
         assert "DAQmxResetDevice" in rig.lib.names() and "chassis reset" in capsys.readouterr().out
@@ -532,17 +533,18 @@ def test_finding_shutdown_confirms_the_safe_value_before_disarming(rig):
     d = rig.driver()
     d.activate()
     tick(d, (2.0, 2.0, 2.0))
-    tick(d, SAFE)  # the loop's ramp ends at the safe value ...
-    rig.lib.advance(1.2 * PERIOD)  # ... and its last tick ran late
-    d.deactivate()
+    d.read(np.zeros(3))
+    rig.lib.advance(1.2 * PERIOD)  # the last tick ran late: the ramp's final (safe) write comes after a clock
+    with contextlib.suppress(DriverError):  # a late write is a counted tick, not a fault
+        d.write(np.array(SAFE))
+    d.shutdown()  # the safe sample is still waiting for a clock edge that a stopped task never gives it
     disarmed = events(rig.lib, "wd_disarmed")
     assert disarmed, "the watchdog was not disarmed"
-    safe_out = [e for e in events(rig.lib, "ao_pins") if e[2] == SAFE and e[0] <= disarmed[0][0]]
-    assert safe_out, "the safe value was not on the pins before the watchdog was disarmed"
+    before = [e[2] for e in events(rig.lib, "ao_pins") if e[0] <= disarmed[-1][0]]
+    assert before[-1] == SAFE, f"the pins held {before[-1]} V when the watchdog was disarmed"
     assert rig.ao() == list(SAFE)
     names = rig.lib.names()
     assert names.index("DAQmxSetTimingAttribute") > names.index("DAQmxStopTask")  # AO on-demand after stop
-    d.shutdown()
 
 
 def test_finding_failed_safe_write_leaves_the_watchdog_armed(rig):
