@@ -820,11 +820,13 @@ def test_autospec_late_errors_from_the_calls_that_raise_them(interp):
                     reason="needs NI-DAQmx with a simulated PCIe-6363 'SimDev1' (docs/ni-bringup.md, "
                            "'Simulated-device tier'; PZCTL_NI_SIMULATED=1)")
 def test_simulated_device_tier():  # pragma: no cover - needs the NI-DAQmx runtime
-    """Against NI-DAQmx's own simulated device: real argument checking and task model, no timing."""
+    """Against NI-DAQmx's own simulated device: real argument checking and task model, no timing (so late
+    ticks are not asserted). Run by .ci/ni-simulated where the runtime is installed."""
     dev = os.environ.get("PZCTL_NI_DEVICE", "SimDev1")
     d = NiDriver()
     d.configure(DriverSpec(axes=("x", "y", "z"), rate_hz=1000.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3,
-                           safe_volts=(0.0,) * 3, options=opts(dev, watchdog={"enabled": "auto"})))
+                           safe_volts=(0.0,) * 3,
+                           options=opts(dev, watchdog={"enabled": "auto"}, max_consecutive_late=10**6)))
     d.activate()
     try:
         for _ in range(100):
