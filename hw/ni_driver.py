@@ -261,6 +261,9 @@ class NiDriver(Driver):
             if not o.ao_min[i] <= s <= o.ao_max[i]:
                 raise ConfigError(f"{self.path}.ao.min_v", spec.options["ao"].get("min_v"),
                                   f"an AO range containing the safe value {s:g} V on axis {spec.axes[i]}")
+        if o.read_timeout_s < 2.0 / spec.rate_hz:
+            raise ConfigError(f"{self.path}.read_timeout_s", o.read_timeout_s,
+                              f"at least two sample periods at {spec.rate_hz:g} Hz ({2.0 / spec.rate_hz:g} s)")
         self.device = o.device
         self._um_per_v = np.array(o.um_per_v)
         self._offset_v = np.array(o.offset_v)
@@ -492,6 +495,8 @@ class NiDriver(Driver):
         then disarm the watchdog. The loop has already ramped the outputs to the safe value."""
         from nidaqmx.constants import SampleTimingType
 
+        if self._ai is None and self._ao is None and self._do is None:
+            return  # nothing open (already deactivated, or the fault path after a failed deactivate)
         self.deactivate_step_v = float(np.max(np.abs(self._last_written - self._safe))) if self._ao else 0.0
         if self.deactivate_step_v > 1e-3:
             log.warning("ni: deactivate with outputs %.3g V from the safe value (not ramped by the loop)",
@@ -547,9 +552,13 @@ class NiDriver(Driver):
         self._close_all()
 
     def reset(self) -> None:
-        """An operator's fault reset: the next activation may clear an expired watchdog."""
-        self._operator_recovery = True
-        self._keep_wd_armed = False
+        """An operator's fault reset (``pzctl reset``): the next activation may clear an expired watchdog.
+        Outside FAULT it does nothing, like the base class, and grants nothing."""
+        from pzctl.hw.base import DriverState
+
+        if self.state is DriverState.FAULT:
+            self._operator_recovery = True
+            self._keep_wd_armed = False
         super().reset()
 
     def _close_all(self) -> None:

@@ -528,6 +528,26 @@ def test_finding_restart_after_kill_refuses_until_the_operator_clears(rig, capsy
     again.shutdown()
 
 
+def test_only_a_fault_reset_grants_recovery(rig):
+    d = rig.driver()
+    d.activate()
+    tick(d)
+    rig.lib.kill_process()
+    rig.lib.advance(0.5)
+    fresh = NiDriver()
+    fresh.reset()  # not in FAULT: no operator decision to act on
+    fresh.configure(rig.spec())
+    with pytest.raises(DriverFault, match="expired"):
+        fresh.activate()
+    assert not events(rig.lib, "wd_cleared") and not events(rig.lib, "device_reset")
+
+
+def test_read_timeout_must_cover_the_sample_period():
+    with pytest.raises(ConfigError) as ei:
+        driver(read_timeout_s=0.0005)  # one period at 2 kHz
+    assert ei.value.path == "driver.options.read_timeout_s"
+
+
 # ==== finding: safe shutdown ============================================================================
 def test_finding_shutdown_confirms_the_safe_value_before_disarming(rig):
     d = rig.driver()
