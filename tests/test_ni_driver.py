@@ -878,3 +878,63 @@ def test_hardware_open_loop_low_voltage():  # pragma: no cover - hardware only
     finally:
         d.shutdown()
     assert d.stats()["safe_confirmed"] is True
+
+
+# ==== through the daemon's real loop (in process, on the fake library's simulated clock) ==================
+def test_the_daemon_loop_ramps_to_safe_before_the_driver_disarms(rig):
+    """The loop's stop ramps the outputs to the safe value at the slew limit; the driver then stops, writes
+    the safe value on-demand and disarms: no step from a live value, nothing late, nothing expired."""
+    import dataclasses
+    from multiprocessing import Pipe
+
+    from daemon_helpers import config_text
+
+    from pzctl.daemon import loop as L
+    from pzctl.daemon import reference as refs
+    from pzctl.daemon.config import load_yaml_lines, parse_config
+    from pzctl.daemon.model import build_initial
+    from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
+    from pzctl.mpi.compensator import Compensator
+
+    class StopAfter(NiDriver):
+        def write(self, volts):
+            super().write(volts)
+            self.written.append(volts.copy())
+            if len(self.written) == 300:
+                self.loop.stop_requested = True
+
+    d, lines = load_yaml_lines(config_text(rate=RATE, driver="sim", mode="open", ident=False), "ni.yaml")
+    cfg = parse_config(d, lines, "ni.yaml", ".")
+    o = opts(rig.dev, rig.enable)
+    o["ai"].update(um_per_v=2.0, offset_v=5.0)  # loopback AO -> AI: y = (u - 5 V) * 2 µm/V, inside the stroke
+    o["ao"].update(min_v=-5.0, max_v=15.0)
+    drv = StopAfter()
+    drv.written = []
+    drv.configure(dataclasses.replace(L.driver_spec(cfg), options=o))
+    drv.activate()
+    n = cfg.n_axes
+    bufs = [SampleRing(1 << 14, L.row_width(n), create=True), SeqBuffer(L.status_size(n), create=True),
+            Counters(4, create=True)]
+    plumb = build_initial(cfg)
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    a, b = Pipe()
+    try:
+        loop = L.Loop(cfg, drv, Compensator(plumb.model), None, bufs[0], bufs[1], weights, bufs[2], b,
+                      model_plumbing=plumb, clock=lambda: int(rig.lib.t * 1e9))
+        drv.loop = loop
+        bufs[2].cells[0] = 1
+        loop.src = refs.Hold(np.array([4.0, -4.0, 2.0]))  # hold a position away from the safe value
+        assert loop.run() == 0
+    finally:
+        for buf in (*bufs, weights):
+            buf.close()
+    drv.deactivate()
+    u = np.array(drv.written)
+    assert np.abs(u).max() > 0.1  # it moved
+    np.testing.assert_allclose(u[-1], 0.0, atol=1e-12)  # the loop's ramp ended at the safe value
+    dv = np.abs(np.diff(u, axis=0)).max()
+    assert dv <= 2000.0 / RATE * (1 + 1e-9)  # at the slew limit, never a step
+    assert drv.stats()["deactivate_step_v"] == 0.0 and drv.stats()["safe_confirmed"] is True
+    assert drv.late_ticks == 0 and not events(rig.lib, "wd_expired")
+    assert rig.ao() == [0.0, 0.0, 0.0] and events(rig.lib, "wd_disarmed")
+    assert not rig.enable or enable_pin(rig.lib, rig.enable_line) is False
