@@ -41,6 +41,7 @@ from pzctl.daemon.model import build_initial
 from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
 from pzctl.daemon.sources import build_source
 from pzctl.mpi.compensator import Compensator
+from pzctl.recording import read_recording
 
 STAGE_YAML = Path(__file__).resolve().parents[1] / "config" / "xyz200m-sim.yaml"
 RATE = 1000.0
@@ -113,7 +114,7 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
     axes = "{name: %s, v_min: %s, v_max: %s, u_center: 5.0, gain_um_per_v: %s, slew_v_per_s: 2000.0, " \
            "safe_v: 0.0, stroke_um: [%s, %s]}"
     txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False, extra=extra)
-    txt = txt.replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 1000000\n  spin_us: 10000")
+    txt = txt.replace("max_missed_ms: 3600000", "max_missed_ms: 3600000\n  spin_us: 10000")
     if stage_cfg:
         import yaml
 
@@ -141,7 +142,7 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
         box["loop"] = loop
         beats.cells[0] = 1
         src = build_source({"name": "circle", "options": {"freq_hz": 2.0}, "repeat": True}, cfg)
-        assert loop.command({"op": "track", "source": src})["ok"]
+        assert loop.command({"kind": "track", "source": src})["ok"]
         rows = []
         # drain the ring while the loop runs (it holds fewer rows than the run produces)
         res = {}
@@ -340,13 +341,6 @@ def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_sa
 
 
 # ---- the real daemon (separate processes, real pacing) --------------------------------------------------
-def _read_recording(path):
-    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
-    names = lines[0].split(",")
-    data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
-    return {n: data[:, i] for i, n in enumerate(names)}
-
-
 def _daemon_track(tmp_path, tag, driver, rate, seconds):
     import time
 
@@ -359,7 +353,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     raw = yaml.safe_load(base.read_text())
     name = f"e2e{tag}{os.getpid()}"
     raw.update({"name": name, "runtime_dir": str(tmp_path / "rt")})
-    raw["loop"].update({"rate_hz": rate, "max_consecutive_missed": 10**9, "cpu": None})
+    raw["loop"].update({"rate_hz": rate, "max_missed_ms": 3.6e6, "cpu": None})
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
     raw["driver"] = driver
@@ -381,7 +375,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
         if proc.poll() is None:
             proc.terminate()
             proc.wait(30)
-    d = _read_recording(rec)
+    d = read_recording(rec)
     r = np.column_stack([d["r_x"], d["r_y"]])
     y = np.column_stack([d["y_x"], d["y_y"]])
     sel = slice(len(r) // 5, None)  # after the approach to the circle
