@@ -31,6 +31,15 @@ against a small behaviour model of the parts the NI driver's safety depends on:
 Time is simulated: it moves only when a call blocks on a clock edge, when a call has a modelled cost
 (StartTask: ``start_cost_s``) or when a test calls :meth:`FakeDAQmx.advance`. Nothing sleeps.
 
+Why a Python object and not a small C library compiled at test time (``cc``/``gcc`` do exist on this CI
+image): a compiled library receives raw registers, so an argtype of the wrong kind but the same size (an
+int declared where NIDAQmx.h has float64) would pass garbage silently; here each declared argtype is
+compared with the header's prototype and each argument goes through that argtype's ``from_param``, which
+is the conversion ctypes itself performs, so both mistakes fail loudly. The behaviour model (simulated
+time, pins, a watchdog that outlives a killed process) is what the findings depend on, and in Python the
+tests can read it (``events``, ``device().ao_pins``) without an inspection API across the C boundary.
+What it cannot show: the platform calling convention itself; the simulated-device tier and the rig do.
+
 Modelled, not verified against NI hardware: which error code each family returns for an unsupported
 feature (the codes are DAQmx's own, but the choice per situation is this model's), the default of Report
 Missed Samples, that the watchdog timer outlives a killed process, and the cDAQ clear-by-reset rule.
