@@ -20,8 +20,9 @@ driver:
       line: Dev1/port0/line0             # driven high only while the loop runs; watchdog expiry -> low
     pacing: wait                         # wait: DAQmx Wait For Next Sample Clock (late ticks seen) | read
     sample_clock_source: ""              # "" = onboard clock; AO always runs on /Dev1/ai/SampleClock
-    read_timeout_s: 0.5
+    read_timeout_s: 0.05                 # < watchdog.timeout_s: a stalled clock is reported as a timeout
     max_consecutive_late: 5              # late ticks (-209800..-209803, -201027) in a row -> fault
+    max_consecutive_errors: 3            # wait/read timeouts in a row -> fault
     watchdog:
       enabled: auto                      # auto: run without only if the device has none (-200662), loudly
       timeout_s: 0.1                     # <= 34 s on X Series, <= 107 s on cDAQ

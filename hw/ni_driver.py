@@ -17,8 +17,9 @@ Options (``driver.options``)::
     enable: {line: Dev1/port0/line0}   # DO line wired to the amplifier's enable input (active high)
     pacing: wait                       # wait: DAQmx Wait For Next Sample Clock, then read | read: read blocks
     sample_clock_source: ""            # AI sample clock terminal; "" = the device's onboard clock
-    read_timeout_s: 0.5                # how long a wait/read may block for the sample clock
+    read_timeout_s: 0.05               # how long a wait/read may block for the sample clock (< watchdog)
     max_consecutive_late: 5            # late ticks in a row that make a fault
+    max_consecutive_errors: 3          # wait/read timeouts in a row that make a fault
     watchdog: {enabled: auto, timeout_s: 0.1, ao_expiration: auto}
 
 Protection. A hardware watchdog timer (``nidaqmx.system.WatchdogTask``) puts lines at their expiration
@@ -90,7 +91,10 @@ TERMINAL = {"default": "DEFAULT", "rse": "RSE", "nrse": "NRSE", "differential": 
             "pseudo_differential": "PSEUDO_DIFF"}
 PACING = ("wait", "read")
 _KNOWN = ("device", "ai", "ao", "enable", "pacing", "sample_clock_source", "read_timeout_s",
-          "max_consecutive_late", "watchdog", "task_prefix")
+          "max_consecutive_late", "max_consecutive_errors", "watchdog", "task_prefix")
+#: a sample clock edge that did not come within read_timeout_s: counted (a glitch on an external clock),
+#: a fault after max_consecutive_errors in a row. Every other DAQmx error is a fault at once.
+TIMEOUTS = frozenset({-200474, -200284})  # OperationTimedOut, SamplesNotYetAvailable
 _LINE = re.compile(r"^[^/]+/port\d+/line\d+$", re.IGNORECASE)
 _EXPIRED_HELP = ("check the stage and amplifier, then recover: `pzctl reset` on a running daemon, or "
                  "`python -m pzctl.hw.ni_driver clear-watchdog {dev}` before restarting it "
@@ -123,6 +127,7 @@ class NiOptions:
     clock_source: str
     read_timeout_s: float
     max_late: int
+    max_errors: int
     watchdog: bool | str  # True | False | "auto"
     watchdog_timeout_s: float
     ao_expiration: bool | str  # True | False | "auto"
@@ -182,8 +187,9 @@ def parse_options(options: Mapping[str, Any], path: str, n_axes: int) -> NiOptio
     if not isinstance(clock, str):
         raise ConfigError(f"{path}.sample_clock_source", clock,
                           "a terminal name such as '/Dev1/PFI0', or '' for the onboard clock")
-    read_timeout = opt.get_num(o, "read_timeout_s", path, 0.5, lo=0, lo_open=True, hi=10)
+    read_timeout = opt.get_num(o, "read_timeout_s", path, 0.05, lo=0, lo_open=True, hi=10)
     max_late = opt.get_num(o, "max_consecutive_late", path, 5, lo=1, integer=True)
+    max_errors = opt.get_num(o, "max_consecutive_errors", path, 3, lo=1, integer=True)
     prefix = opt.get_str(o, "task_prefix", path, "pzctl")
     wp = f"{path}.watchdog"
     wd = opt.mapping(o.get("watchdog", {}), wp)
@@ -196,9 +202,13 @@ def parse_options(options: Mapping[str, Any], path: str, n_axes: int) -> NiOptio
         modes[key] = v
     # the largest any family allows; activation checks the device's own bound
     timeout = opt.get_num(wd, "timeout_s", wp, 0.1, lo=0, lo_open=True, hi=max(WD_MAX_TIMEOUT_S.values()))
+    if modes["enabled"] is not False and not read_timeout < timeout:
+        # a stalled clock must be reported as what it is (a timeout) before the watchdog expires
+        raise ConfigError(f"{path}.read_timeout_s", read_timeout,
+                          f"less than watchdog.timeout_s ({timeout:g} s)")
     return NiOptions(device, sides["ai"][0], terminal, sides["ai"][1], sides["ai"][2], tuple(k), tuple(off),
                      sides["ao"][0], sides["ao"][1], sides["ao"][2], enable_line, pacing, clock,
-                     float(read_timeout), int(max_late), modes["enabled"], float(timeout),
+                     float(read_timeout), int(max_late), int(max_errors), modes["enabled"], float(timeout),
                      modes["ao_expiration"], prefix)
 
 
@@ -282,6 +292,7 @@ class NiDriver(Driver):
         self.product = ""
         self.late_ticks = self.late_warnings = self.late_errors = 0
         self.consecutive_late = 0
+        self.consecutive_errors = self.timeouts = 0
         self.other_warnings = 0
         self.last_warning_code: int | None = None
         self.last_late_code: int | None = None
@@ -583,6 +594,7 @@ class NiDriver(Driver):
         return {"reads": self.n_reads, "writes": self.n_writes, "late_ticks": self.late_ticks,
                 "late_warnings": self.late_warnings, "late_errors": self.late_errors,
                 "consecutive_late": self.consecutive_late, "last_late_code": self.last_late_code,
+                "timeouts": self.timeouts, "consecutive_errors": self.consecutive_errors,
                 "other_warnings": self.other_warnings, "last_warning_code": self.last_warning_code,
                 "watchdog": self.watchdog_state, "protection": self.protection,
                 "safe_confirmed": self.safe_confirmed, "deactivate_step_v": self.deactivate_step_v}
@@ -596,6 +608,16 @@ class NiDriver(Driver):
             raise DriverFault(f"ni: {self.consecutive_late} late ticks in a row (DAQmx {code}, {what}: "
                               f"{LATE_ERRORS.get(-abs(code), '')}): the loop cannot keep "
                               f"{self.spec.rate_hz:g} Hz")
+
+    def _timeout(self, code: int, what: str) -> None:
+        """A clock edge that did not come: counted and the tick skipped; a run of them is a fault."""
+        self.timeouts += 1
+        self.consecutive_errors += 1
+        if self.consecutive_errors >= self.o.max_errors:
+            raise DriverFault(f"ni: {self.consecutive_errors} {what} timeouts in a row (DAQmx {code}): no sample "
+                              f"clock from {self.o.clock_source or 'the onboard clock'} within "
+                              f"{self.o.read_timeout_s:g} s")
+        raise DriverError(f"ni: {what} timed out (DAQmx {code})")
 
     def _status(self, code: int, what: str) -> bool:
         """A status code from a direct C call: True if the tick's sample is usable."""
@@ -611,10 +633,14 @@ class NiDriver(Driver):
             self.late_errors += 1
             self._late(code, what)
             return True  # the wait resynchronised to the next clock: the sample is current
+        if code in TIMEOUTS:
+            self._timeout(code, what)
         raise DriverFault(f"ni: DAQmx error {code} during {what}: {_first_line(_daq_error(code, what))}")
 
     def _daq_exc(self, exc: Exception, what: str) -> None:
         code = getattr(exc, "error_code", None)
+        if code in TIMEOUTS and what == "read":
+            self._timeout(code, what)
         if code in LATE_ERRORS:
             self.late_errors += 1
             self._late(code, what)
@@ -651,6 +677,7 @@ class NiDriver(Driver):
             if getattr(exc, "error_code", None) is None:
                 raise
             self._daq_exc(exc, "read")
+        self.consecutive_errors = 0
         np.subtract(self._vbuf, self._offset_v, out=out)
         np.multiply(out, self._um_per_v, out=out)
         if not late:

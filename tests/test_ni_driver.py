@@ -77,7 +77,7 @@ def opts(dev: str = "Dev1", enable: bool = True, **over):
                 "min_v": -10.0, "max_v": 10.0, "um_per_v": [20.0, 20.0, 10.0], "offset_v": 0.5},
          "ao": {"channels": [f"{ao}{i}" for i in range(3)], "min_v": -10.0, "max_v": 10.0},
          "enable": {"line": en} if enable else None,
-         "read_timeout_s": 0.25,
+         "read_timeout_s": 0.05,
          "max_consecutive_late": 3,
          "watchdog": {"enabled": "auto", "timeout_s": 0.1}}
     o.update(over)
@@ -542,10 +542,37 @@ def test_only_a_fault_reset_grants_recovery(rig):
     assert not events(rig.lib, "wd_cleared") and not events(rig.lib, "device_reset")
 
 
-def test_read_timeout_must_cover_the_sample_period():
+@pytest.mark.parametrize("timeout", [0.0005, 0.1, 0.2])  # one period at 2 kHz; not below the watchdog's
+def test_read_timeout_between_two_periods_and_the_watchdog_timeout(timeout):
     with pytest.raises(ConfigError) as ei:
-        driver(read_timeout_s=0.0005)  # one period at 2 kHz
+        driver(read_timeout_s=timeout)
     assert ei.value.path == "driver.options.read_timeout_s"
+    driver(read_timeout_s=0.2, watchdog={"enabled": False})  # no watchdog: only the period bound
+
+
+def test_a_stalled_clock_is_counted_then_faults(rig):
+    d = rig.driver(max_consecutive_errors=3)
+    d.activate()
+    tick(d)
+    rig.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=2)  # no clock edge within the timeout
+    for _ in range(2):
+        with pytest.raises(DriverError) as ei:
+            d.read(np.zeros(3))
+        assert not isinstance(ei.value, DriverFault)
+    tick(d)  # the clock is back: the run ends
+    assert d.stats()["timeouts"] == 2 and d.stats()["consecutive_errors"] == 0
+    rig.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=10)
+    with pytest.raises(DriverFault, match="3 wait for next sample clock timeouts in a row"):
+        for _ in range(3):
+            try:
+                d.read(np.zeros(3))
+            except DriverFault:
+                raise
+            except DriverError:
+                continue
+            raise AssertionError("a timed-out wait returned a sample")
+    d.fault("clock")
+    d.shutdown()
 
 
 # ==== finding: safe shutdown ============================================================================
@@ -731,7 +758,7 @@ def setup_calls():
         ("cfg_watchdog_ao_expir_states", ("wd_h", "Dev1/ao0:2", [0.0, 0.0, 1.5], [10322] * 3)),
         ("create_task", ("pzctl_en",)),
         ("create_do_chan", ("en_h", "Dev1/port0/line0", "amp_enable", LineGrouping.CHAN_PER_LINE.value)),
-        ("write_digital_lines", ("en_h", 1, True, 0.25, GBC, [False])),
+        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),
         ("create_task", ("pzctl_ai",)),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai0", "pos_x", DIFF, -10.0, 10.0, VOLTS, "")),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai1", "pos_y", DIFF, -10.0, 10.0, VOLTS, "")),
@@ -742,11 +769,11 @@ def setup_calls():
         ("create_ao_voltage_chan", ("ao_h", "Dev1/ao1", "amp_y", -10.0, 10.0, VOLTS, "")),
         ("create_ao_voltage_chan", ("ao_h", "Dev1/ao2", "amp_z", -10.0, 10.0, VOLTS, "")),
         ("cfg_samp_clk_timing", ("ao_h", RATE, "/Dev1/ai/SampleClock", Edge.RISING.value, HWTSP, 1000)),
-        ("write_analog_f64", ("ao_h", 1, False, 0.25, GBC, [0.0, 0.0, 1.5])),
+        ("write_analog_f64", ("ao_h", 1, False, 0.05, GBC, [0.0, 0.0, 1.5])),
         ("start_task", ("ao_h",)),
         ("start_task", ("wd_h",)),
         ("start_task", ("ai_h",)),
-        ("write_digital_lines", ("en_h", 1, True, 0.25, GBC, [True])),
+        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [True])),
         ("control_watchdog_task", ("wd_h", WDTTaskAction.RESET_TIMER.value)),
     ]
 
@@ -776,8 +803,8 @@ def test_autospec_tick_and_clean_shutdown(interp):
     d.write(np.array([1.0, 2.0, 3.0]))
     assert calls(interp) == [
         ("control_watchdog_task", ("wd_h", WDTTaskAction.RESET_TIMER.value)),  # before the first wait
-        ("read_analog_f64", ("ai_h", 1, 0.25, GBC, [1.5, 2.5, 3.5])),
-        ("write_analog_f64", ("ao_h", 1, False, 0.25, GBC, [1.0, 2.0, 3.0])),
+        ("read_analog_f64", ("ai_h", 1, 0.05, GBC, [1.5, 2.5, 3.5])),
+        ("write_analog_f64", ("ao_h", 1, False, 0.05, GBC, [1.0, 2.0, 3.0])),
         ("control_watchdog_task", ("wd_h", WDTTaskAction.RESET_TIMER.value)),
     ]
     assert [c[0] for c in interp.c_calls] == ["DAQmxWaitForNextSampleClock"]
@@ -789,8 +816,8 @@ def test_autospec_tick_and_clean_shutdown(interp):
         ("stop_task", ("ao_h",)),
         ("set_timing_attribute_int32", ("ao_h", 0x1347, 10390)),  # AO to on-demand
         ("start_task", ("ao_h",)),
-        ("write_analog_f64", ("ao_h", 1, False, 0.25, GBC, [0.0, 0.0, 1.5])),  # safe value, confirmed
-        ("write_digital_lines", ("en_h", 1, True, 0.25, GBC, [False])),  # amplifier disabled
+        ("write_analog_f64", ("ao_h", 1, False, 0.05, GBC, [0.0, 0.0, 1.5])),  # safe value, confirmed
+        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),  # amplifier disabled
         ("stop_task", ("wd_h",)),  # only then disarmed
         ("clear_task", ("ai_h",)),
         ("clear_task", ("ao_h",)),
