@@ -35,6 +35,14 @@ from pzctl.hw import _options as opt
 
 from pzctl.errors import ConfigError
 
+#: the register map of config/driver-modbus.yaml (float32 setpoints in holding, positions in input registers);
+#: what ``pzctl sim serve --modbus`` serves by default
+DEFAULT_MAP: dict[str, Any] = {
+    "word_order": "big",
+    "setpoint": {"table": "holding", "address": 0, "type": "float32", "scale": 1.0, "offset": 0.0},
+    "position": {"table": "input", "address": 0, "type": "float32", "scale": 1.0, "offset": 0.0},
+}
+
 TYPES: dict[str, tuple[str, int, bool]] = {  # name -> (struct code, registers, is_integer)
     "float32": ("f", 2, False),
     "int16": ("h", 1, True),

@@ -134,9 +134,12 @@ class AsciiSerialDriver(Driver):
         self.budget = ErrorBudget(o.max_consecutive_errors, "serial-ascii", self.port)
         self.identity = ""
         # the read commands never change: encode them once
-        c = self.cmds
-        self._read_cmds = ([c["read_all"].format().encode("ascii") + self.term] if c["read_all"] else
-                           [c["read"].format(axis=a).encode("ascii") + self.term for a in self.axis_ids])
+        read_all, read = self.cmds["read_all"], self.cmds["read"]
+        if read_all:
+            self._read_cmds = [read_all.format().encode("ascii") + self.term]
+        else:
+            assert read is not None  # check_options: a read or a read_all template
+            self._read_cmds = [read.format(axis=a).encode("ascii") + self.term for a in self.axis_ids]
 
     def _send(self, line: str) -> None:
         self._tr.write(line.encode("ascii") + self.term)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import struct
 from binascii import crc_hqx
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 from pzctl.errors import PzctlError
@@ -165,7 +165,7 @@ def sample_payload_size(n_axes: int) -> int:
     return _SAMPLE_HEAD.size + 8 * n_axes
 
 
-def pack_sample(ack_seq: int, flags: int, pos_um: Sequence[float], volts: Sequence[float]) -> bytes:
+def pack_sample(ack_seq: int, flags: int, pos_um: Collection[float], volts: Collection[float]) -> bytes:
     n = len(pos_um)
     return _SAMPLE_HEAD.pack(ack_seq & 0xFFFF, flags) + struct.pack(f"<{2 * n}f", *pos_um, *volts)
 

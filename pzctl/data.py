@@ -14,6 +14,7 @@ Treatment of bad data is explicit, never silent:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -168,7 +169,8 @@ def record_from_table(
     )
 
 
-def write_csv(path: str | Path, t: np.ndarray, columns: dict[str, np.ndarray], comments: list[str] = ()) -> None:
+def write_csv(path: str | Path, t: np.ndarray, columns: dict[str, np.ndarray],
+              comments: Sequence[str] = ()) -> None:
     """Write ``t`` and named columns (``u_x``, ``y_x``, ...) in the shared format."""
     names = ["t", *columns]
     arr = np.column_stack([t, *columns.values()])

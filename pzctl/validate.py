@@ -58,14 +58,14 @@ def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
         if isinstance(n, yaml.MappingNode):
             out = {}
             for k, v in n.value:
-                key = loader.construct_object(k, deep=True)  # type: ignore[no-untyped-call]
+                key = loader.construct_object(k, deep=True)
                 sub = join(path, str(key))
                 out[key] = conv(v, sub)
                 lines[sub] = k.start_mark.line + 1  # the key's line, not its value's (a block value starts below)
             return out
         if isinstance(n, yaml.SequenceNode):
             return [conv(v, join(path, i)) for i, v in enumerate(n.value)]
-        return loader.construct_object(n, deep=True)  # type: ignore[no-untyped-call]
+        return loader.construct_object(n, deep=True)
 
     return conv(node, ""), lines
 

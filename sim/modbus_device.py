@@ -18,6 +18,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from pzctl.hw.modbus_map import RegisterMap, decode_raw, encode_raw
@@ -57,8 +58,8 @@ class ModbusDeviceEmulator:
             self._hold[f_addr] = regs
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
-        self._server = None
-        self._wd_handle = None
+        self._server: Any = None  # a pymodbus ModbusTcpServer or ModbusSerialServer while listening
+        self._wd_handle: asyncio.TimerHandle | None = None
 
     # ---- register encoding -----------------------------------------------------------------------------
     def _encode_setpoints(self, u) -> dict[int, int]:
@@ -166,15 +167,16 @@ class ModbusDeviceEmulator:
         return self
 
     def _call(self, coro, timeout: float):
+        assert self._loop is not None, "start() first"
         return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
 
     async def _listen(self) -> None:
         from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 
         if self.serial_port is not None:
-            server = ModbusSerialServer(self._simdevice(), port=self.serial_port, baudrate=self.baudrate)
-            await server.serve_forever(background=True)
-            self._server = server
+            rtu = ModbusSerialServer(self._simdevice(), port=self.serial_port, baudrate=self.baudrate)
+            await rtu.serve_forever(background=True)
+            self._server = rtu
             return
         last = None
         for _ in range(50):  # the port may linger briefly after go_away()
@@ -187,7 +189,7 @@ class ModbusDeviceEmulator:
                 continue
             self._server = server
             if self.port == 0:
-                self.port = server.transport.sockets[0].getsockname()[1]
+                self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
             return
         raise RuntimeError(f"modbus emulator: cannot listen on {self.host}:{self.port}: {last}")
 

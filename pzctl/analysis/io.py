@@ -18,9 +18,9 @@ from pzctl.recording import read_f64
 def load_record(path: str | Path, *, columns: str | None = None, resample: bool = False,
                 drop_nan: bool = False) -> Record:
     path = Path(path)
-    kw = {"resample": resample, "nan_policy": "drop" if drop_nan else "error"}
+    nan_policy = "drop" if drop_nan else "error"
     if path.suffix == ".f64":
-        return record_from_table(read_f64(path), **kw)
+        return record_from_table(read_f64(path), resample=resample, nan_policy=nan_policy)
     try:
         text = path.read_text()
     except OSError as exc:
@@ -29,7 +29,7 @@ def load_record(path: str | Path, *, columns: str | None = None, resample: bool 
         names = [c.strip() for c in columns.split(",")]
         names = [c if c else f"_ignored{i}" for i, c in enumerate(names)]
         text = ",".join(names) + "\n" + text
-    return parse_csv(text, source=str(path), **kw)
+    return parse_csv(text, source=str(path), resample=resample, nan_policy=nan_policy)
 
 
 def shared_data_dir() -> Path:

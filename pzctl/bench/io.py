@@ -38,6 +38,7 @@ def _serve(args, extra: list[str]) -> tuple[subprocess.Popen, dict]:
     if args.sched_fifo:
         cmd += ["--sched-fifo"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None  # both are PIPEs
     line = proc.stdout.readline()
     if not line:
         err = proc.stderr.read()
@@ -83,7 +84,7 @@ def run_io_bench(args: Any) -> dict[str, Any]:
                 extra += ["--map", _map_file(tmp)]
                 regs = FC23_MAP
             proc, info = _serve(args, extra)
-            from pzctl.commands.sim_serve import DEFAULT_MAP
+            from pzctl.hw.modbus_map import DEFAULT_MAP
 
             opts = {"host": "127.0.0.1", "port": info["port"], "registers": regs or DEFAULT_MAP,
                     "timeout_s": 0.5, "batch": args.batch}
@@ -155,6 +156,7 @@ def run_io_bench(args: Any) -> dict[str, Any]:
                 rd_ns[i - n_warm] = t1 - t0
             k += 1
             i += 1
+        assert t_start is not None  # set at the first measured tick
         elapsed = (clock() - t_start) / 1e9
         st = drv.stats()
         if paced:

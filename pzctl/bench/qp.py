@@ -147,6 +147,7 @@ def run(reps: int = 300, scales=(1, 2, 4), others: bool = True) -> dict:
         row["identqp"] = summarize_us(ns)
         res = q.solve(dbs[1])
         ref = res.w
+        assert ref is not None, f"IdentQP found no solution at scale {scale}"
         row["cond_scaled"] = res.cond
         db = dbs[1]
 
@@ -160,7 +161,7 @@ def run(reps: int = 300, scales=(1, 2, 4), others: bool = True) -> dict:
         if others:
             for name, fn, n_rep in (("osqp", time_osqp, max(reps // 10, 5)), ("scipy_slsqp", time_scipy, 5)):
                 stats, x = fn(g, dbs, n_rep)
-                if stats is None:
+                if stats is None or x is None:
                     continue
                 row[name] = stats
                 row[f"{name}_vs_identqp_w_max_rel"] = float(np.abs(x - ref).max() / np.abs(ref).max())

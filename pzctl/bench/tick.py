@@ -12,6 +12,7 @@ from __future__ import annotations
 import gc
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -140,7 +141,7 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     for _ in range(2000):
         busy(n_busy)
     n_busy = max(1, int(n_busy * per_tick / ((time.perf_counter_ns() - t0) / 2000)))
-    res = {}
+    res: dict[str, Any] = {}
     if realtime:
         # as the loop process runs the tick: SCHED_FIFO, 1 ns timer slack, mlockall (best effort)
         from pzctl.daemon.pacer import setup_realtime

@@ -12,17 +12,14 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pzctl.errors import ConfigError
+from pzctl.hw.modbus_map import DEFAULT_MAP as DEFAULT_MAP  # re-exported; its home is the register-map module
 
 DEFAULT_STAGE = "config/xyz200m-sim.yaml"
-DEFAULT_MAP = {  # the map of config/driver-modbus.yaml
-    "word_order": "big",
-    "setpoint": {"table": "holding", "address": 0, "type": "float32", "scale": 1.0, "offset": 0.0},
-    "position": {"table": "input", "address": 0, "type": "float32", "scale": 1.0, "offset": 0.0},
-}
 
 
 def register(simsub) -> None:
@@ -96,6 +93,7 @@ def cmd_sim_serve(args) -> int:
     safe = np.clip(np.full(n, args.safe), plant.v_min, plant.v_max)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    emu: Any  # a SerialDeviceEmulator or a ModbusDeviceEmulator: both start() and stop()
     if args.serial:
         from pzctl.sim.serial_device import SerialDeviceEmulator
 
@@ -117,12 +115,14 @@ def cmd_sim_serve(args) -> int:
         if host not in ("127.0.0.1", "localhost", "::1"):
             print(f"pzctl sim serve: warning: listening on {host}, not loopback", file=sys.stderr)
         reg_map = load_register_map(args.map, n)
-        emu = ModbusDeviceEmulator(plant.step, reg_map, v_safe=safe, host=host, port=int(port),
-                                   watchdog_s=args.watchdog)
-        emu.start()
-        info = {"transport": "modbus-tcp", "host": host, "port": emu.port, "axes": list(plant.axes),
+        memu = ModbusDeviceEmulator(plant.step, reg_map, v_safe=safe, host=host, port=int(port),
+                                    watchdog_s=args.watchdog)
+        memu.start()
+        emu = memu
+        info = {"transport": "modbus-tcp", "host": host, "port": memu.port, "axes": list(plant.axes),
                 "driver": "modbus"}
-        hint = f"Modbus TCP on {host}:{emu.port}; driver: {{name: modbus, options: {{host: {host}, port: {emu.port}}}}}"
+        hint = (f"Modbus TCP on {host}:{memu.port}; driver: {{name: modbus, options: {{host: {host}, "
+                f"port: {memu.port}}}}}")
     if args.json:
         print(json.dumps(info), flush=True)
     else:

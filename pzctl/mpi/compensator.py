@@ -23,6 +23,8 @@ are recomputed from the forward play states (z0' formula), so the output does no
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from pzctl.errors import ModelError
@@ -128,6 +130,7 @@ class Compensator:
         if model.axes != self.axes:
             raise ModelError(f"new model axes {model.axes} differ from {self.axes}")
         old = self.model
+        assert old is not None  # set by __init__
         for p, q in zip(model.params, old.params, strict=True):
             if (p.n_h, p.n_s, p.r_k.size, p.lam.size) != (q.n_h, q.n_s, q.r_k.size, q.lam.size):
                 raise ModelError("new model has different operator counts; restart the compensator")
@@ -206,7 +209,7 @@ class Compensator:
         """
         return np.concatenate([getattr(self, f).ravel() for f in self.PARAM_FIELDS])
 
-    def param_installer(self, buf: np.ndarray):
+    def param_installer(self, buf: np.ndarray) -> Callable[[], None]:
         """An allocation-free ``install()`` that swaps in the parameter vector found in ``buf`` at call
         time — the same result as ``swap(model)`` (states carried over by the z0' map, creep states
         re-centred). The views on ``buf`` are made here, once."""
@@ -237,7 +240,8 @@ class Compensator:
     # ---- inspection (not real time) --------------------------------------------------------------------
     def forward_play_states(self) -> np.ndarray:
         self._zf[:, :, 0] = self._zi[:, :-1]
-        return np.matmul(self._mi, self._zf)[:, :, 0].copy()
+        out: np.ndarray = np.matmul(self._mi, self._zf)[:, :, 0].copy()
+        return out
 
     def creep_states(self) -> np.ndarray:
         """Creep states relative to the input centre (as ``forward_axis`` has them)."""

@@ -24,7 +24,8 @@ import numpy as np
 def play_step(x: float | np.ndarray, r: np.ndarray, z: np.ndarray) -> np.ndarray:
     """One sample of a play bank: returns the new states (broadcast x over the last axis of r/z)."""
     xa = np.asarray(x, dtype=float)[..., None]
-    return np.clip(z, xa - r, xa + r)
+    out: np.ndarray = np.clip(z, xa - r, xa + r)
+    return out
 
 
 def clamp_scan(lo: np.ndarray, hi: np.ndarray, z0: np.ndarray | None = None, block: int | None = None) -> np.ndarray:
@@ -94,12 +95,14 @@ def deadzone_bounds(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def superposition_elements(v: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Elementary dead zones of ``v`` (..., ) for thresholds ``r`` (n,): returns (..., n)."""
     lo, hi = deadzone_bounds(r)
-    return np.clip(np.asarray(v, dtype=float)[..., None] - r, lo, hi)
+    out: np.ndarray = np.clip(np.asarray(v, dtype=float)[..., None] - r, lo, hi)
+    return out
 
 
 def superposition(v: np.ndarray, r: np.ndarray, w: np.ndarray) -> np.ndarray:
     """S[v] = Σ w_i S_{r_i}(v), memoryless, elementwise over v."""
-    return superposition_elements(v, r) @ np.asarray(w, dtype=float)
+    out: np.ndarray = superposition_elements(v, r) @ np.asarray(w, dtype=float)
+    return out
 
 
 # ---- creep operators -------------------------------------------------------------------------------------

@@ -60,7 +60,8 @@ def play_state_map(w: np.ndarray, z: np.ndarray) -> np.ndarray:
     z = np.asarray(z, dtype=float)
     wz = w * z
     tail = np.cumsum(wz[..., ::-1], axis=-1)[..., ::-1] - wz  # Σ_{j>i} w_j z_j
-    return np.cumsum(w) * z + tail
+    out: np.ndarray = np.cumsum(w) * z + tail
+    return out
 
 
 def play_state_matrix(w: np.ndarray) -> np.ndarray:
@@ -282,7 +283,9 @@ class ModelSet:
                 i += s
             offset, x0, ts, delay, y0 = vec[i : i + 5]
             i += 5
-            ps.append(AxisParams(*parts[:6], w_k=parts[6], ts=ts, offset=offset, x0=x0, delay=int(delay), y0=y0))
+            r_h, w_h, r_s, w_s, r_k, lam, w_k = parts
+            ps.append(AxisParams(r_h, w_h, r_s, w_s, r_k, lam, w_k=w_k, ts=float(ts), offset=float(offset),
+                                 x0=float(x0), delay=int(delay), y0=float(y0)))
         if i != vec.size:
             raise ModelError(f"parameter vector has {vec.size} values, template needs {i}")
         return cls(template.axes, tuple(ps), version, template.meta)
