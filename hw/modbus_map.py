@@ -31,9 +31,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from pzctl.hw import _options as opt
-
 from pzctl.errors import ConfigError
+from pzctl.validate import PLAIN, Validator, load_yaml_lines
 
 #: the register map of config/driver-modbus.yaml (float32 setpoints in holding, positions in input registers);
 #: what ``pzctl sim serve --modbus`` serves by default
@@ -170,67 +169,69 @@ def decode_raw(type_: str, word_order: str, regs: Sequence[int]) -> float:
 _FIELD_KEYS = ("table", "address", "addresses", "type", "scale", "offset")
 
 
-def _parse_field(o: Any, path: str, n_axes: int, tables: Sequence[str], default_table: str) -> Field:
-    o = opt.mapping(o, path)
-    opt.no_unknown(o, path, _FIELD_KEYS)
-    table = opt.get_str(o, "table", path, default_table, choices=tables)
-    type_ = opt.get_str(o, "type", path, "float32", choices=tuple(TYPES))
+def _parse_field(o: Any, path: str, n_axes: int, tables: Sequence[str], default_table: str,
+                 v: Validator) -> Field:
+    o = v.mapping(o, path, none_is_empty=False)
+    v.no_unknown(o, path, _FIELD_KEYS)
+    table = v.string(o, "table", path, default_table, choices=tables)
+    type_ = v.string(o, "type", path, "float32", choices=tuple(TYPES))
     width = TYPES[type_][1]
     if "address" in o and "addresses" in o:
-        raise ConfigError(f"{path}.addresses", o["addresses"], "either address or addresses, not both")
+        raise v.err(f"{path}.addresses", o["addresses"], "either address or addresses, not both")
     if "addresses" in o:
-        lst = opt.get_list(o, "addresses", path, n_axes)
+        lst = v.seq(o, "addresses", path, n_axes)
         addrs = []
         for i, a in enumerate(lst):
             if isinstance(a, bool) or not isinstance(a, int) or not 0 <= a <= 65536 - width:
-                raise ConfigError(f"{path}.addresses[{i}]", a, f"a register address 0..{65536 - width}")
+                raise v.err(f"{path}.addresses[{i}]", a, f"a register address 0..{65536 - width}")
             addrs.append(a)
     elif "address" in o:
-        a0 = opt.get_num(o, "address", path, lo=0, integer=True)
+        a0 = v.integer(o, "address", path, lo=0)
         if a0 + n_axes * width > 65536:
-            raise ConfigError(f"{path}.address", a0,
+            raise v.err(f"{path}.address", a0,
                               f"an address with room for {n_axes} {type_} values below 65536")
         addrs = [a0 + i * width for i in range(n_axes)]
     else:
-        raise ConfigError(f"{path}.address", None, "a register address (required; or addresses: [...])")
-    scale = float(opt.get_num(o, "scale", path, 1.0))
+        raise v.err(f"{path}.address", None, "a register address (required; or addresses: [...])")
+    scale = float(v.num(o, "scale", path, 1.0))
     if scale == 0.0:
-        raise ConfigError(f"{path}.scale", o["scale"], "a non-zero number")
-    offset = float(opt.get_num(o, "offset", path, 0.0))
+        raise v.err(f"{path}.scale", o["scale"], "a non-zero number")
+    offset = float(v.num(o, "offset", path, 0.0))
     f = Field(table=table, addresses=tuple(addrs), type=type_, scale=scale, offset=offset)
     seen: dict[int, int] = {}
     for i, a in enumerate(f.addresses):
         for k in range(width):
             if a + k in seen:
                 key = f"{path}.addresses[{i}]" if "addresses" in o else f"{path}.address"
-                raise ConfigError(key, a, f"registers that do not overlap (axis {i} overlaps axis "
+                raise v.err(key, a, f"registers that do not overlap (axis {i} overlaps axis "
                                   f"{seen[a + k]} at register {a + k})")
             seen[a + k] = i
     return f
 
 
-def parse_map(o: Any, path: str, n_axes: int) -> RegisterMap:
-    """Parse and validate a register map; every error names its key path."""
-    o = opt.mapping(o, path)
-    opt.no_unknown(o, path, ("word_order", "setpoint", "position", "max_read_gap"))
-    word_order = opt.get_str(o, "word_order", path, "big", choices=("big", "little"))
-    gap = opt.get_num(o, "max_read_gap", path, 8, lo=0, hi=MAX_READ, integer=True)
+def parse_map(o: Any, path: str, n_axes: int, v: Validator = PLAIN) -> RegisterMap:
+    """Parse and validate a register map; every error names its key path (and file:line with ``v``)."""
+    o = v.mapping(o, path, none_is_empty=False)
+    v.no_unknown(o, path, ("word_order", "setpoint", "position", "max_read_gap"))
+    word_order = v.string(o, "word_order", path, "big", choices=("big", "little"))
+    gap = v.integer(o, "max_read_gap", path, 8, lo=0, hi=MAX_READ)
     for key in ("setpoint", "position"):
         if key not in o:
-            raise ConfigError(f"{path}.{key}", None, f"a {key} register block (required)")
-    sp = _parse_field(o["setpoint"], f"{path}.setpoint", n_axes, ("holding",), "holding")
-    pos = _parse_field(o["position"], f"{path}.position", n_axes, ("input", "holding"), "input")
+            raise v.err(f"{path}.{key}", None, f"a {key} register block (required)")
+    sp = _parse_field(o["setpoint"], f"{path}.setpoint", n_axes, ("holding",), "holding", v)
+    pos = _parse_field(o["position"], f"{path}.position", n_axes, ("input", "holding"), "input", v)
     if pos.table == "holding":
         both = sp.registers() & pos.registers()
         if both:
-            raise ConfigError(f"{path}.position.address", pos.addresses[0],
+            raise v.err(f"{path}.position.address", pos.addresses[0],
                               f"position registers apart from the setpoint registers (both use holding "
                               f"register {min(both)})")
     return RegisterMap(word_order=word_order, setpoint=sp, position=pos, max_read_gap=gap)
 
 
 def load_map(options: Mapping[str, Any], path: str, n_axes: int) -> RegisterMap:
-    """The map from ``options.registers`` (inline) or ``options.register_map`` (a YAML file)."""
+    """The map from ``options.registers`` (inline) or ``options.register_map`` (a YAML file, whose errors
+    name the file and line)."""
     if "registers" in options and "register_map" in options:
         raise ConfigError(f"{path}.register_map", options["register_map"], "either registers or register_map")
     if "registers" in options:
@@ -239,16 +240,17 @@ def load_map(options: Mapping[str, Any], path: str, n_axes: int) -> RegisterMap:
         fn = options["register_map"]
         if not isinstance(fn, str):
             raise ConfigError(f"{path}.register_map", fn, "a path to a YAML register map")
-        import yaml
-
         try:
             with open(fn, encoding="utf-8") as fh:
-                data = yaml.safe_load(fh)
+                text = fh.read()
         except OSError as exc:
             raise ConfigError(f"{path}.register_map", fn, f"a readable YAML file ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}.register_map", fn, f"valid YAML ({exc})") from None
-        if isinstance(data, Mapping) and "registers" in data and len(data) == 1:
-            data = data["registers"]
-        return parse_map(data, f"{fn}: registers", n_axes)
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}.register_map", fn, "a YAML text file") from None
+        data, lines = load_yaml_lines(text, fn)
+        key = "registers"
+        if not (isinstance(data, Mapping) and "registers" in data and len(data) == 1):
+            key, lines = "", {f"registers.{k}" if k else "registers": n for k, n in lines.items()}
+        v = Validator(fn, lines)
+        return parse_map(data[key] if key else data, "registers", n_axes, v)
     raise ConfigError(f"{path}.registers", None, "a register map (registers: {...} or register_map: FILE)")

@@ -130,7 +130,7 @@ def test_register_map_from_yaml_file(tmp_path):
     f.write_text("registers:\n  setpoint: {address: 10, type: int64}\n  position: {address: 0}\n")
     with pytest.raises(ConfigError) as ei:
         load_map({"register_map": str(f)}, "driver.options", 3)
-    assert ei.value.path == f"{f}: registers.setpoint.type"
+    assert ei.value.path == "registers.setpoint.type" and ei.value.where == f"{f}:2"  # the map file's own line
 
 
 # ---- over the wire ------------------------------------------------------------------------------------
