@@ -15,3 +15,13 @@ def test_quickstart_has_two_commands_and_ci_runs_the_test_command():
     assert "pzctl demo" in main_job and "pytest" in tests
     ci = (REPO / ".ci" / "run").read_text().splitlines()
     assert tests in ci, "the README's test command must appear verbatim in .ci/run"
+
+
+def test_ci_stops_on_a_failing_test_and_then_type_checks():
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
+    assert "set -euo pipefail" in ci  # a failing test command ends the run with its status
+    readme = (REPO / "README.md").read_text()
+    tests = re.findall(r"```\n(.*?)\n```", readme.split("## Quickstart", 1)[1].split("\n## ", 1)[0], flags=re.S)[1]
+    assert ci.index("bash .ci/typecheck") > ci.index(tests)
+    tc = (REPO / ".ci" / "typecheck").read_text()
+    assert "mypy" in tc and "lint-imports" in tc and "set -euo pipefail" in tc
