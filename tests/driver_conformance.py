@@ -74,23 +74,35 @@ class Harness:
         pass
 
 
-def tick(d: Driver, n_axes: int, u: np.ndarray | None = None) -> tuple[bool, np.ndarray]:
-    """One read + write; (read ok, reading). A DriverFault propagates."""
+def run_ticks(d: Driver, n: int, u: Any = None, n_axes: int = 3) -> tuple[int, int, np.ndarray]:
+    """``n`` ticks of read then write: (good ticks, counted errors, last reading). ``u``: the volts, a function
+    of the tick index, or None (1 V). A DriverFault propagates."""
     out = np.zeros(n_axes)
-    ok = True
-    try:
-        d.read(out)
-    except DriverFault:
-        raise
-    except DriverError:
-        ok = False
-    try:
-        d.write(np.full(n_axes, 1.0) if u is None else u)
-    except DriverFault:
-        raise
-    except DriverError:
-        ok = False
-    return ok, out
+    ok = err = 0
+    for k in range(n):
+        bad = 0
+        try:
+            d.read(out)
+        except DriverFault:
+            raise
+        except DriverError:
+            bad += 1
+        v = np.full(n_axes, 1.0) if u is None else np.asarray(u(k) if callable(u) else u, dtype=float)
+        try:
+            d.write(v)
+        except DriverFault:
+            raise
+        except DriverError:
+            bad += 1
+        ok += bad == 0
+        err += bad
+    return ok, err, out
+
+
+def tick(d: Driver, n_axes: int, u: np.ndarray | None = None) -> tuple[bool, np.ndarray]:
+    """One read + write; (both went through, reading). A DriverFault propagates."""
+    ok, _, out = run_ticks(d, 1, u, n_axes)
+    return ok == 1, out
 
 
 class DriverConformance:

@@ -44,32 +44,48 @@ class TestSimDriver(DriverConformance):
     harness_class = SimHarness
 
 
-# ---- binary serial protocol, in memory -------------------------------------------------------------------
-class SerialMemHarness(Harness):
-    can_reconnect = True
+# ---- the serial drivers over the in-memory transport ------------------------------------------------------
+class MemHarness(Harness):
+    """A driver whose transport is a MemoryTransport to ``device()``, on the transport's simulated clock."""
+
+    driver_class: ClassVar[type[Driver]]
+
+    def device(self) -> Any:
+        raise NotImplementedError
 
     def __init__(self) -> None:
         self.clock = SimClock()
-        self.dev = BinaryFrontEnd(plant, 3, v_min=(-1.0,) * 3, v_max=(11.0,) * 3)
+        self.dev = self.device()
         self.tr = MemoryTransport(self.dev, self.clock)
+
+    def driver(self) -> Driver:
+        d = self.driver_class()
+        d.clock = self.clock
+        d.make_transport = lambda o: self.tr  # type: ignore[attr-defined]
+        return d
+
+    def measured(self) -> np.ndarray:
+        return np.asarray(self.dev.u)
+
+    def refuse(self) -> None:
+        self.tr.refuse_open = True
+
+    def wait(self, seconds: float) -> None:
+        self.clock.advance(seconds)
+
+
+class SerialMemHarness(MemHarness):
+    driver_class = SerialDriver
+    can_reconnect = True
+
+    def device(self) -> BinaryFrontEnd:
+        return BinaryFrontEnd(plant, 3, v_min=(-1.0,) * 3, v_max=(11.0,) * 3)
 
     def options(self) -> dict[str, Any]:
         return {"port": "mem://frontend", "timeout_s": 0.02, "handshake_timeout_s": 0.05}
 
-    def driver(self) -> Driver:
-        d = SerialDriver()
-        d.clock = self.clock
-        d.make_transport = lambda o: self.tr  # type: ignore[method-assign]
-        return d
-
-    def measured(self) -> np.ndarray:
-        return self.dev.u
-
     def break_device(self) -> None:
         self.dev.script.extend(["silent"] * 10_000)
-
-    def refuse(self) -> None:
-        self.tr.refuse_open = True
 
     def lose(self) -> None:
         self.tr.disappear()
@@ -77,38 +93,22 @@ class SerialMemHarness(Harness):
     def restore(self) -> None:
         self.tr.reappear()
 
-    def wait(self, seconds: float) -> None:
-        self.clock.advance(seconds)
-
 
 class TestSerialDriver(DriverConformance):
     harness_class = SerialMemHarness
 
 
-# ---- text serial protocol, in memory ---------------------------------------------------------------------
-class AsciiMemHarness(Harness):
-    def __init__(self) -> None:
-        self.clock = SimClock()
-        self.dev = AsciiFrontEnd(plant, self.axes)
-        self.tr = MemoryTransport(self.dev, self.clock)
+class AsciiMemHarness(MemHarness):
+    driver_class = AsciiSerialDriver
+
+    def device(self) -> AsciiFrontEnd:
+        return AsciiFrontEnd(plant, self.axes)
 
     def options(self) -> dict[str, Any]:
         return {"port": "mem://ascii", "timeout_s": 0.05}
 
-    def driver(self) -> Driver:
-        d = AsciiSerialDriver()
-        d.clock = self.clock
-        d.make_transport = lambda o: self.tr  # type: ignore[method-assign]
-        return d
-
-    def measured(self) -> np.ndarray:
-        return self.dev.u
-
     def break_device(self) -> None:
         self.dev.mute = 10**9
-
-    def refuse(self) -> None:
-        self.tr.refuse_open = True
 
 
 class TestAsciiSerialDriver(DriverConformance):

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("pymodbus")
 
+from driver_conformance import run_ticks
 from pymodbus.client import ModbusTcpClient
 from pymodbus.constants import ExcCodes
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
@@ -42,23 +43,7 @@ def make_driver(port, regs, **opts):
 
 
 def ticks(d, n, u=(1.0, 2.0, 3.0)):
-    out = np.zeros(3)
-    ok = err = 0
-    for _ in range(n):
-        try:
-            d.read(out)
-            ok += 1
-        except DriverFault:
-            raise
-        except DriverError:
-            err += 1
-        try:
-            d.write(np.asarray(u, float))
-        except DriverFault:
-            raise
-        except DriverError:
-            err += 1
-    return ok, err, out
+    return run_ticks(d, n, u)
 
 
 # ---- register map -------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import pytest
 
 pytest.importorskip("serial")
 
+from driver_conformance import run_ticks as ticks
 from memory_transport import BinaryFrontEnd, MemoryTransport
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
 from pzctl.hw.serial_driver import SerialDriver
@@ -47,19 +48,8 @@ def make_driver(path, rate=500.0, **opts):
 
 
 def run_ticks(d, n, u=None):
-    """n ticks of read then write; returns (good reads, errors)."""
-    out = np.zeros(3)
-    ok = err = 0
-    for k in range(n):
-        try:
-            d.read(out)
-            ok += 1
-        except DriverFault:
-            raise
-        except DriverError:
-            err += 1
-        d.write(np.array([1.0, 2.0, 3.0 + 0.001 * k]) if u is None else u)
-    return ok, err, out
+    """n ticks of read then write (default volts: a slow ramp on z); returns (good ticks, errors, reading)."""
+    return ticks(d, n, (lambda k: np.array([1.0, 2.0, 3.0 + 0.001 * k])) if u is None else u)
 
 
 def test_host_clock_tracks_the_plant_and_stops_safe(emu):

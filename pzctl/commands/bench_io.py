@@ -1,23 +1,16 @@
-"""``pzctl bench io``: a driver's own I/O over its real transport, at a fixed rate, against the emulator.
-
-Starts ``pzctl sim serve`` (serial pty or Modbus TCP on loopback) in a separate process, so the emulated
-device does not share the GIL with the driver, then runs the driver's read() + write() once per tick
-with a simple software pacer (sleep to the deadline minus a spin window, then spin), or on the device's
-clock with ``--clock device``. Reports the achieved rate, missed ticks (deadlines that passed without a
-tick), driver errors and the per-tick I/O time (read + write) p50/p99/max. The loop's own compute is not
-included: that is ``pzctl bench loop``.
-"""
+"""``pzctl bench io``: the CLI of :mod:`pzctl.bench.io` (options and printing; the benchmark is there)."""
 
 from __future__ import annotations
 
 import json
 
+from pzctl.bench.io import __doc__ as bench_io_doc
 from pzctl.bench.io import run_io_bench
 
 
 def register(bsub) -> None:
     p = bsub.add_parser("io", help="driver I/O rate, missed ticks and per-tick I/O time over the emulator",
-                        description=__doc__.split("\n\n")[1])
+                        description="".join((bench_io_doc or "").split("\n\n")[1:2]))
     p.add_argument("--driver", required=True, choices=("serial", "serial-ascii", "modbus", "sim"))
     p.add_argument("--rate", type=float, default=None, help="tick rate [Hz] (default: 2000 serial, 500 modbus)")
     p.add_argument("--duration", type=float, default=5.0, help="measured seconds (default 5)")
