@@ -239,3 +239,51 @@ def test_qp_extra_free_columns_are_solved_jointly():
     assert res.cost < 1e-6 * base.cost  # the extra column explains what the mPI alone cannot
     with pytest.raises(ValueError, match="columns"):
         qp.solve(Database.from_regressor(phi, u - g.x0))
+
+
+def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
+    """A `pzctl fit --save` model as the daemon's model.initial: the online identifier runs on that
+    model's grid and delay (Grids.from_params), keeps its weights as the prior, and its results swap into
+    the compensator (which refuses another grid)."""
+    from pathlib import Path
+
+    from pzctl.daemon.config import load_config
+    from pzctl.daemon.model import build_initial
+    from pzctl.data import Record
+    from pzctl.ident import Grids
+    from pzctl.ident.offline import fit_record
+    from pzctl.ident.qp import weights_from_params
+
+    g0, w, p = true_model(5, creep=False)
+    p = params_from_weights(g0, w, delay=2)
+    u3 = np.column_stack([excitation(15000, s) for s in (5, 6, 7)])
+    Y = np.column_stack([forward_axis(p, u3[:, i])[0] for i in range(3)])
+    rng = np.random.default_rng(5)
+    Yn = Y + rng.normal(0, 0.02, Y.shape)
+    rec = Record(t=np.arange(u3.shape[0]) * TS, u={a: u3[:, i] for i, a in enumerate("xyz")},
+                 y={a: Yn[:, i] for i, a in enumerate("xyz")})
+    model, fits = fit_record(rec, max_delay=5)
+    # one structure for every axis (the compensator needs one grid size), each axis its own delay
+    assert len({(m.n_h, m.n_s, m.r_k.size, m.lam.size) for m in model.params}) == 1
+    assert len({f.structure.label().split(", delay")[0] for f in fits.values()}) == 1
+    path = tmp_path / "fitted.yaml"
+    model.to_yaml(path)
+    text = Path("config/pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    cfg_path = tmp_path / "d.yaml"
+    cfg_path.write_text(text)
+    cfg = load_config(cfg_path, check_driver=False)
+    plumb = build_initial(cfg)
+    for gr, q in zip(plumb.grids, model.params, strict=True):
+        assert np.array_equal(gr.r_h, q.r_h) and gr.x0 == q.x0 and gr.eps_scale > 0
+        np.testing.assert_allclose(weights_from_params(gr, q)[gr.blocks()["offset"]], q.offset)
+    ident = OnlineIdentifier(plumb.grids, plumb.model, n_k=1000, n_t=8)
+    assert [ax.delay for ax in ident._axes] == [q.delay for q in model.params]
+    assert all(ax.prior is not None for ax in ident._axes)
+    comp = Compensator(plumb.model)
+    ups = [x for x in ident.push(u3[:8000], Yn[:8000]) if x.ok]
+    assert ups, "no accepted update"
+    comp.swap(ups[-1].model)  # same grids: the swap is accepted
+    # a grid rebuilt from the parameters is the grid they came from
+    g2 = Grids.from_params(p)
+    np.testing.assert_allclose(g2.r_s_inv, g0.r_s_inv, atol=1e-9)
+    assert np.array_equal(g2.r_h, g0.r_h) and g2.half_range == pytest.approx(g0.half_range)

@@ -27,6 +27,9 @@ def register(sub) -> None:
                    help="end of the training part [s]; the rest is the hold-out")
     g.add_argument("--holdout", default=None, metavar="OTHER.csv", help="another recording to predict")
     p.add_argument("--max-delay", type=int, default=50, help="largest I/O delay searched [samples]")
+    p.add_argument("--per-axis", action="store_true",
+                   help="let each axis choose its own structure (default: one for all axes, as the daemon's "
+                   "compensator needs)")
     p.add_argument("--folds", type=int, default=5, help="cross-validation blocks in the training part")
     p.add_argument("--predict", default=None, metavar="OUT.csv", help="write the hold-out prediction t,y_<axis>")
     p.add_argument("--save", default=None, metavar="PARAMS.yaml", help="write the parameter set (daemon format)")
@@ -47,7 +50,7 @@ def run(args) -> int:
             print(f"  {msg}", file=sys.stderr)
 
     model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
-                             max_delay=args.max_delay, folds=args.folds, progress=progress)
+                             max_delay=args.max_delay, folds=args.folds, common=not args.per_axis, progress=progress)
     if args.save:
         model.to_yaml(args.save)
     if args.predict and (hold is not None or args.train_until is not None):

@@ -38,9 +38,15 @@ class ModelPlumbing:
 DEFAULT_GRID = {"n_sup_pos": 3, "n_sup_neg": 3, "creep_r_frac": (0.0, 1.0 / 3.0), "creep_taus": (0.01, 0.1, 1.0, 10.0)}
 
 
-def build_grids(cfg: DaemonConfig) -> list:
-    """Per-axis grids by the one grid rule (``Grids.from_stroke``) over the configured amplifier range."""
+def build_grids(cfg: DaemonConfig, model=None) -> list:
+    """Per-axis grids: those of the initial model when it is a fitted parameter set (``pzctl fit
+    --save``: online identification continues on the structure the fit chose, and its results can be
+    swapped into the compensator, which needs the same grids), else the one grid rule
+    (``Grids.from_stroke``) over the configured amplifier range."""
     from pzctl.ident.grids import Grids
+
+    if model is not None:
+        return [Grids.from_params(p) for p in model.params]
 
     opts = dict(cfg.model_options)
     n_play = int(opts.get("n_plays", 10))
@@ -58,12 +64,18 @@ def build_initial(cfg: DaemonConfig) -> ModelPlumbing:
     from pzctl.mpi.compensator import Compensator
     from pzctl.mpi.params import ModelSet
 
-    grids = build_grids(cfg)
     if cfg.model_initial == "linear":
+        grids = build_grids(cfg)
         model = ModelSet.linear(cfg.axis_names, [a.gain_um_per_v for a in cfg.axes],
                                 [a.u_center for a in cfg.axes], grids)
     else:
         model = ModelSet.from_yaml(cfg.resolve(cfg.model_initial))
+        if model.axes != tuple(cfg.axis_names):
+            from pzctl.errors import ConfigError
+
+            raise ConfigError("model.initial", cfg.model_initial,
+                              f"a model of the configured axes {list(cfg.axis_names)} (it has {list(model.axes)})")
+        grids = build_grids(cfg, model)
     comp = Compensator(model)
     return ModelPlumbing(grids, model, model.to_vector().size, prepared_size(comp))
 

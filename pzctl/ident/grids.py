@@ -157,6 +157,23 @@ class Grids:
         return cls.rule(v_min, v_max, gain_um_per_v * (v_min - u_center), gain_um_per_v * (v_max - u_center),
                         ts, x0=u_center, y0=0.0, **kw)
 
+    @classmethod
+    def from_params(cls, p) -> Grids:
+        """The grid a parameter set was identified on (``pzctl.mpi.AxisParams``): plays and creep as they
+        are, S⁻¹ thresholds by the involution (the grid fixes those, the forward ones follow the weights).
+        The daemon continues identification on a fitted model's grid this way (databases and swaps need
+        the same grid)."""
+        from pzctl.mpi.operators import superposition
+        from pzctl.mpi.params import superposition_inverse
+
+        r_si = superposition_inverse(p.r_s, p.w_s)[0]
+        n = p.r_h.size
+        half = float(p.r_h[1] * n) if n > 1 else 0.0
+        # the output half range: the model's output at the ends of the input range (loading curve)
+        v = np.array([-1.0, 1.0]) * (half or 1.0) * float(np.sum(p.w_h)) + p.offset
+        y_half = float(np.abs(superposition(v, p.r_s, p.w_s)).max())
+        return cls(p.r_h, r_si, p.r_k, p.lam, p.ts, p.x0, p.y0, half, y_half)
+
     def same_as(self, other: Grids) -> bool:
         return all(
             np.array_equal(getattr(self, n), getattr(other, n)) for n in ("r_h", "r_s_inv", "r_k", "lam")

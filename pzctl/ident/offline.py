@@ -120,6 +120,7 @@ class Segments:
     burn_in_detected: bool
     note: str = ""
     delay_from: str = ""
+    taus: tuple[float, ...] | None = None  # creep lags for mpi+creep (None: those this axis excites)
 
     def to_dict(self, ts: float) -> dict:
         sl = slice(self.lo, self.hi)
@@ -303,7 +304,7 @@ class Design:
     def __init__(self, u: np.ndarray, y: np.ndarray, ts: float, seg: Segments, s: Structure):
         self.s = s
         span = slice(seg.lo, seg.hi)
-        taus = excited_taus(u, ts, seg) if s.kind == "mpi+creep" else ()
+        taus = (excited_taus(u, ts, seg) if seg.taus is None else seg.taus) if s.kind == "mpi+creep" else ()
         self.g = s.grids(u[span], y[span], ts, (seg.hi - seg.lo) * ts, taus)
         x = u - self.g.x0
         xd = np.concatenate((np.full(s.delay, x[0]), x[: x.size - s.delay])) if s.delay else x
@@ -393,7 +394,7 @@ def select_structure(
     if progress:
         progress(f"delay {delay} samples from {how}")
     seg.delay_from = how
-    if "mpi+creep" in kinds and not excited_taus(u, ts, seg):
+    if "mpi+creep" in kinds and not (excited_taus(u, ts, seg) if seg.taus is None else seg.taus):
         kinds = [k for k in kinds if k != "mpi+creep"]  # no creep lag the record moves: it would be mPI
         if progress:
             progress("no creep lag excited by the record: mpi+creep not considered")
@@ -401,6 +402,24 @@ def select_structure(
     for s in cands:
         score(s)
     return one_se_choice({s: scored[s] for s in cands}), scored
+
+
+def common_choice(per_axis: list[tuple[Structure, dict[Structure, tuple[CVScore, Design]]]]) -> list[Structure]:
+    """One structure (kind, plays, superposition) for every axis, each at its own delay: the one-SE rule
+    on the axes' mean CV error (the compensator and the daemon need equal grid sizes on all axes)."""
+    keyed = []
+    for chosen, scored in per_axis:
+        keyed.append({(s.kind, s.n_play, s.n_sup): (s, v) for s, v in scored.items() if s.delay == chosen.delay})
+    keys = set.intersection(*(set(k) for k in keyed))
+    comb: dict[Structure, tuple[CVScore, Design]] = {}
+    for k in keys:
+        scs = [kd[k][1][0] for kd in keyed]
+        mean = float(np.mean([c.mean for c in scs]))
+        se = float(math.sqrt(sum(c.se**2 for c in scs)) / len(scs))
+        comb[keyed[0][k][0]] = (CVScore(mean, se, ()), keyed[0][k][1][1])
+    pick = one_se_choice(comb)
+    key = (pick.kind, pick.n_play, pick.n_sup)
+    return [kd[key][0] for kd in keyed]
 
 
 def one_se_choice(scored: dict[Structure, tuple[CVScore, Design]]) -> Structure:
@@ -425,9 +444,13 @@ def fit_record(
     holdout: Record | None = None,
     max_delay: int = 50,
     folds: int = 5,
+    common: bool = True,
     progress: Progress = None,
 ) -> tuple[ModelSet, dict[str, AxisFit]]:
-    """Identify every axis of ``rec``; evaluate on the rest of the record or on ``holdout``."""
+    """Identify every axis of ``rec``; evaluate on the rest of the record or on ``holdout``.
+
+    ``common``: one structure (kind, plays, superposition thresholds, creep lags) for every axis, each at
+    its own delay — what the compensator and the daemon need; False: each axis its own."""
     ts = rec.ts
     n = rec.n
     lo = 0 if train_from is None else int(np.searchsorted(rec.t, train_from))
@@ -445,16 +468,34 @@ def fit_record(
         raise DataError(f"--max-delay {max_delay}: need >= 0 samples", rec.source)
     fits: dict[str, AxisFit] = {}
     params = []
+    segs = {a: segments(rec.u[a], ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds) for a in rec.axes}
+    if common and len(rec.axes) > 1:  # one creep grid for all axes: the lags every axis excites
+        shared = set.intersection(*(set(excited_taus(rec.u[a], ts, segs[a])) for a in rec.axes))
+        for sg in segs.values():
+            sg.taus = tuple(sorted(shared))
+    selected = {}
     for a in rec.axes:
         u, y = rec.u[a], rec.y[a]
-        seg = segments(u, ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds)
+        seg = segs[a]
         if progress:
             progress(f"axis {a}: training t=[{rec.t[lo]:.3f}, {rec.t[hi - 1]:.3f}] s, burn-in until "
                      f"{rec.t[seg.b0]:.3f} s, {len(seg.folds)} CV blocks")
         try:
-            chosen, scored = select_structure(u, y, ts, seg, max_delay=max_delay, progress=progress)
+            selected[a] = select_structure(u, y, ts, seg, max_delay=max_delay, progress=progress)
         except DataError as exc:
             raise DataError(f"axis {a}: {exc.args[0] if exc.args else exc}", rec.source) from None
+    if common and len(rec.axes) > 1:
+        try:
+            joint = common_choice([selected[a] for a in rec.axes])
+        except (DataError, TypeError) as exc:
+            raise DataError(f"no structure identifiable on every axis: {exc}", rec.source) from None
+        selected = {a: (joint[i], selected[a][1]) for i, a in enumerate(rec.axes)}
+        if progress:
+            progress(f"one structure for all axes: {joint[0].label()}")
+    for a in rec.axes:
+        u, y = rec.u[a], rec.y[a]
+        seg = segs[a]
+        chosen, scored = selected[a]
         per_kind: dict[str, dict] = {}
         candidates = []
         final: dict[Structure, AxisParams | None] = {}

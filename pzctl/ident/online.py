@@ -62,7 +62,7 @@ class OnlineIdentifier:
         *,
         n_k: int,
         n_t: int,
-        delay: int = 0,
+        delay: int | None = None,
         min_excitation: float = 0.02,
         settings: QPSettings | None = None,
     ):
@@ -80,7 +80,9 @@ class OnlineIdentifier:
         st = settings or QPSettings(ridge=1e-9)
         self._axes = []
         for g, p in zip(grids, model.params, strict=True):
-            ax = _AxisIdent(g, n_k, n_t, delay, st)
+            # the I/O delay x(k−d) ↔ y(k): given, or the start model's (a fitted model carries the
+            # latency the offline fit found; a linear start model has 0)
+            ax = _AxisIdent(g, n_k, n_t, p.delay if delay is None else int(delay), st)
             if p.x0 != g.x0:
                 raise ValueError(f"model x0 {p.x0} differs from grid x0 {g.x0}")
             try:
