@@ -108,3 +108,57 @@ def lab_pair(seed: int = 0, fs: float = 200.0, factor: int = 10) -> tuple[Record
 
     return cut(starts[2], starts[4], "lab-proxy-A", seed * 2 + 1), cut(starts[4] + int(1.5 * ff), starts[6],
                                                                          "lab-proxy-B", seed * 2 + 2)
+
+
+# ---- the project's own stage ----------------------------------------------------------------------------
+
+STAGE_TS = 1e-3
+#: the stage's rate dependence and input latency on; its hysteresis (Preisach with a centre-dependent
+#: density, fewer hysterons: amplitude-dependent gain) and log(t) creep are always on
+STAGE_EFFECTS = {"effects": {"rate_dependence": {"enabled": True}, "delay": {"enabled": True}}}
+
+
+def stage_record(name: str, periods: float, seed: int, *, rest_s: float = 1.0, speed: float = 1.0,
+                 fade_in_s: float = 1.0) -> Record:
+    """x and y of the stage (config/xyz200m-sim.yaml, 1 kHz) driven open loop through ``periods`` periods
+    of a paper trajectory (at ``speed`` × its rate), after ``rest_s`` at rest; circle and the sines fade
+    in over ``fade_in_s`` (no 2 V step into a piezo)."""
+    from pzctl.trajectories import make_trajectory
+    from sim.stage import load_stage
+
+    st = load_stage("config/xyz200m-sim.yaml", seed=seed, ts=STAGE_TS, overrides=STAGE_EFFECTS)
+    kw = {} if name == "rectangle" else {"fade_in_s": fade_in_s}
+    tr = make_trajectory(name, st.gain_um_per_v, **kw)
+    t = np.arange(round(periods * tr.period / speed / STAGE_TS)) * STAGE_TS
+    r = tr.sample(t * speed)
+    r = np.concatenate((np.zeros((round(rest_s / STAGE_TS), r.shape[1])), r))
+    U = st.static_input(r)
+    Y = st.simulate(U)
+    return Record(t=np.arange(U.shape[0]) * STAGE_TS, u={"x": U[:, 0], "y": U[:, 1]}, y={"x": Y[:, 0], "y": Y[:, 1]},
+                  source=f"stage:{name}")
+
+
+def stage_cross_table(names=("circle", "rectangle", "lissajous1", "lissajous2"), periods: float = 3.0,
+                      seed: int = 1) -> list[dict]:
+    """Cross-trajectory against same-trajectory hold-out NRMSE on the stage, like for like: the hold-out
+    is the last third of the target record; the same-trajectory model is fitted on its first two thirds,
+    the cross model on the whole of another trajectory's record; both simulated through the target's
+    whole input (its states driven from its start)."""
+    from pzctl.ident.offline import fit_record, simulate
+    from pzctl.metrics import nrmse_centred
+
+    recs = {n: stage_record(n, periods, seed) for n in names}
+    cut = {n: round(0.67 * r.n) for n, r in recs.items()}
+    same = {n: fit_record(r, train_until=float(r.t[cut[n]]))[0] for n, r in recs.items()}
+    whole = {n: fit_record(r)[0] for n, r in recs.items()}
+    rows = []
+    for src in names:
+        for tg in names:
+            if src == tg:
+                continue
+            r, k = recs[tg], cut[tg]
+            for a in r.axes:
+                e_s = nrmse_centred(r.y[a][k:], simulate(same[tg][a], r.u[a])[k:])
+                e_x = nrmse_centred(r.y[a][k:], simulate(whole[src][a], r.u[a])[k:])
+                rows.append({"from": src, "to": tg, "axis": a, "same": e_s, "cross": e_x, "ratio": e_x / e_s})
+    return rows

@@ -171,3 +171,30 @@ def test_fit_refuses_bad_options_with_one_line(tmp_path):
     short = Record(t=rec.t[:150], u={"x": rec.u["x"][:150]}, y={"x": rec.y["x"][:150]}, source="short")
     with pytest.raises(Exception, match="training part has 150 samples"):
         offline.fit_record(short)
+
+
+def test_stage_identify_one_trajectory_predict_another_and_3x_faster():
+    """The project's stage (Preisach hysteresis with amplitude-dependent gain, log(t) creep, rate
+    dependence and input latency on): identify on the circle at 0.3 Hz (rest first), predict Lissajous 1
+    (another shape; y at 0.6 Hz) and the circle at 3× the rate after a rest."""
+    from ident_plants import stage_record
+
+    from pzctl.ident.offline import fit_record, simulate
+    from pzctl.metrics import nrmse_centred
+
+    ident = stage_record("circle", 3, seed=1)
+    other = stage_record("lissajous1", 3, seed=2)
+    fast = stage_record("circle", 6, seed=3, speed=3.0, rest_s=2.0)
+    model, fits = fit_record(ident, max_delay=30)
+    for a, f in fits.items():
+        seg = f.segments
+        assert seg["burn_in_detected"] and seg["burn_in_s"] >= 1.0, seg  # the rest and fade-in are burn-in
+        assert f.structure.kind in ("mpi", "mpi+creep"), f.structure  # the stage's loop is asymmetric
+        lin = f.per_kind["linear"]["nrmse_train"]
+        e_other = nrmse_centred(other.y[a], simulate(model[a], other.u[a]))
+        e_fast = nrmse_centred(fast.y[a], simulate(model[a], fast.u[a]))
+        # another shape at the same amplitude: hysteresis is what generalises (3× better than no hysteresis)
+        assert 3 * e_other < lin, (a, e_other, lin)
+        # 3× the rate: the stage's loop widens with the rate, which no rate-independent model follows
+        # (x ≈ 9× the CV figure, measured; see docs/core.md) — still better than no hysteresis model
+        assert e_fast < lin, (a, e_fast, lin)
