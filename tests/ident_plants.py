@@ -162,3 +162,59 @@ def stage_cross_table(names=("circle", "rectangle", "lissajous1", "lissajous2"),
                 e_x = nrmse_centred(r.y[a][k:], simulate(whole[src][a], r.u[a])[k:])
                 rows.append({"from": src, "to": tg, "axis": a, "same": e_s, "cross": e_x, "ratio": e_x / e_s})
     return rows
+
+
+def rate_dependence_scan(cs=(0.0, 0.005, 0.01, 0.02, 0.04), structure=("mpi", 8, 3, 3)) -> list[dict]:
+    """What a rate-dependent model would gain on the stage (docs/core.md): an mPI whose play thresholds
+    grow by c·ρ (ρ = |dx/dt| low-passed at 50 ms, the stage's form), the zero threshold with them
+    (``shift0``, the stage's class, not invertible as a PI) or kept at 0, fitted on the circle (first
+    two thirds for the same-record figure, all of it for the predictions) and evaluated on the same
+    record's last third and on the circle at 3× the rate."""
+    from pzctl.ident import offline as O
+    from pzctl.ident.database import Database
+    from pzctl.ident.qp import IdentQP
+    from pzctl.ident.regressor import assemble
+    from pzctl.metrics import nrmse_centred
+    from pzctl.mpi.operators import clamp_scan, superposition
+    from sim.effects import rate_rho
+
+    ts = STAGE_TS
+
+    def zh_of(x, r, c, shift0):
+        add = c * rate_rho(x, ts, 0.05, x_prev=x[0])
+        rr = r[None, :] + add[:, None] * (np.ones(r.size) if shift0 else (r > 0))
+        return clamp_scan(x[:, None] - rr, x[:, None] + rr)
+
+    def xd_of(u, g, d):
+        x = u - g.x0
+        return np.concatenate((np.full(d, x[0]), x[: x.size - d])) if d else x
+
+    def fit(u, y, seg, s, c, shift0):
+        g = s.grids(u[seg.lo : seg.hi], y[seg.lo : seg.hi], ts, (seg.hi - seg.lo) * ts)
+        zh = zh_of(xd_of(u, g, s.delay), g.r_h, c, shift0)
+        phi = assemble(zh[: seg.hi], np.zeros((seg.hi, 0)), y[: seg.hi], g)
+        sw = np.sqrt(seg.weights[seg.b0 : seg.hi])
+        db = Database.from_regressor(phi[seg.b0 : seg.hi] * sw[:, None], zh[seg.b0 : seg.hi, 0] * sw)
+        return g, IdentQP(g, O.OFFLINE_QP).solve(db, delay=s.delay).params
+
+    def sim(g, p, u, c, shift0):
+        zh = zh_of(xd_of(u, g, p.delay), g.r_h, c, shift0)
+        return p.y0 + superposition(zh @ p.w_h + p.offset, p.r_s, p.w_s)
+
+    circ = stage_record("circle", 3, seed=1)
+    fast = stage_record("circle", 6, seed=2, speed=3.0)
+    s = O.Structure(*structure)
+    rows = []
+    for a in circ.axes:
+        u, y = circ.u[a], circ.y[a]
+        hi = int(0.67 * circ.n)
+        seg = O.segments(u, ts, 0, circ.n, detect_burn_in=True, n_folds=5)
+        seg_a = O.segments(u, ts, 0, hi, detect_burn_in=True, n_folds=5)
+        for shift0 in (False, True):
+            for c in cs:
+                g, p = fit(u, y, seg, s, c, shift0)
+                ga, pa = fit(u, y, seg_a, s, c, shift0)
+                rows.append({"axis": a, "shift0": shift0, "c_s": c,
+                             "same": nrmse_centred(y[hi:], sim(ga, pa, u, c, shift0)[hi:]),
+                             "fast_3x": nrmse_centred(fast.y[a], sim(g, p, fast.u[a], c, shift0))})
+    return rows
