@@ -168,6 +168,13 @@ def test_fit_refuses_bad_options_with_one_line(tmp_path):
         offline.fit_record(rec, folds=1)
     with pytest.raises(Exception, match="max-delay"):
         offline.fit_record(rec, max_delay=-1)
+    flat = Record(t=rec.t, u=rec.u, y={"x": np.full(rec.n, 2.0)}, source="flat.csv")
+    with pytest.raises(Exception, match=r"flat\.csv: axis x: y_x is constant"):
+        offline.fit_record(flat)
+    bad = rec.y["x"].copy()
+    bad[1234] = np.nan
+    with pytest.raises(Exception, match=r"axis x: y_x is not finite at t = 1.234 s"):
+        offline.fit_record(Record(t=rec.t, u=rec.u, y={"x": bad}, source="nan.csv"))
     short = Record(t=rec.t[:150], u={"x": rec.u["x"][:150]}, y={"x": rec.y["x"][:150]}, source="short")
     with pytest.raises(Exception, match="training part has 150 samples"):
         offline.fit_record(short)

@@ -466,6 +466,14 @@ def fit_record(
         raise DataError(f"--folds {folds}: need at least 2 blocks for cross-validation", rec.source)
     if max_delay < 0:
         raise DataError(f"--max-delay {max_delay}: need >= 0 samples", rec.source)
+    for a in rec.axes:
+        for kind, v in (("u", rec.u[a][:hi]), ("y", rec.y[a][:hi])):
+            if not np.isfinite(v).all():
+                k = int(np.argmax(~np.isfinite(v)))
+                raise DataError(f"axis {a}: {kind}_{a} is not finite at t = {rec.t[k]:g} s (sample {k})", rec.source)
+            if np.ptp(v[lo:hi]) == 0:
+                raise DataError(f"axis {a}: {kind}_{a} is constant over the training part; nothing to identify",
+                                rec.source)
     fits: dict[str, AxisFit] = {}
     params = []
     segs = {a: segments(rec.u[a], ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds) for a in rec.axes}
