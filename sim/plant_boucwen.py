@@ -39,14 +39,22 @@ def tustin_mode(freq_hz: float, damping: float, ts: float) -> tuple[np.ndarray, 
     return ww * ww * np.array([1.0, 2.0, 1.0]) / den[0], den / den[0]
 
 
-def bouc_wen(x: np.ndarray, A: float, beta: float, gamma: float, rho_k: np.ndarray | None) -> np.ndarray:
-    """w(k) = w(k−1) + A·Δx − s(k)·(β|Δx|w + γΔx|w|), s = 1/(1 + k·ρ) (rate dependence) or 1."""
+def bouc_wen(x: np.ndarray, A: float, beta: float, gamma: float, rho_k: np.ndarray | None,
+             dx_max: float = 0.01) -> np.ndarray:
+    """dw = A·dx − s·(β|dx|w + γ dx|w|), s = 1/(1 + k·ρ) (rate dependence) or 1, integrated along the
+    input path in sub-steps of at most ``dx_max`` (an input step is a path, not one Euler step: the
+    model is rate independent only when the integration does not depend on the sampling)."""
     dx = np.diff(np.concatenate(([0.0], x))).tolist()
     s = [1.0] * len(dx) if rho_k is None else (1.0 / (1.0 + rho_k)).tolist()
     out = [0.0] * len(dx)
     w = 0.0
     for k, d in enumerate(dx):
-        w += A * d - s[k] * (beta * abs(d) * w + gamma * d * abs(w))
+        sk = s[k]
+        m = int(abs(d) / dx_max) + 1
+        h = d / m
+        ah = abs(h)
+        for _ in range(m):
+            w += A * h - sk * (beta * ah * w + gamma * h * abs(w))
         out[k] = w
     return np.asarray(out)
 
@@ -65,7 +73,8 @@ class BoucWenWienerPlant:
         self.coupling = {(0, 1): float(rng.uniform(0.01, 0.04)), (1, 0): float(rng.uniform(-0.04, -0.01))}
         self.coupling_tau = float(rng.uniform(0.01, 0.03))
         self.creep = ((0.03, 0.3, 3.0, 30.0), tuple(float(rng.uniform(0.008, 0.015)) for _ in range(4)))
-        self.bw = [(1.0, float(rng.uniform(0.25, 0.45)), float(rng.uniform(0.02, 0.12))) for _ in AXES]
+        # β < γ: the slope is smallest right after a reversal (as in a Preisach/PI loop); loop opening 3–10 %
+        self.bw = [(1.0, float(rng.uniform(0.0, 0.08)), float(rng.uniform(0.15, 0.3))) for _ in AXES]
         self.k_lin = [float(rng.uniform(5.0, 6.0)) for _ in AXES]   # µm/V of the reversible part
         self.k_hys = [float(rng.uniform(3.0, 4.5)) for _ in AXES]   # µm per unit w
         self.asym = [float(rng.uniform(-2e-3, 2e-3)) for _ in AXES]  # 1/µm, static output asymmetry

@@ -54,14 +54,16 @@ class Ranked:
     nrmse_extended: float
     significant: bool
     candidate: Candidate | None = field(default=None, repr=False)
-    #: held-out gain of this extension on top of the named cause's extended twin (None for the top cause)
+    #: choose-part gain of this extension on top of the named cause's extended twin (None for the top cause)
     gain_given_top: float | None = None
+    #: the gain on the choose part (significance and ranking are decided on it; ``gain`` is the report part's)
+    gain_choose: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {"cause": self.cause, "axis": list(self.axis), "gain": self.gain, "params": _plain(self.params),
                 "evidence": _plain(self.evidence), "nrmse_nominal": self.nrmse_nominal,
                 "nrmse_extended": self.nrmse_extended, "significant": self.significant,
-                "gain_given_top": _plain(self.gain_given_top)}
+                "gain_choose": _plain(self.gain_choose), "gain_given_top": _plain(self.gain_given_top)}
 
 
 @dataclass
@@ -79,6 +81,13 @@ class Analysis:
     base: dict[str, Any] = field(repr=False)
     elapsed_s: float = 0.0
     nominal_nrmse_per_axis: dict[str, float] = field(default_factory=dict)
+    #: {cause: {axis: "not identifiable from this record, because …, would need …"}}
+    not_identifiable: dict[str, dict[str, str]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    excitation: dict[str, Any] = field(default_factory=dict)
+    choose: tuple[float, float] = (0.0, 0.0)
+    report: tuple[float, float] = (0.0, 0.0)
+    nominal_assumptions: dict[str, Any] = field(default_factory=dict)
 
     @property
     def best(self) -> Ranked | None:
@@ -99,10 +108,19 @@ class Analysis:
             "nrmse_extended": self.nrmse_extended,
             "gain": self.gain,
             "holdout": {"from_s": self.holdout[0], "to_s": self.holdout[1]},
+            "choose": {"from_s": self.choose[0], "to_s": self.choose[1]},
+            "report": {"from_s": self.report[0], "to_s": self.report[1]},
+            "not_identifiable": self.not_identifiable,
+            "warnings": self.warnings,
+            "excitation": _plain(self.excitation),
             "ranked": [r.to_dict() for r in self.ranked],
             "gain_min": GAIN_MIN,
             "gain_min_by_cause": {c: gain_min(c) for c in CAUSES},
             "nominal": {"nrmse_holdout_per_axis": self.nominal_nrmse_per_axis,
+                        "assumptions": _plain(self.nominal_assumptions),
+                        "latency_samples": {a: int(v) for a, v in zip(self.ctx.nominal.axes, self.ctx.nominal.latency
+                                                                       if self.ctx.nominal.latency is not None
+                                                                       else [0] * self.ctx.nominal.n, strict=True)},
                         "modes": {a: {"freq_hz": f, "damping": z} for a, (f, z) in
                                   zip(self.ctx.nominal.axes, self.ctx.nominal.modes, strict=True)},
                         "coupling": {self.ctx.nominal.axes[i] + self.ctx.nominal.axes[j]: g
@@ -163,53 +181,80 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
     check_record(record)
     base = base_config(record, config)
     n_fit = round((1 - holdout_frac) * record.n)
-    split = Split(record.n, n_fit, int(min(max(0.1 / record.ts, 50), 0.1 * n_fit)))
+    # three parts: fit | choose (significance, ranking) | report (the gains reported), the held-out share
+    # halved between the last two
+    split = Split(record.n, n_fit, int(min(max(0.1 / record.ts, 50), 0.1 * n_fit)),
+                  n_fit + (record.n - n_fit) // 2)
     say = progress or (lambda s: None)
     say(f"fitting the nominal twin on {split.n_fit * record.ts:.1f} s ({len(record.axes)} axes)")
     nominal, sts = fit_nominal(record, base, split, progress=say)
     ctx = Context(record.U(), record.Y(), record.ts, split, nominal, sts, base)
     idx_all = list(range(nominal.n))
-    per_axis = {a: holdout_nrmse(ctx, ctx.Yh, [i]) for i, a in enumerate(nominal.axes)}
+    per_axis = {a: holdout_nrmse(ctx, ctx.Yh, [i], "report") for i, a in enumerate(nominal.axes)}
+    per_axis_c = {a: holdout_nrmse(ctx, ctx.Yh, [i], "choose") for i, a in enumerate(nominal.axes)}
+    from pzctl.analysis.effects import input_lines
+    from pzctl.analysis.identifiability import assess
+
+    ident = assess(ctx.U, ctx.Yh, ctx.resid, ctx.ts, split.fit, nominal.axes, input_lines(ctx.U[: split.n_fit], ctx.ts))
+    noid = ident["not_identifiable"]
     ranked: list[Ranked] = []
     for cause in causes:
         best: Ranked | None = None
         for i, a in enumerate(nominal.axes):
+            if a in noid.get(cause, {}):
+                continue
             say(f"extension {cause} on axis {a}")
             cand = FITTERS[cause](ctx, i)
             if cand is None:
                 continue
             Yh = cand.model.simulate(ctx.U, cand.sts)
             n_nom = per_axis[a]
-            n_ext = holdout_nrmse(ctx, Yh, [i])
+            n_ext = holdout_nrmse(ctx, Yh, [i], "report")
             gain = 1.0 - n_ext / n_nom if n_nom > 0 else 0.0
+            nc = per_axis_c[a]
+            gain_c = 1.0 - holdout_nrmse(ctx, Yh, [i], "choose") / nc if nc > 0 else 0.0
             r = Ranked(cause, cand.axis, float(gain), cand.params, cand.evidence, float(n_nom), float(n_ext),
-                       bool(gain >= gain_min(cause)), cand)
-            if best is None or r.gain > best.gain:
+                       bool(gain_c >= gain_min(cause)), cand, gain_choose=float(gain_c))
+            if best is None or r.gain_choose > best.gain_choose:
                 best = r
         if best is None:
             why = {"cross_coupling": "needs at least two axes",
                    "resonance": "no oscillatory mode or spectral peak in the residual to start from"}
-            best = Ranked(cause, (), 0.0, {}, {"skipped": why.get(cause, "no candidate")}, float("nan"),
-                          float("nan"), False)
+            ev: dict[str, Any] = {"skipped": why.get(cause, "no candidate")}
+            if cause in noid:
+                ev = {"skipped": "not identifiable", "not_identifiable": noid[cause]}
+            best = Ranked(cause, (), 0.0, {}, ev, float("nan"), float("nan"), False)
         ranked.append(best)
-    # significant causes first (by gain), then the rest (by gain)
-    ranked.sort(key=lambda r: (not r.significant, -r.gain))
-    explain_away(ctx, ranked, say)
+    # significant causes first (by choose-part gain), then the rest
+    ranked.sort(key=lambda r: (not r.significant, -r.gain_choose))
+    explain_away(ctx, ranked, say, noid)
     hold = (float(record.t[split.n_fit] - record.t[0]), float(record.t[-1] - record.t[0]))
     if ranked and ranked[0].significant:
         top = ranked[0]
         res = Analysis(top.cause, top.axis, top.params, top.nrmse_nominal, top.nrmse_extended, top.gain, hold,
                        ranked, ctx, record, base)
     else:
-        n_nom = holdout_nrmse(ctx, ctx.Yh, idx_all)
+        n_nom = holdout_nrmse(ctx, ctx.Yh, idx_all, "report")
         res = Analysis("none", tuple(nominal.axes), {}, n_nom, n_nom, 0.0, hold, ranked, ctx, record, base)
     res.nominal_nrmse_per_axis = per_axis
+    res.not_identifiable = noid
+    res.warnings = ident["warnings"]
+    res.excitation = ident["excitation"]
+    t0r = record.t[0]
+    res.choose = (float(record.t[split.choose.start] - t0r), float(record.t[split.choose.stop - 1] - t0r))
+    res.report = (float(record.t[split.report.start] - t0r), float(record.t[-1] - t0r))
+    from pzctl.analysis.nominal import nominal_spec
+
+    res.nominal_assumptions = dict(nominal_spec(base), structure="per-axis mPI (12 plays, 3+3 superposition, "
+                                   "creep lags) -> lead-lag linear coupling -> one 2nd-order structural mode "
+                                   "per axis; latency 0..latency_max_samples per axis")
     res.elapsed_s = time.perf_counter() - t0
     say(f"done in {res.elapsed_s:.1f} s: {res.cause}")
     return res
 
 
-def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None]) -> None:
+def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
+                 noid: dict[str, dict[str, str]] | None = None) -> None:
     """Every other cause is refitted on top of the named (top) cause's extended twin — on the top cause's
     axis, and on its own axis if it was significant alone — and is significant only if it still gains
     its threshold there (``gain_given_top``, also in its evidence). A candidate that merely imitates the
@@ -235,12 +280,14 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None])
             axes.add(ext.axes.index(r.axis[0]))
         best: tuple[float, Candidate | None, int] | None = None
         for i in sorted(axes):
+            if ext.axes[i] in (noid or {}).get(r.cause, {}):
+                continue
             say(f"extension {r.cause} on axis {ext.axes[i]} on top of {top.cause}")
             cand = FITTERS[r.cause](ctx2, i)
             if cand is None:
                 continue
-            n_top = holdout_nrmse(ctx2, ctx2.Yh, [i])
-            n2 = holdout_nrmse(ctx2, cand.model.simulate(ctx2.U, cand.sts), [i])
+            n_top = holdout_nrmse(ctx2, ctx2.Yh, [i], "choose")
+            n2 = holdout_nrmse(ctx2, cand.model.simulate(ctx2.U, cand.sts), [i], "choose")
             g2 = 1.0 - n2 / n_top if n_top > 0 else 0.0
             if best is None or g2 > best[0]:
                 best = (g2, cand, i)
@@ -257,7 +304,7 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None])
             r.axis, r.params, r.candidate = cand.axis, cand.params, cand
             r.evidence = dict(cand.evidence, gain_given_top=float(g2), top_cause=top.cause)
     ranked.sort(key=lambda r: (r is not top, not r.significant,
-                               -(r.gain_given_top if r.gain_given_top is not None else r.gain)))
+                               -(r.gain_given_top if r.gain_given_top is not None else r.gain_choose)))
 
 
 def terminal_progress(stream=sys.stderr) -> Callable[[str], None] | None:

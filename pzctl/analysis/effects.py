@@ -73,12 +73,16 @@ class Context:
     P: np.ndarray = field(init=False)
     Yh: np.ndarray = field(init=False)
     t: np.ndarray = field(init=False)
+    #: rows where every axis's input lies inside the fit part's input range (+2 %), and 50 ms after:
+    #: outside it the twin extrapolates its identified curves, an error that no cause explains
+    valid: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self.t = np.arange(self.U.shape[0]) * self.ts
         self.H = self.nominal.hysteresis(self.sts)
         self.P = self.nominal.linear(self.H)
         self.Yh = self.nominal.output(self.P, self.t)
+        self.valid = comparable_rows(self.U, self.split, self.ts)
 
     @property
     def fit(self) -> slice:
@@ -110,6 +114,19 @@ class Context:
         """End of the window the parameter searches score on: the fit part, at most 24 000 samples
         (so a search's cost does not grow with the record; the final refit uses the whole fit part)."""
         return min(self.split.n_fit, self.split.burn + 24000)
+
+
+def comparable_rows(U: np.ndarray, split: Split, ts: float) -> np.ndarray:
+    """Rows on which a held-out comparison is fair (see :attr:`Context.valid`)."""
+    f = split.fit
+    ok = np.ones(U.shape[0], dtype=bool)
+    # the input only: a cause (drift, saturation) may legitimately move the output outside its fit range
+    lo, hi = U[f].min(axis=0), U[f].max(axis=0)
+    m = 0.02 * (hi - lo)
+    ok &= np.all((U >= lo - m) & (U <= hi + m), axis=1)
+    w = max(1, int(0.05 / ts))
+    bad = np.convolve((~ok).astype(float), np.ones(w + 1))[: ok.size] > 0
+    return ~bad
 
 
 def _cut(s: States, hi: int) -> States:
@@ -396,8 +413,72 @@ def fit_drift(ctx: Context, i: int) -> Candidate:
     return Candidate("drift", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m, sts, ev)
 
 
-def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float) -> tuple[float, float]:
-    """Frequency of the most prominent narrow line (power over the running median of the spectrum)."""
+def input_lines(U: np.ndarray, ts: float, n_max: int = 12) -> list[tuple[float, float]]:
+    """The input's spectral lines, all axes: (frequency [Hz], relative amplitude), strongest first — local
+    maxima of the Hann-windowed spectrum that stand ≥ 30× over the running median and ≥ 1 % of the
+    strongest line."""
+    from scipy.ndimage import median_filter
+
+    n = U.shape[0]
+    w = np.hanning(n)
+    f = np.fft.rfftfreq(n, ts)
+    out: list[tuple[float, float]] = []
+    for i in range(U.shape[1]):
+        a = np.abs(np.fft.rfft((U[:, i] - U[:, i].mean()) * w))
+        a[0] = 0.0
+        bg = median_filter(a, size=31, mode="nearest") + 1e-300
+        top = float(a.max()) + 1e-300
+        pk = np.flatnonzero((a[1:-1] >= a[:-2]) & (a[1:-1] >= a[2:]) & (a[1:-1] > 30 * bg[1:-1])
+                            & (a[1:-1] >= 0.01 * top)) + 1
+        out += [(float(f[k]), float(a[k] / top)) for k in pk]
+    out.sort(key=lambda x: -x[1])
+    merged: list[tuple[float, float]] = []
+    for fk, ak in out:
+        if all(abs(fk - q) > 2.5 / (n * ts) for q, _ in merged):
+            merged.append((fk, ak))
+    return merged[: 4 * n_max]
+
+
+def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float,
+                   order: int = 25) -> np.ndarray:
+    """Frequencies a residual line may sit at *because of the input*: harmonics and intermodulation
+    products of its fundamental lines (a nonlinear plant driven at f₁, f₂ answers at |m f₁ ± n f₂|).
+
+    Fundamentals are the lines that are not (within ``tol_hz``) a harmonic of a stronger one. With few
+    fundamentals (a periodic trajectory, a triangle) every |m f_a + n f_b|, |m| + |n| ≤ ``order``, is
+    excluded; with many (a multisine) only harmonics up to 5 and second-order products of the 8 strongest,
+    which is where the strong distortion lines of a mildly nonlinear plant lie."""
+    from pzctl.analysis.identifiability import _fundamentals
+
+    fund = _fundamentals(lines, tol_hz)
+    out: set[float] = set()
+    if len(fund) <= 4:
+        for a in range(len(fund)):
+            for b in range(a, len(fund)):
+                for m in range(0, order + 1):
+                    for nn in range(-(order - m), order - m + 1):
+                        if b == a and nn != 0:
+                            continue
+                        v = abs(m * fund[a] + nn * fund[b])
+                        if 0 < v <= f_max:
+                            out.add(round(v, 9))
+    else:
+        strong = fund[:8]
+        for a in strong:
+            for k in range(1, 6):
+                if k * a <= f_max:
+                    out.add(round(k * a, 9))
+            for b in strong:
+                if b != a:
+                    out.add(round(a + b, 9))
+                    out.add(round(abs(a - b), 9))
+    return np.array(sorted(out))
+
+
+def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray | None = None,
+                      tol_hz: float = 0.0) -> tuple[float, float]:
+    """Frequency of the most prominent narrow line (power over the running median of the spectrum),
+    outside ±tol_hz of the ``exclude`` frequencies (the input's own harmonics/products)."""
     n = r.size
     w = np.hanning(n)
     nfft = 1 << math.ceil(math.log2(4 * n))
@@ -408,6 +489,12 @@ def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float) -> tuple[float, flo
     width = max(int(2.0 / (f[1] - f[0])), 15)  # ≈ ±1 Hz of background
     bg = median_filter(spec, size=width, mode="nearest") + 1e-300
     ok = (f >= f_lo) & (f <= 0.49 / ts)
+    if exclude is not None and exclude.size:
+        j = np.clip(np.searchsorted(exclude, f), 1, exclude.size - 1)
+        near = np.minimum(np.abs(f - exclude[j - 1]), np.abs(f - exclude[j]))
+        if exclude.size == 1:
+            near = np.abs(f - exclude[0])
+        ok &= near > tol_hz
     ratio = np.where(ok, spec / bg, 0.0)
     k = int(np.argmax(ratio))
     return float(f[k]), float(ratio[k])
@@ -425,8 +512,11 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     t = ctx.t[ctx.split.burn : nf]
     r = ctx.resid[ctx.split.burn : nf, i]
     T = nf * ctx.ts
-    f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T))
     df = 1.0 / T
+    tol = 2.0 * df
+    lines = input_lines(ctx.U[: nf], ctx.ts)
+    excl = excluded_tones(lines, 0.5 / ctx.ts, tol)
+    f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
     f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
                         log=False, iters=20)
     amp_, ph, _ = _tone_ls(r, t, f_best)
@@ -434,7 +524,9 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     m.effects["periodic_disturbance"] = {"freq_hz": f_best, "amplitude_um": amp_, "phase_deg": ph % 360.0,
                                          "axes": [m0.axes[i]]}
     e = m.effects["periodic_disturbance"]
-    ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300))}
+    ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300)),
+          "input_lines_hz": [round(x, 4) for x, _ in lines[:8]], "excluded_tones": int(excl.size),
+          "excluded_tol_hz": tol}
     return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
                      list(ctx.sts), ev)
 
@@ -617,6 +709,11 @@ FITTERS: dict[str, Callable[[Context, int], Candidate | None]] = {
 }
 
 
-def holdout_nrmse(ctx: Context, Yh: np.ndarray, idx: list[int]) -> float:
-    h = ctx.split.hold
-    return nrmse(ctx.Y[h][:, idx], Yh[h][:, idx])
+def holdout_nrmse(ctx: Context, Yh: np.ndarray, idx: list[int], part: str = "hold") -> float:
+    """NRMSE of axes ``idx`` on a part of the record ("choose", "report", "hold"), over the rows where
+    the twin is not asked to extrapolate (:attr:`Context.valid`)."""
+    sl = getattr(ctx.split, part)
+    rows = np.arange(ctx.Y.shape[0])[sl][ctx.valid[sl]]
+    if rows.size < 0.2 * (sl.stop - sl.start):  # hardly anything comparable: use the whole part
+        rows = np.arange(ctx.Y.shape[0])[sl]
+    return nrmse(ctx.Y[rows][:, idx], Yh[rows][:, idx])

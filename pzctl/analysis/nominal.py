@@ -32,11 +32,15 @@ def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Split:
-    """Fit part [0, n_fit) and held-out part [n_fit, n) of a record (samples)."""
+    """Three parts of a record (samples): fit [burn, n_fit) — every parameter is identified there;
+    choose [n_fit, n_choose) — which causes are significant and their ranking are decided there; report
+    [n_choose, n) — the gains reported, on data used neither to fit nor to choose. ``hold`` is
+    choose + report."""
 
     n: int
     n_fit: int
     burn: int = 0  # samples at the start that drive the states but enter no fit (start-up transient)
+    n_choose: int | None = None  # None: no separate report part (choose = report = hold)
 
     @property
     def fit(self) -> slice:
@@ -45,6 +49,38 @@ class Split:
     @property
     def hold(self) -> slice:
         return slice(self.n_fit, self.n)
+
+    @property
+    def choose(self) -> slice:
+        return slice(self.n_fit, self.n if self.n_choose is None else self.n_choose)
+
+    @property
+    def report(self) -> slice:
+        return slice(self.n_fit if self.n_choose is None else self.n_choose, self.n)
+
+
+#: what the nominal twin assumes unless ``--config`` says otherwise (its ``analysis.nominal`` section)
+NOMINAL_DEFAULTS: dict[str, Any] = {
+    # input-output latency searched as part of the NOMINAL twin, per axis, 0..this [samples]: every
+    # sampled system has at least a sample (a ZOH mode, a sensor pipeline); only latency beyond the
+    # best nominal one can be named ``delay``
+    "latency_max_samples": 2,
+}
+
+
+def nominal_spec(base: dict[str, Any]) -> dict[str, Any]:
+    """The nominal assumptions in force: NOMINAL_DEFAULTS updated by the config's ``analysis.nominal``."""
+    spec = dict(NOMINAL_DEFAULTS)
+    given = (base.get("analysis") or {}).get("nominal") or {}
+    unknown = sorted(set(given) - set(spec))
+    if unknown:
+        raise ConfigError(f"analysis.nominal.{unknown[0]}", given[unknown[0]],
+                          f"one of {', '.join(sorted(spec))}")
+    spec.update(given)
+    lat = spec["latency_max_samples"]
+    if not isinstance(lat, int) or isinstance(lat, bool) or not 0 <= lat <= 50:
+        raise ConfigError("analysis.nominal.latency_max_samples", lat, "an integer number of samples in 0..50")
+    return spec
 
 
 def base_config(record: Record, config: Any | None) -> dict[str, Any]:
@@ -315,6 +351,51 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
                       np.array(y_ref))
     decim = max(1, split.n_fit // 8000)
     model, _ = converge(model, sts, Y, rows, priors, decim, progress=progress)
+    lat_max = int(nominal_spec(base)["latency_max_samples"])
+    if lat_max > 0:
+        model, sts = nominal_latency(model, sts, Y, split, priors, decim, lat_max, progress)
+    return model, sts
+
+
+def nominal_latency(model: TwinModel, sts: list[States], Y: np.ndarray, split: Split,
+                    priors: Sequence[tuple[float, float]], decim: int, lat_max: int,
+                    progress=None) -> tuple[TwinModel, list[States]]:
+    """Per axis, the latency 0..lat_max [samples] with the lowest fit-part output error (the mPI
+    re-identified on the shifted states for each), then the twin re-run to its fixpoint."""
+    from pzctl.analysis.twin import mpi_forward, shifted
+
+    lat = np.zeros(model.n, dtype=int)
+    t = np.arange(split.n_fit) * model.ts
+    H = model.hysteresis(sts)
+    Yh = model.output(model.linear(H), np.arange(Y.shape[0]) * model.ts)
+    sts = list(sts)
+    params = list(model.params)
+    for i in range(model.n):
+        yt = Y[:, i] - (Yh[:, i] - H[:, i])
+        rows = slice(split.burn, split.n_fit, max(1, -(-(split.n_fit - split.burn) // 4000)))
+        errs = {}
+        for d in range(lat_max + 1):
+            st = shifted(sts[i], d)
+            p = model.params[i] if d == 0 else identify(st, model.grids[i], yt, rows)
+            if p is None:
+                continue
+            m = model.copy()
+            m.params[i] = p
+            s2 = list(sts)
+            s2[i] = st
+            Hd = np.column_stack([mpi_forward(s, q)[: split.n_fit] for s, q in zip(s2, m.params, strict=True)])
+            e = Y[split.burn : split.n_fit, i] - m.output(m.linear(Hd), t)[split.burn :, i]
+            errs[d] = (float(np.sum(e * e)), p)
+        lat[i] = min(errs, key=lambda d: errs[d][0])
+        sts[i] = shifted(sts[i], int(lat[i]))
+        params[i] = errs[int(lat[i])][1]
+    if not lat.any():
+        model = model.copy(latency=lat)
+        return model, sts
+    if progress:
+        progress(f"nominal: latency {lat.tolist()} samples")
+    model = model.copy(latency=lat, params=params)
+    model, _ = converge(model, sts, Y, split.fit, priors, decim, progress=progress)
     return model, sts
 
 

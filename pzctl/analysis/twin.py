@@ -325,6 +325,9 @@ class TwinModel:
     pole_hz: float
     offset: np.ndarray  # sensor offset per axis [µm]
     effects: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: nominal input-output latency per axis [samples] (part of the nominal twin, not a cause: every
+    #: sampled system has some; the ``delay`` effect is latency beyond it)
+    latency: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -333,7 +336,8 @@ class TwinModel:
     def copy(self, **kw: Any) -> TwinModel:
         m = replace(self, grids=list(self.grids), params=list(self.params), modes=list(self.modes),
                     couplings=dict(self.couplings), offset=np.array(self.offset, dtype=float),
-                    effects=copy.deepcopy(self.effects))
+                    effects=copy.deepcopy(self.effects),
+                    latency=None if self.latency is None else np.array(self.latency, dtype=int))
         for k, v in kw.items():
             setattr(m, k, v)
         return m
@@ -344,10 +348,10 @@ class TwinModel:
 
     # -- the blocks ------------------------------------------------------------------------------------
     def delays(self) -> np.ndarray:
-        d = np.zeros(self.n, dtype=int)
+        d = np.zeros(self.n, dtype=int) if self.latency is None else np.array(self.latency, dtype=int)
         e = self.effects.get("delay")
         if e:
-            d[self.mask("delay")] = int(e["samples"])
+            d[self.mask("delay")] += int(e["samples"])
         return d
 
     def amplifier(self) -> Amplifier:
@@ -470,5 +474,16 @@ class TwinModel:
             e2 = {k: (list(v) if isinstance(v, tuple) else v) for k, v in e.items()}
             e2["enabled"] = True
             eff[name] = e2
+        dl = self.delays()
+        if dl.any():
+            # the stage has one input delay for the axes it lists: nominal latency + delay effect folded
+            vals = sorted(set(dl[dl > 0].tolist()))
+            if len(vals) > 1:
+                from pzctl.errors import ConfigError
+
+                raise ConfigError("effects.delay.samples", dict(zip(self.axes, dl.tolist(), strict=True)),
+                                  "one input delay for all delayed axes (the stage's delay effect)")
+            eff["delay"] = {"enabled": True, "samples": int(vals[0]), "output_samples": 0,
+                            "axes": [a for a, v in zip(self.axes, dl, strict=True) if v > 0]}
         d["effects"] = eff
         return d
