@@ -67,7 +67,7 @@ from typing import Any
 
 import numpy as np
 from pzctl.hw import _options as opt
-from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec
+from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec, ErrorBudget
 
 from pzctl.errors import ConfigError
 
@@ -244,9 +244,8 @@ def _first_line(exc: BaseException) -> str:
 
 
 class NiDriver(Driver):
-    """NI DAQ driver (entry point ``ni``); needs the ``ni`` extra (nidaqmx) and the NI-DAQmx runtime."""
-
-    paced = True
+    """NI DAQ driver (entry point ``ni``); needs the ``ni`` extra (nidaqmx) and the NI-DAQmx runtime.
+    Hardware-paced: ``DeviceInfo.paced`` is True (read blocks on the DAQ's sample clock)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -255,12 +254,11 @@ class NiDriver(Driver):
         self._ai = self._ao = self._do = self._wd = None
 
     @classmethod
-    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> NiOptions:  # type: ignore[override]
+    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> NiOptions:
         return parse_options(options, path, n_axes)
 
-    def on_configure(self, spec: DriverSpec) -> None:
-        o = parse_options(spec.options, spec.config_path, spec.n_axes)
-        self.o = o
+    def on_configure(self, spec: DriverSpec, options: NiOptions) -> None:
+        o = self.o = options
         self.path = spec.config_path
         for i, ax in enumerate(spec.axes):
             if spec.v_min[i] < o.ao_min[i] or spec.v_max[i] > o.ao_max[i]:
@@ -292,7 +290,8 @@ class NiDriver(Driver):
         self.product = ""
         self.late_ticks = self.late_warnings = self.late_errors = 0
         self.consecutive_late = 0
-        self.consecutive_errors = self.timeouts = 0
+        # a sample clock edge that did not come (wait/read timeout): max_consecutive_errors in a row fault
+        self._timeouts = ErrorBudget(o.max_errors, "ni", f"the sample clock of {o.device}", "wait/read timeouts")
         self.other_warnings = 0
         self.last_warning_code: int | None = None
         self.last_late_code: int | None = None
@@ -594,7 +593,7 @@ class NiDriver(Driver):
         return {"reads": self.n_reads, "writes": self.n_writes, "late_ticks": self.late_ticks,
                 "late_warnings": self.late_warnings, "late_errors": self.late_errors,
                 "consecutive_late": self.consecutive_late, "last_late_code": self.last_late_code,
-                "timeouts": self.timeouts, "consecutive_errors": self.consecutive_errors,
+                "timeouts": self._timeouts.total, "consecutive_errors": self._timeouts.consecutive,
                 "other_warnings": self.other_warnings, "last_warning_code": self.last_warning_code,
                 "watchdog": self.watchdog_state, "protection": self.protection,
                 "safe_confirmed": self.safe_confirmed, "deactivate_step_v": self.deactivate_step_v}
@@ -611,13 +610,7 @@ class NiDriver(Driver):
 
     def _timeout(self, code: int, what: str) -> None:
         """A clock edge that did not come: counted and the tick skipped; a run of them is a fault."""
-        self.timeouts += 1
-        self.consecutive_errors += 1
-        if self.consecutive_errors >= self.o.max_errors:
-            raise DriverFault(f"ni: {self.consecutive_errors} {what} timeouts in a row (DAQmx {code}): no sample "
-                              f"clock from {self.o.clock_source or 'the onboard clock'} within "
-                              f"{self.o.read_timeout_s:g} s")
-        raise DriverError(f"ni: {what} timed out (DAQmx {code})")
+        self._timeouts.fail(f"{what} timed out (DAQmx {code}, no clock edge within {self.o.read_timeout_s:g} s)")
 
     def _status(self, code: int, what: str) -> bool:
         """A status code from a direct C call: True if the tick's sample is usable."""
@@ -677,7 +670,7 @@ class NiDriver(Driver):
             if getattr(exc, "error_code", None) is None:
                 raise
             self._daq_exc(exc, "read")
-        self.consecutive_errors = 0
+        self._timeouts.ok()
         np.subtract(self._vbuf, self._offset_v, out=out)
         np.multiply(out, self._um_per_v, out=out)
         if not late:

@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 
 nidaqmx = pytest.importorskip("nidaqmx")
+from driver_conformance import DriverConformance, Harness  # noqa: E402
 from fake_daqmx import (  # noqa: E402
     FakeDAQmx,
     FakeDAQmxError,
@@ -562,7 +563,7 @@ def test_a_stalled_clock_is_counted_then_faults(rig):
     tick(d)  # the clock is back: the run ends
     assert d.stats()["timeouts"] == 2 and d.stats()["consecutive_errors"] == 0
     rig.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=10)
-    with pytest.raises(DriverFault, match="3 wait for next sample clock timeouts in a row"):
+    with pytest.raises(DriverFault, match="3 wait/read timeouts in a row with the sample clock of"):
         for _ in range(3):
             try:
                 d.read(np.zeros(3))
@@ -965,3 +966,57 @@ def test_the_daemon_loop_ramps_to_safe_before_the_driver_disarms(rig):
     assert drv.late_ticks == 0 and not events(rig.lib, "wd_expired")
     assert rig.ao() == [0.0, 0.0, 0.0] and events(rig.lib, "wd_disarmed")
     assert not rig.enable or enable_pin(rig.lib, rig.enable_line) is False
+
+
+# ==== the driver conformance suite (tests/driver_conformance.py), against the fake library ==================
+
+
+class NiFakeHarness(Harness):
+    """NiDriver on a fake PCIe X Series with the enable line: breaking the device = the sample clock stops
+    (every wait times out), refusing = the device is not there (DAQmx -200220). No reconnect: a DAQ that
+    disappears is a fault."""
+
+    can_break = True
+    can_refuse = True
+    can_reconnect = False
+    make = staticmethod(x_series_pcie)
+    dev = "Dev1"
+
+    def __init__(self) -> None:
+        self.lib = FakeDAQmx(self.make(self.dev))
+        self._installed = install(self.lib)
+        self._installed.__enter__()
+
+    def options(self) -> dict:
+        return opts(self.dev)
+
+    def driver(self) -> NiDriver:
+        return NiDriver()
+
+    def measured(self) -> np.ndarray:
+        return np.array(ao_pins(self.lib, self.dev))
+
+    def break_device(self) -> None:
+        self.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=10**6)
+
+    def refuse(self) -> None:
+        self.lib.devices.clear()
+
+    def wait(self, seconds: float) -> None:
+        self.lib.advance(seconds)
+
+    def close(self) -> None:
+        self._installed.__exit__(None, None, None)
+
+
+class CdaqFakeHarness(NiFakeHarness):
+    make = staticmethod(cdaq_chassis)
+    dev = "cDAQ1"
+
+
+class TestNiConformanceXSeries(DriverConformance):
+    harness_class = NiFakeHarness
+
+
+class TestNiConformanceCdaq(DriverConformance):
+    harness_class = CdaqFakeHarness
