@@ -413,10 +413,11 @@ class NiDriver(Driver):
                 if o.ao_expiration is True or not (code == WATCHDOG_NOT_SUPPORTED or code is None):
                     raise
         if not covered:
-            raise DriverFault(f"ni: the {self.device} watchdog would protect nothing: the device has no AO "
-                              f"expiration states ({self.family}: the watchdog covers DIO/PFI lines) and no "
-                              f"enable line is configured; wire the amplifier's enable input to a DO line and "
-                              f"set {self.path}.enable.line (docs/ni-bringup.md, 'Wiring'), or set "
+            why = ("watchdog.ao_expiration: false" if o.ao_expiration is False
+                   else f"{self.family}: its watchdog covers DIO/PFI lines, not AO")
+            raise DriverFault(f"ni: the {self.device} watchdog would protect nothing: no AO expiration states "
+                              f"({why}) and no enable line is configured; wire the amplifier's enable input to "
+                              f"a DO line and set {self.path}.enable.line (docs/ni-bringup.md, 'Wiring'), or set "
                               f"{self.path}.watchdog.enabled: false to run without one")
         self.protection = f"watchdog {o.watchdog_timeout_s:g} s: " + ", ".join(covered)
 
