@@ -450,7 +450,10 @@ class NiDriver(Driver):
             # first: the enable line driven low (amplifier disabled) while everything else is set up
             self._do = nidaqmx.Task(f"{o.prefix}_en")
             self._do.do_channels.add_do_chan(o.enable_line, "amp_enable", LineGrouping.CHAN_PER_LINE)
-            self._en_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
+            # started, not auto-started per write: a running task keeps the line reserved, so another
+            # process cannot drive the enable line while this one runs (it gets DAQmx -50103)
+            self._do.start()
+            self._en_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=False)
             self._en_writer.write_one_sample_one_line(False, timeout=o.read_timeout_s)
         self._ai = nidaqmx.Task(f"{o.prefix}_ai")
         for i, ch in enumerate(o.ai_channels):

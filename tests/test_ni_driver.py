@@ -460,6 +460,24 @@ def test_finding_reactivation_clears_old_tasks_first(rig):
     assert rig.lib.tasks == {}
 
 
+def test_a_second_driver_on_the_same_daq_is_refused_and_the_first_keeps_running(rig):
+    first = rig.driver()
+    first.activate()
+    tick(first)
+    second = rig.driver()
+    with pytest.raises(DriverFault, match=str(E_DUPLICATE_TASK)):
+        second.activate()  # same task names: DAQmx -200089
+    other = rig.driver(task_prefix="other")
+    with pytest.raises(DriverFault, match=str(E_RESOURCE_RESERVED)):
+        other.activate()  # different names, the same channels: DAQmx -50103
+    for _ in range(3):
+        tick(first, (2.0, 2.0, 2.0))
+    assert rig.ao() == [2.0, 2.0, 2.0] and rig.amplifier_enabled()  # the refusals touched nothing
+    assert not events(rig.lib, "wd_disarmed")
+    tick(first, SAFE)
+    first.shutdown()
+
+
 def test_reactivation_after_a_failed_activation(rig):
     rig.lib.inject("DAQmxStartTask", E_RESOURCE_RESERVED, task="pzctl_ai")
     d = rig.driver()
@@ -759,7 +777,8 @@ def setup_calls():
         ("cfg_watchdog_ao_expir_states", ("wd_h", "Dev1/ao0:2", [0.0, 0.0, 1.5], [10322] * 3)),
         ("create_task", ("pzctl_en",)),
         ("create_do_chan", ("en_h", "Dev1/port0/line0", "amp_enable", LineGrouping.CHAN_PER_LINE.value)),
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),
+        ("start_task", ("en_h",)),  # reserves the enable line while the driver runs
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [False])),
         ("create_task", ("pzctl_ai",)),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai0", "pos_x", DIFF, -10.0, 10.0, VOLTS, "")),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai1", "pos_y", DIFF, -10.0, 10.0, VOLTS, "")),
@@ -774,7 +793,7 @@ def setup_calls():
         ("start_task", ("ao_h",)),
         ("start_task", ("wd_h",)),
         ("start_task", ("ai_h",)),
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [True])),
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [True])),
         ("control_watchdog_task", ("wd_h", WDTTaskAction.RESET_TIMER.value)),
     ]
 
@@ -818,7 +837,7 @@ def test_autospec_tick_and_clean_shutdown(interp):
         ("set_timing_attribute_int32", ("ao_h", 0x1347, 10390)),  # AO to on-demand
         ("start_task", ("ao_h",)),
         ("write_analog_f64", ("ao_h", 1, False, 0.05, GBC, [0.0, 0.0, 1.5])),  # safe value, confirmed
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),  # amplifier disabled
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [False])),  # amplifier disabled
         ("stop_task", ("wd_h",)),  # only then disarmed
         ("clear_task", ("ai_h",)),
         ("clear_task", ("ao_h",)),
@@ -839,7 +858,8 @@ def test_autospec_error_during_setup_releases_every_task_and_starts_nothing(inte
     with pytest.raises(DriverFault, match="-200077"):
         d.activate()
     names = calls(interp)
-    assert not [n for n in names if n[0] == "start_task"]
+    assert [n for n in names if n[0] == "start_task"] == [("start_task", ("en_h",))]  # only the enable line, held low
+    assert ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [True])) not in names
     assert names[-4:] == [("clear_task", ("ai_h",)), ("clear_task", ("ao_h",)), ("clear_task", ("en_h",)),
                           ("clear_task", ("wd_h",))]
     assert d.state is DriverState.FAULT

@@ -12,7 +12,9 @@ count; every argument goes through its argtype's ``from_param`` (the conversion 
 where an int32 is declared fails the same way); ``restype`` is the default int. Then the call runs
 against a small behaviour model of the parts the NI driver's safety depends on:
 
-* task names are unique among live tasks (DAQmx -200089), handles die with ClearTask (-200088);
+* task names are unique among live tasks (DAQmx -200089), handles die with ClearTask (-200088); a running
+  task reserves its channels (another task starting on them, or auto-starting a write: -50103); one
+  watchdog timer per device;
 * devices by family: PCIe X Series (HWTSP, watchdog on DIO/PFI only: AO expiration states -200662),
   USB X Series (no HWTSP: -200077 on ``CfgSampClkTiming``), a cDAQ controller chassis (HWTSP, AO and DO
   expiration states, expiration cleared only by resetting the chassis);
@@ -219,6 +221,8 @@ class Task:
     report_missed: bool = False
     late_to_warnings: bool = False
     wd_timeout: float = 0.0
+    wd_ao: dict[str, float] = field(default_factory=dict)  # expiration states configured on this task
+    wd_do: dict[str, bool] = field(default_factory=dict)
 
 
 # ---- the library ---------------------------------------------------------------------------------------
@@ -505,7 +509,10 @@ class FakeDAQmx:
             assert d is not None
             if d.expired:
                 return self._err(E_CONFIG_FAILED_WD_EXPIRED, f"Device: {d.name}")
+            if d.wd_armed:  # one watchdog timer per device
+                return self._err(E_RESOURCE_RESERVED, f"Task Name: {t.name}\nDevice: {d.name} (watchdog timer)")
             d.wd_armed, d.wd_timeout, d.wd_last_fed, d.wd_owner = True, t.wd_timeout, self.t, h
+            d.wd_ao, d.wd_do = dict(t.wd_ao), dict(t.wd_do)
             t.running = True
             self.events.append((self.t, "wd_armed", d.name))
             return 0
@@ -703,6 +710,10 @@ class FakeDAQmx:
         if t.kind == "do":
             if not t.running and not auto_start:
                 raise NotImplementedError("fake DAQmx: DO writes to a stopped task without auto start")
+            if not t.running:  # auto start: reserved for the write, released after it
+                for o in self.tasks.values():
+                    if o is not t and o.running and set(o.chans) & set(t.chans):
+                        return self._err(E_RESOURCE_RESERVED, f"Task Name: {t.name}")
             for ch, v in zip(t.chans, data, strict=True):
                 d.do_pins[ch] = bool(v)
             self.events.append((self.t, "do_pins", tuple(bool(v) for v in data)))
@@ -777,7 +788,7 @@ class FakeDAQmx:
             dev, ch = self._resolve(ch)
             if dev is not t.device or ch not in dev.channels("ao"):
                 return self._err(E_NO_SUCH_CHANNEL, f"Physical Channel: {ch}")
-            t.device.wd_ao[ch] = float(v)
+            t.wd_ao[ch] = float(v)
         return 0
 
     def _CfgWatchdogDOExpirStates(self, h: int, names: str, states: np.ndarray, n: int) -> int:
@@ -794,7 +805,7 @@ class FakeDAQmx:
                 return self._err(E_NO_SUCH_CHANNEL, f"Physical Channel: {ch}")
             if int(s) not in (LEVEL_HIGH, LEVEL_LOW):
                 return self._err(E_INVALID_ATTRIBUTE_VALUE)
-            t.device.wd_do[ch] = int(s) == LEVEL_HIGH
+            t.wd_do[ch] = int(s) == LEVEL_HIGH
         return 0
 
     def _ControlWatchdogTask(self, h: int, action: int) -> int:
