@@ -703,27 +703,44 @@ def _clear_watchdog_cli(argv: list[str]) -> int:
     """``python -m pzctl.hw.ni_driver clear-watchdog DEV``: the operator's recovery after an expiry."""
     import argparse
 
-    from nidaqmx.constants import ProductCategory
-    from nidaqmx.system import Device, WatchdogTask
+    from nidaqmx.errors import DaqError, DaqFunctionNotSupportedError, DaqNotFoundError
 
     p = argparse.ArgumentParser(prog="python -m pzctl.hw.ni_driver")
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("clear-watchdog", help="clear an expired watchdog (cDAQ: reset the chassis)")
     c.add_argument("device")
     args = p.parse_args(argv)
-    wd = WatchdogTask(args.device, task_name="pzctl_wd_clear", timeout=1.0)
+    try:
+        return _clear_watchdog(args.device)
+    except DaqNotFoundError:
+        msg = "the NI-DAQmx runtime is not installed (docs/ni-bringup.md, step 1)"
+    except DaqFunctionNotSupportedError as exc:
+        msg = f"this NI-DAQmx runtime lacks a function: {exc}"
+    except DaqError as exc:
+        msg = f"DAQmx error {exc.error_code}: {_first_line(exc)}"
+        if exc.error_code == WATCHDOG_NOT_SUPPORTED:
+            msg = f"{args.device} has no watchdog timer (DAQmx {exc.error_code}): nothing to clear"
+    print(f"clear-watchdog {args.device}: error: {msg}", file=sys.stderr)
+    return 1
+
+
+def _clear_watchdog(device: str) -> int:
+    from nidaqmx.constants import ProductCategory
+    from nidaqmx.system import Device, WatchdogTask
+
+    wd = WatchdogTask(device, task_name="pzctl_wd_clear", timeout=1.0)
     try:
         if not wd.expired:
-            print(f"{args.device}: the watchdog has not expired; nothing to clear")
+            print(f"{device}: the watchdog has not expired; nothing to clear")
             return 0
-        if Device(args.device).product_category == ProductCategory.COMPACT_DAQ_CHASSIS:
+        if Device(device).product_category == ProductCategory.COMPACT_DAQ_CHASSIS:
             wd.close()
             wd = None
-            Device(args.device).reset_device()
-            print(f"{args.device}: chassis reset; outputs at their power-up states")
+            Device(device).reset_device()
+            print(f"{device}: chassis reset; outputs at their power-up states")
         else:
             wd.clear_expiration()
-            print(f"{args.device}: watchdog expiration cleared; lines unlocked at their expiration states")
+            print(f"{device}: watchdog expiration cleared; lines unlocked at their expiration states")
         return 0
     finally:
         if wd is not None:

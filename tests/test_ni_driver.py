@@ -660,6 +660,30 @@ def test_finding_usb_devices_are_refused_for_hwtsp():
         assert lib.tasks == {}
 
 
+def test_clear_watchdog_tool_without_the_runtime_is_one_line_and_non_zero():
+    """A real subprocess, no seam: the operator's tool on a machine without NI-DAQmx."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pzctl.hw.ni_driver", "clear-watchdog", "Dev1"],
+                       capture_output=True, text=True, timeout=60)
+    if r.returncode == 0:  # pragma: no cover - a machine with NI-DAQmx and a Dev1
+        pytest.skip("an NI-DAQmx runtime is installed here")
+    assert r.returncode == 1 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [
+        "clear-watchdog Dev1: error: the NI-DAQmx runtime is not installed (docs/ni-bringup.md, step 1)"]
+
+
+def test_clear_watchdog_tool_on_a_device_without_one(capsys):
+    from pzctl.hw.ni_driver import _clear_watchdog_cli
+
+    with install(FakeDAQmx(no_watchdog_pcie())):
+        assert _clear_watchdog_cli(["clear-watchdog", "Dev1"]) == 1
+        assert "has no watchdog timer (DAQmx -200662)" in capsys.readouterr().err
+        assert _clear_watchdog_cli(["clear-watchdog", "Dev9"]) == 1
+        assert "DAQmx error -200220" in capsys.readouterr().err
+
+
 def test_without_the_ni_runtime_activation_fails_clearly():
     """No seam at all: the real loader finds no NI-DAQmx library on this machine."""
     d = driver(enable_line=False)
