@@ -594,6 +594,8 @@ class NiDriver(Driver):
         self._wait_fn = None
 
     def stats(self) -> dict[str, Any]:
+        if not hasattr(self, "o"):
+            return {}  # never configured
         return {"reads": self.n_reads, "writes": self.n_writes, "late_ticks": self.late_ticks,
                 "late_warnings": self.late_warnings, "late_errors": self.late_errors,
                 "consecutive_late": self.consecutive_late, "last_late_code": self.last_late_code,

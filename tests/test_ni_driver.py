@@ -684,6 +684,13 @@ def test_clear_watchdog_tool_on_a_device_without_one(capsys):
         assert "DAQmx error -200220" in capsys.readouterr().err
 
 
+def test_an_unconfigured_driver_answers_stats_and_shuts_down():
+    d = NiDriver()
+    assert d.stats() == {}
+    d.shutdown()
+    assert d.state is DriverState.FINALIZED
+
+
 def test_without_the_ni_runtime_activation_fails_clearly():
     """No seam at all: the real loader finds no NI-DAQmx library on this machine."""
     d = driver(enable_line=False)
