@@ -463,7 +463,9 @@ class FakeDAQmx:
         return 0
 
     def _GetErrorString(self, code: int, buf: Any, size: int) -> int:
-        return self._write_buf(buf, size, MESSAGES.get(-abs(code), f"DAQmx status {code}"))
+        # warnings +209800..+209802 are the late-tick errors' twins; +209803 is an unrelated warning
+        key = -code if code in (209800, 209801, 209802) else code
+        return self._write_buf(buf, size, MESSAGES.get(key, f"DAQmx status {code}"))
 
     def _GetExtendedErrorInfo(self, buf: Any, size: int) -> int:
         return self._write_buf(buf, size, self._last_error)
