@@ -12,7 +12,9 @@ count; every argument goes through its argtype's ``from_param`` (the conversion 
 where an int32 is declared fails the same way); ``restype`` is the default int. Then the call runs
 against a small behaviour model of the parts the NI driver's safety depends on:
 
-* task names are unique among live tasks (DAQmx -200089), handles die with ClearTask (-200088);
+* task names are unique among live tasks (DAQmx -200089), handles die with ClearTask (-200088); a running
+  task reserves its channels (another task starting on them, or auto-starting a write: -50103); one
+  watchdog timer per device;
 * devices by family: PCIe X Series (HWTSP, watchdog on DIO/PFI only: AO expiration states -200662),
   USB X Series (no HWTSP: -200077 on ``CfgSampClkTiming``), a cDAQ controller chassis (HWTSP, AO and DO
   expiration states, expiration cleared only by resetting the chassis);
@@ -30,6 +32,15 @@ against a small behaviour model of the parts the NI driver's safety depends on:
 
 Time is simulated: it moves only when a call blocks on a clock edge, when a call has a modelled cost
 (StartTask: ``start_cost_s``) or when a test calls :meth:`FakeDAQmx.advance`. Nothing sleeps.
+
+Why a Python object and not a small C library compiled at test time (``cc``/``gcc`` do exist on this CI
+image): a compiled library receives raw registers, so an argtype of the wrong kind but the same size (an
+int declared where NIDAQmx.h has float64) would pass garbage silently; here each declared argtype is
+compared with the header's prototype and each argument goes through that argtype's ``from_param``, which
+is the conversion ctypes itself performs, so both mistakes fail loudly. The behaviour model (simulated
+time, pins, a watchdog that outlives a killed process) is what the findings depend on, and in Python the
+tests can read it (``events``, ``device().ao_pins``) without an inspection API across the C boundary.
+What it cannot show: the platform calling convention itself; the simulated-device tier and the rig do.
 
 Modelled, not verified against NI hardware: which error code each family returns for an unsupported
 feature (the codes are DAQmx's own, but the choice per situation is this model's), the default of Report
@@ -210,6 +221,8 @@ class Task:
     report_missed: bool = False
     late_to_warnings: bool = False
     wd_timeout: float = 0.0
+    wd_ao: dict[str, float] = field(default_factory=dict)  # expiration states configured on this task
+    wd_do: dict[str, bool] = field(default_factory=dict)
 
 
 # ---- the library ---------------------------------------------------------------------------------------
@@ -240,12 +253,13 @@ class FakeDAQmx:
         self.calls: list[tuple[str, tuple]] = []  # (name, decoded args) of every call
         self.events: list[tuple[float, str, Any]] = []  # what happened on the pins / timers
         self._last_error = ""
-        self._inject: list[tuple[str, int, str | None, int]] = []
+        self._inject: list[tuple[str, int, str | None, int, bool]] = []
+        self.hidden: set[str] = set()  # functions this runtime lacks (an older NI-DAQmx)
         self.ai_input: dict[str, float] = {}  # volts on AI pins; default: loopback of AO k to AI k
 
     # ---- the CDLL face -------------------------------------------------------------------------------
     def __getattr__(self, name: str) -> FakeFunction:
-        if name.startswith("_") or name not in PROTOTYPES:
+        if name.startswith("_") or name not in PROTOTYPES or name in self.hidden:
             raise AttributeError(f"function '{name}' not found")  # what ctypes.CDLL says
         fn = self._functions.get(name)
         if fn is None:
@@ -281,18 +295,24 @@ class FakeDAQmx:
         decoded.extend(args[len(fixed):])
         self.calls.append((name, tuple(decoded)))
         self._settle()
-        for j, (fname, code, task_name, times) in enumerate(self._inject):
+        injected = None
+        for j, (fname, code, task_name, times, after) in enumerate(self._inject):
             if fname == name and (task_name is None or self._task_name_of(decoded) == task_name):
                 if times <= 1:
                     del self._inject[j]
                 else:
-                    self._inject[j] = (fname, code, task_name, times - 1)
-                return self._err(code, "injected by the test")
+                    self._inject[j] = (fname, code, task_name, times - 1, after)
+                if not after:
+                    return self._err(code, "injected by the test")
+                injected = code
+                break
         handler = getattr(self, "_" + name[len("DAQmx"):], None)
         if handler is None:
             raise NotImplementedError(f"fake DAQmx: {name} is a real function the model does not implement")
         code = handler(*decoded)
         self._settle()
+        if injected is not None and code == 0:
+            return injected if injected > 0 else self._err(injected, "injected by the test")
         return code
 
     def _task_name_of(self, decoded: list) -> str | None:
@@ -306,9 +326,11 @@ class FakeDAQmx:
         self.t += dt
         self._settle()
 
-    def inject(self, function: str, code: int, task: str | None = None, times: int = 1) -> None:
-        """The next ``times`` calls of ``function`` (on the task named ``task``) return ``code``."""
-        self._inject.append((function, code, task, times))
+    def inject(self, function: str, code: int, task: str | None = None, times: int = 1,
+               after: bool = False) -> None:
+        """The next ``times`` calls of ``function`` (on the task named ``task``) return ``code``: instead of
+        doing anything, or (``after``) once the call did its work and succeeded (a warning with data)."""
+        self._inject.append((function, code, task, times, after))
 
     def kill_process(self) -> None:
         """The process owning every task dies (``kill -9``): DAQmx forgets its tasks, stops nothing; a
@@ -441,7 +463,9 @@ class FakeDAQmx:
         return 0
 
     def _GetErrorString(self, code: int, buf: Any, size: int) -> int:
-        return self._write_buf(buf, size, MESSAGES.get(-abs(code), f"DAQmx status {code}"))
+        # warnings +209800..+209802 are the late-tick errors' twins; +209803 is an unrelated warning
+        key = -code if code in (209800, 209801, 209802) else code
+        return self._write_buf(buf, size, MESSAGES.get(key, f"DAQmx status {code}"))
 
     def _GetExtendedErrorInfo(self, buf: Any, size: int) -> int:
         return self._write_buf(buf, size, self._last_error)
@@ -487,7 +511,10 @@ class FakeDAQmx:
             assert d is not None
             if d.expired:
                 return self._err(E_CONFIG_FAILED_WD_EXPIRED, f"Device: {d.name}")
+            if d.wd_armed:  # one watchdog timer per device
+                return self._err(E_RESOURCE_RESERVED, f"Task Name: {t.name}\nDevice: {d.name} (watchdog timer)")
             d.wd_armed, d.wd_timeout, d.wd_last_fed, d.wd_owner = True, t.wd_timeout, self.t, h
+            d.wd_ao, d.wd_do = dict(t.wd_ao), dict(t.wd_do)
             t.running = True
             self.events.append((self.t, "wd_armed", d.name))
             return 0
@@ -685,6 +712,10 @@ class FakeDAQmx:
         if t.kind == "do":
             if not t.running and not auto_start:
                 raise NotImplementedError("fake DAQmx: DO writes to a stopped task without auto start")
+            if not t.running:  # auto start: reserved for the write, released after it
+                for o in self.tasks.values():
+                    if o is not t and o.running and set(o.chans) & set(t.chans):
+                        return self._err(E_RESOURCE_RESERVED, f"Task Name: {t.name}")
             for ch, v in zip(t.chans, data, strict=True):
                 d.do_pins[ch] = bool(v)
             self.events.append((self.t, "do_pins", tuple(bool(v) for v in data)))
@@ -759,7 +790,7 @@ class FakeDAQmx:
             dev, ch = self._resolve(ch)
             if dev is not t.device or ch not in dev.channels("ao"):
                 return self._err(E_NO_SUCH_CHANNEL, f"Physical Channel: {ch}")
-            t.device.wd_ao[ch] = float(v)
+            t.wd_ao[ch] = float(v)
         return 0
 
     def _CfgWatchdogDOExpirStates(self, h: int, names: str, states: np.ndarray, n: int) -> int:
@@ -776,7 +807,7 @@ class FakeDAQmx:
                 return self._err(E_NO_SUCH_CHANNEL, f"Physical Channel: {ch}")
             if int(s) not in (LEVEL_HIGH, LEVEL_LOW):
                 return self._err(E_INVALID_ATTRIBUTE_VALUE)
-            t.device.wd_do[ch] = int(s) == LEVEL_HIGH
+            t.wd_do[ch] = int(s) == LEVEL_HIGH
         return 0
 
     def _ControlWatchdogTask(self, h: int, action: int) -> int:
