@@ -436,3 +436,103 @@ def test_a_killed_solver_is_detected_logged_shown_and_restarted_while_the_loop_r
         assert c.adapt(True)["ok"] and c.weights_load("w.yaml")["ok"]
     log = d.log_text()
     assert "solver process died" in log and "solver restarted" in log
+
+
+def test_random_command_sequences_against_a_real_daemon(tmp_path):
+    """The stateful property test's short run through the socket: random requests (edge values included)
+    against one real daemon; after every step it answers, its loop runs, state and fault agree; the
+    recordings made meanwhile keep the voltage and slew limits."""
+    from hypothesis import HealthCheck, settings
+    from hypothesis import strategies as st
+    from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_state_machine_as_test
+
+    coord = st.sampled_from([0.0, 14.0, -14.0, 14.5, 3.0, -7.5, 1e300, True, "x", None])
+    speed = st.sampled_from([None, 0, -1, 1e-300, 1e300, 1e6, 50.0, True, "fast", [1]])
+    recs: list[str] = []
+
+    with DaemonProc(tmp_path, _cfg(tmp_path, rate=1000)) as d, d.client() as c:
+        pids = c.status()["pids"]
+        box = {"n": 0}
+
+        class DaemonMachine(RuleBasedStateMachine):
+            @rule(x=coord, y=coord, z=coord, s=speed)
+            def move(self, x, y, z, s):
+                rep = c.request("move", target=[x, y, z], speed=s)
+                nums = all(isinstance(v, float) and abs(v) <= 14.0 for v in (x, y, z))
+                good_s = s is None or (type(s) in (int, float) and 0 < s <= 1e6)
+                if rep["ok"]:
+                    assert nums and good_s, rep
+
+            @rule()
+            def move_to_current(self):
+                r = c.status()["reference_um"]
+                c.request("move", target=[r["x"], r["y"], r["z"]])
+
+            @rule(kind=st.sampled_from(["hold", "reset", "status", "stats", "ping", "nope"]))
+            def simple(self, kind):
+                rep = c.request(kind)
+                assert rep["ok"] or rep["error"]
+                if kind == "nope":
+                    assert not rep["ok"]
+
+            @rule(m=st.sampled_from(["open", "comp", "comp+dec", 7, None]), on=st.sampled_from([True, False, 1]))
+            def mode_adapt(self, m, on):
+                assert c.request("mode", mode=m)["ok"] == (m in ("open", "comp"))
+                assert c.request("adapt", on=on)["ok"] == isinstance(on, bool)
+
+            @rule(name=st.sampled_from(["circle", "rectangle", "lissajous1", "csv", "../../etc"]),
+                  amp=st.sampled_from([None, 0.5, 1e9, -1.0]))
+            def track(self, name, amp):
+                rep = c.request("track", name=name, options={} if amp is None else {"amp_v": amp})
+                if name in ("csv", "../../etc"):
+                    assert not rep["ok"]
+
+            @rule(n=st.sampled_from([0, 1, 2, 50]), bad=st.booleans())
+            def track_data(self, n, bad):
+                t = np.arange(n) * 0.01
+                rows = np.column_stack([t, np.sin(t), np.cos(t), 0 * t]).tolist()
+                if bad and rows:
+                    rows[-1][1] = 1e9
+                rep = c.request("track_data", rows=rows)
+                assert rep["ok"] == (n >= 2 and not bad), rep
+
+            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", ""]))
+            def record(self, name):
+                if c.status()["recording"]:
+                    rep = c.request("record_stop")
+                    assert rep["ok"]
+                    recs.append(rep["path"])
+                box["n"] += 1
+                real = name in ("a.csv", "b.f64")
+                nm = f"{box['n']}-{name}" if real else name
+                assert c.request("record_start", name=nm)["ok"] == real
+
+            @rule(name=st.sampled_from(["w.yaml", "../w.yaml"]))
+            def weights(self, name):
+                box["n"] += 1
+                nm = f"{box['n']}{name}" if name == "w.yaml" else name
+                ok = c.request("weights_save", name=nm)["ok"]
+                assert ok == (name == "w.yaml")
+                if ok:
+                    assert c.request("weights_load", name=nm)["ok"]
+
+            @invariant()
+            def daemon_runs(self):
+                s = c.status()
+                assert s["state"] in ("running", "fault") and (s["fault"] is not None) == (s["state"] == "fault")
+                assert s["pids"]["loop"] == pids["loop"] and s["pids"]["supervisor"] == pids["supervisor"]
+
+        run_state_machine_as_test(DaemonMachine, settings=settings(
+            max_examples=4, stateful_step_count=40, deadline=None, database=None,
+            suppress_health_check=list(HealthCheck)))
+        if c.status()["recording"]:
+            recs.append(c.record_stop()["path"])
+        assert pids_alive(list(pids.values())) == [p for p in pids.values() if p]
+    assert recs
+    for path in recs:
+        data = read_recording(path)
+        if data["t"].size < 2:
+            continue
+        U = np.column_stack([data[f"u_{a}"] for a in "xyz"])
+        assert np.isfinite(U).all() and (U >= -2.0 - 1e-9).all() and (U <= 12.0 + 1e-9).all()
+        assert np.abs(np.diff(U, axis=0)).max() <= 2000.0 / 1000 * (1 + 1e-9)
