@@ -30,10 +30,22 @@ def _perturbed(m, seed, version):
 
 def test_the_current_compensator_supports_prepared_swaps():
     plumb = build_initial(_cfg())
-    assert prepared_layout(Compensator(plumb.model)) is not None, (
+    comp = Compensator(plumb.model)
+    lay = prepared_layout(comp)
+    assert lay is not None, (
         "pzctl.mpi.Compensator's buffers changed: update pzctl/daemon/swap.py (the daemon now falls back "
         "to slow swaps that cost a tick)")
-    assert plumb.n_prepared > 0
+    # the layout covers exactly the model-dependent buffers, contiguously, with their real shapes, and the
+    # vector the solver ships is that long and holds those buffers' values
+    assert [name for name, *_ in lay] == list(Compensator.PARAM_FIELDS)
+    off = 0
+    vec = export_prepared(comp)
+    for name, shape, o, size in lay:
+        buf = getattr(comp, name)
+        assert o == off and shape == buf.shape and size == buf.size > 0, name
+        assert np.array_equal(vec[o : o + size].reshape(shape), buf), name
+        off += size
+    assert off == plumb.n_prepared == vec.size
 
 
 def test_prepared_install_is_bit_for_bit_compensator_swap():
