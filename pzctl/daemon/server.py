@@ -128,7 +128,9 @@ class ControlServer:
         if self.group:
             with contextlib.suppress(KeyError, PermissionError):
                 os.chown(self.path, -1, grp.getgrnam(self.group).gr_gid)
-        s.listen(max(128, self.max_clients + 64))  # the cap refuses in JSON; the backlog must not refuse first
+        # the cap refuses in JSON; the backlog must not refuse first (a burst beyond the cap waits there for
+        # its refusal line instead of getting EAGAIN/ECONNREFUSED from the kernel)
+        s.listen(min(4096, max(512, 4 * self.max_clients)))
         s.setblocking(False)
         self.sock = s
         self.wake_r, self.wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
@@ -215,7 +217,7 @@ class ControlServer:
             os.write(self.wake_w, b"x")
 
     def _accept(self) -> None:
-        for _ in range(64):
+        for _ in range(256):
             try:
                 sock, _ = self.sock.accept()
             except (BlockingIOError, InterruptedError):

@@ -521,7 +521,29 @@ class Supervisor:
         return rec.path, rec.rows
 
     # ---- status ----------------------------------------------------------------------------------------------
+    def _timing_window(self) -> dict:
+        """The 10 s lateness window's percentiles, recomputed at most every 0.5 s (a percentile over 50 000
+        rows costs milliseconds: per status request it starved the control socket under load)."""
+        now = time.monotonic()
+        c = getattr(self, "_window_cache", None)
+        if c is None or now - c[0] >= 0.5:
+            c = self._window_cache = (now, self.stats.window())
+        return c[1]
+
+    STATUS_CACHE_S = 0.02  # many pollers at once share one snapshot (the loop publishes every few ticks)
+
     def status(self) -> dict:
+        """The status snapshot; computed at most every STATUS_CACHE_S (500 pollers must not cost 500
+        builds), each caller gets its own copy."""
+        now = time.monotonic()
+        cache = getattr(self, "_status_cache", None)
+        if cache is not None and now - cache[0] < self.STATUS_CACHE_S:
+            return dict(cache[1])
+        out = self._status()
+        self._status_cache = (now, out)
+        return dict(out)
+
+    def _status(self) -> dict:
         st = self.status_buf.read_latest()
         cfg = self.cfg
         out: dict = {"name": cfg.name, "pid": os.getpid(), "uptime_s": time.monotonic() - self.t_started,
@@ -553,7 +575,7 @@ class Supervisor:
             "miss_events": int(g["miss_events"]),
             "driver_errors": int(g["driver_errors_total"]),
             "housekeeping_forced": int(g["hk_forced"]),
-            "timing": self.stats.window(),
+            "timing": self._timing_window(),
             "solver": {**self.solver, "adapting": self.adapting},
             "weights": {"version": int(g["weights_version"]), "swaps": int(g["swaps"]),
                         "age_s": (time.monotonic() - g["t_swap"]) if g["swaps"] else None,
