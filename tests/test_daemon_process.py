@@ -370,6 +370,14 @@ def test_runtime_dir_owner_mode_and_symlinked_lock_files_are_refused(tmp_path):
     assert code == 1 and "symbolic link" in out
     assert victim.read_text() == "precious\n"
     (rt / "test.lock").unlink()
+    # pzctl start's log file: a planted symlink is refused, not appended through
+    (rt / "test.log").symlink_to(victim)
+    cfg = tmp_path / "good.yaml"
+    cfg.write_text(_cfg(tmp_path))
+    p = _pzctl("start", "-c", str(cfg), "--log", str(rt / "test.log"))
+    assert p.returncode == 1 and "symbolic link" in p.stderr and "Traceback" not in p.stderr
+    assert victim.read_text() == "precious\n"
+    (rt / "test.log").unlink()
     real = tmp_path / "realrt"
     real.mkdir(mode=0o700)
     (tmp_path / "rt2").symlink_to(real)

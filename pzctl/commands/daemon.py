@@ -75,10 +75,11 @@ def cmd_daemon(args) -> int:
 def cmd_start(args) -> int:
     from pzctl.daemon.client import Client, DaemonError
     from pzctl.daemon.config import load_config
+    from pzctl.daemon.files import secure_dir
+    from pzctl.daemon.supervisor import socket_gid
 
     cfg = load_config(args.config)
-    rt = cfg.runtime_path()
-    rt.mkdir(parents=True, exist_ok=True)
+    rt = secure_dir(cfg.runtime_path(), "runtime dir", 0o750, socket_gid(cfg))
     sock_path = cfg.socket_path()
     with contextlib.suppress(DaemonError), Client(sock_path, timeout=2.0) as c:
         pid = c.ping().get("pid")
@@ -112,7 +113,10 @@ def spawn_daemon(config: str, log_path: Path, timeout: float, env_extra: dict | 
     env = dict(os.environ, NOTIFY_SOCKET=nsock, **(env_extra or {}))
     env.pop("WATCHDOG_USEC", None)
     env.pop("WATCHDOG_PID", None)
-    with open(log_path, "ab") as logf:
+    from pzctl.daemon.files import open_nofollow
+
+    # never through a planted symlink (it would append the daemon's log to whatever it points at)
+    with os.fdopen(open_nofollow(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o640), "ab") as logf:
         proc = subprocess.Popen([sys.executable, "-m", "pzctl", "daemon", "-c", str(Path(config).resolve())],
                                 stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True, close_fds=True)
