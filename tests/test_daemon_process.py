@@ -355,13 +355,13 @@ def test_runtime_dir_owner_mode_and_symlinked_lock_files_are_refused(tmp_path):
     rt = tmp_path / "rt"
     rt.mkdir(mode=0o700)
     rt.chmod(0o777)
-    code, out = _start_fails(tmp_path, _cfg(tmp_path))
-    assert code == 1 and "writable by every user" in out and "Traceback" not in out
+    code, out = _start_fails(tmp_path, _cfg(tmp_path))  # (the preflight that config check runs: exit 2)
+    assert code == 2 and "writable by every user" in out and "runtime_dir" in out and "Traceback" not in out
     rt.chmod(0o700)
     if os.geteuid() == 0:
         os.chown(rt, 65534, 65534)
         code, out = _start_fails(tmp_path, _cfg(tmp_path))
-        assert code == 1 and "owned by uid 65534" in out
+        assert code == 2 and "owned by uid 65534" in out
         os.chown(rt, 0, 0)
     victim = tmp_path / "victim"
     victim.write_text("precious\n")
@@ -375,14 +375,14 @@ def test_runtime_dir_owner_mode_and_symlinked_lock_files_are_refused(tmp_path):
     cfg = tmp_path / "good.yaml"
     cfg.write_text(_cfg(tmp_path))
     p = _pzctl("start", "-c", str(cfg), "--log", str(rt / "test.log"))
-    assert p.returncode == 1 and "symbolic link" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 1 and "symbolic link" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert victim.read_text() == "precious\n"
     (rt / "test.log").unlink()
     real = tmp_path / "realrt"
     real.mkdir(mode=0o700)
     (tmp_path / "rt2").symlink_to(real)
     code, out = _start_fails(tmp_path, _cfg(tmp_path).replace(str(rt), str(tmp_path / "rt2")))
-    assert code == 1 and "symbolic link" in out
+    assert code == 2 and "symbolic link" in out
 
 
 def test_two_daemons_with_different_runtime_dirs_cannot_drive_one_stage(tmp_path):
