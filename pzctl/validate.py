@@ -40,34 +40,72 @@ def join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else str(key)
 
 
-def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
-    """Parse YAML; return (data, {key path: 1-based line}). Unparsable YAML is a ConfigError at its line."""
+#: more YAML nodes than any config has: an alias "bomb" (a billion laughs) is refused, not expanded
+MAX_NODES = 100_000
+
+
+def load_yaml_lines(text: str, source: str, max_nodes: int = MAX_NODES) -> tuple[Any, dict[str, int]]:
+    """Parse YAML; return (data, {key path: 1-based line}).
+
+    Refused, each as a ConfigError at its line: unparsable YAML, a key given twice, a non-scalar key, a
+    recursive alias, more than ``max_nodes`` nodes after alias expansion, nesting deeper than Python's
+    recursion limit.
+    """
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}" if mark else source
         raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
+    except RecursionError:
+        raise ConfigError("<file>", "(unparsable)", "YAML nested less deeply", source) from None
     lines: dict[str, int] = {}
     if node is None:
         return {}, lines
     loader = yaml.SafeLoader("")
+    budget = [max_nodes]
+    active: set[int] = set()
+
+    def at(n: yaml.Node) -> str:
+        return f"{source}:{n.start_mark.line + 1}"
 
     def conv(n: yaml.Node, path: str) -> Any:
         lines[path] = n.start_mark.line + 1
-        if isinstance(n, yaml.MappingNode):
-            out = {}
-            for k, v in n.value:
-                key = loader.construct_object(k, deep=True)
-                sub = join(path, str(key))
-                out[key] = conv(v, sub)
-                lines[sub] = k.start_mark.line + 1  # the key's line, not its value's (a block value starts below)
-            return out
-        if isinstance(n, yaml.SequenceNode):
-            return [conv(v, join(path, i)) for i, v in enumerate(n.value)]
-        return loader.construct_object(n, deep=True)
+        budget[0] -= 1
+        if budget[0] < 0:
+            raise ConfigError(path or "<top>", "(alias expansion)", f"at most {max_nodes} YAML nodes", at(n))
+        if id(n) in active:
+            raise ConfigError(path or "<top>", "(recursive alias)", "YAML without a recursive alias", at(n))
+        if isinstance(n, yaml.MappingNode | yaml.SequenceNode):
+            active.add(id(n))
+        try:
+            if isinstance(n, yaml.MappingNode):
+                out: dict[Any, Any] = {}
+                for k, v in n.value:
+                    if not isinstance(k, yaml.ScalarNode):
+                        raise ConfigError(path or "<top>", "(complex key)", "plain scalar keys", at(k))
+                    key = loader.construct_object(k, deep=True)
+                    sub = join(path, str(key))
+                    if key in out:
+                        raise ConfigError(sub, key, f"each key once (also at line {lines[sub]})", at(k))
+                    lines[sub] = k.start_mark.line + 1
+                    out[key] = conv(v, sub)
+                    lines[sub] = k.start_mark.line + 1  # the key's line, not its value's
+                return out
+            if isinstance(n, yaml.SequenceNode):
+                return [conv(v, join(path, i)) for i, v in enumerate(n.value)]
+            try:
+                return loader.construct_object(n, deep=True)
+            except yaml.YAMLError as exc:
+                raise ConfigError(path or "<top>", n.value, f"a valid YAML value ({getattr(exc, 'problem', exc)})",
+                                  at(n)) from None
+        finally:
+            active.discard(id(n))
 
-    return conv(node, ""), lines
+    try:
+        return conv(node, ""), lines
+    except RecursionError:
+        raise ConfigError("<top>", "(too deep)", "YAML nested less deeply", source) from None
 
 
 def _parent(path: str) -> str:

@@ -111,3 +111,15 @@ def test_unparsable_yaml_names_its_line():
     with pytest.raises(ConfigError, match=r"^bad\.yaml:2: "):
         load_yaml_lines("a: 1\n  b: 2\n", "bad.yaml")
     assert load_yaml_lines("", "e.yaml") == ({}, {})
+
+
+def test_hostile_yaml_is_refused_at_its_line():
+    with pytest.raises(ConfigError, match=r"^d\.yaml:3: a\.b: .*each key once \(also at line 2\)"):
+        load_yaml_lines("a:\n  b: 1\n  b: 2\n", "d.yaml")
+    bomb = "a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+        f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n"
+        for p, c in zip("abcdefg", "bcdefgh", strict=True))
+    with pytest.raises(ConfigError, match="at most 100000 YAML nodes"):
+        load_yaml_lines(bomb, "bomb.yaml")
+    with pytest.raises(ConfigError, match="plain scalar keys"):
+        load_yaml_lines("? [1, 2]\n: 3\n", "k.yaml")
