@@ -53,6 +53,7 @@ class ModbusDeviceEmulator:
         self._fail_code = None
         self._delay_n = 0
         self._delay_s = 0.0
+        self.delayed_answers = 0
         self._hold: dict[int, int] = {}
         for f_addr, regs in self._encode_setpoints(self.u).items():
             self._hold[f_addr] = regs
@@ -110,6 +111,7 @@ class ModbusDeviceEmulator:
         if self._delay_n > 0:
             self._delay_n -= 1
             await asyncio.sleep(self._delay_s)
+            self.delayed_answers += 1  # a test can wait for the late answer instead of sleeping
         if self._fail > 0:
             self._fail -= 1
             return self._fail_code or ExcCodes.DEVICE_FAILURE

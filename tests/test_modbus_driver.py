@@ -194,7 +194,11 @@ def test_timeouts_are_counted_and_late_answers_do_not_poison_later_ticks():
         emu.delay_next(1, 0.6)
         ok, err, _ = ticks(d, 1, u=(4.0, 4.0, 4.0))
         assert err == 1 and d.stats()["timeouts"] == 1
-        time.sleep(0.7)  # the late answer arrives on the dropped connection
+        # the late answer goes out on the dropped connection; wait for it, bounded, instead of sleeping
+        deadline = time.monotonic() + 20
+        while emu.delayed_answers == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert emu.delayed_answers == 1
         out = np.zeros(3)
         for k in range(5):
             u = np.array([1.0, 1.5, 2.0 + k])
