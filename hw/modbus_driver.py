@@ -27,7 +27,7 @@ allocates inside the library; no logging or locks of pzctl's own are on it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +42,7 @@ from pzctl.hw.base import (
     Reconnect,
     ReconnectOptions,
 )
-from pzctl.hw.modbus_map import RegisterMap, decode_raw, encode_raw, load_map
+from pzctl.hw.modbus_map import RegisterMap, Run, decode_raw, encode_raw, load_map
 
 from pzctl.errors import ConfigError
 from pzctl.validate import PLAIN
@@ -205,7 +205,7 @@ class ModbusDriver(Driver):
                 **self.link.stats(), **self.budget.stats()}
 
     # ---- transactions ------------------------------------------------------------------------------
-    def _call(self, fn, *args, **kw):
+    def _call(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         """One request; maps pymodbus outcomes to DriverError (counted) or a disconnect."""
         from pymodbus.exceptions import ConnectionException, ModbusIOException
 
@@ -241,7 +241,7 @@ class ModbusDriver(Driver):
         if self._client is None or not self._client.connect():
             raise DriverError(f"modbus: cannot connect to {self.where}")
 
-    def _fill_write(self, volts) -> None:
+    def _fill_write(self, volts: np.ndarray) -> None:
         m = self.map
         f = m.setpoint
         wo = m.word_order
@@ -252,14 +252,14 @@ class ModbusDriver(Driver):
                 if len(raw) == 2:
                     regs[off + 1] = raw[1]
 
-    def _decode(self, run, regs, out) -> None:
+    def _decode(self, run: Run, regs: Sequence[int], out: np.ndarray) -> None:
         f = self.map.position
         wo = self.map.word_order
         w = f.width
         for axis, off in run.axes:
             out[axis] = decode_raw(f.type, wo, regs[off : off + w]) * f.scale + f.offset
 
-    def _write_positions_fc23(self, volts) -> None:
+    def _write_positions_fc23(self, volts: np.ndarray) -> None:
         self._fill_write(volts)
         w, r = self._wruns[0], self._rruns[0]
         rr = self._call(self._client.readwrite_registers, read_address=r.start, read_count=r.count,
@@ -272,13 +272,13 @@ class ModbusDriver(Driver):
         else:
             self._write_setpoints(self._safe)
 
-    def _write_setpoints(self, volts) -> None:
+    def _write_setpoints(self, volts: np.ndarray) -> None:
         self._fill_write(volts)
         c = self._client
         for run, regs in zip(self._wruns, self._wregs, strict=True):
             self._call(c.write_registers, run.start, regs, device_id=self.device_id)
 
-    def _read_positions(self, out) -> None:
+    def _read_positions(self, out: np.ndarray) -> None:
         c = self._client
         fn = c.read_input_registers if self.map.position.table == "input" else c.read_holding_registers
         for run in self._rruns:

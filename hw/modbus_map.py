@@ -159,10 +159,10 @@ def encode_raw(type_: str, word_order: str, value: float) -> tuple[int, ...]:
 def decode_raw(type_: str, word_order: str, regs: Sequence[int]) -> float:
     code, width, _ = TYPES[type_]
     if width == 1:
-        return struct.unpack(">" + code, struct.pack(">H", regs[0]))[0]
+        return float(struct.unpack(">" + code, struct.pack(">H", regs[0]))[0])
     a, b = regs[0], regs[1]
     hi_w, lo_w = (a, b) if word_order == "big" else (b, a)
-    return struct.unpack(">" + code, struct.pack(">HH", hi_w, lo_w))[0]
+    return float(struct.unpack(">" + code, struct.pack(">HH", hi_w, lo_w))[0])
 
 
 # ---- parsing -----------------------------------------------------------------------------------------

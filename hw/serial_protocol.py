@@ -198,7 +198,7 @@ class SetpointEncoder:
         self._vals = struct.Struct(f"<{n_axes}f")
         _HDR.pack_into(self.buf, 0, SYNC, T_SETPOINT, self.payload_len, 0)
 
-    def encode(self, seq: int, volts) -> memoryview:
+    def encode(self, seq: int, volts: Collection[float]) -> memoryview:
         buf = self.buf
         struct.pack_into("<H", buf, 4, seq & 0xFFFF)
         self._vals.pack_into(buf, HEADER_SIZE, *volts)
