@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("pymodbus")
 
 from driver_conformance import run_ticks
+from emulators import sim_serve
 from pymodbus.client import ModbusTcpClient
 from pymodbus.constants import ExcCodes
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
@@ -296,19 +297,10 @@ def test_nothing_listening_is_a_clear_fault():
 
 
 def test_sim_serve_modbus_cli_serves_a_real_server_on_loopback():
-    import json
-    import subprocess
-    import sys
+    from pzctl.hw.modbus_map import DEFAULT_MAP
 
-    proc = subprocess.Popen([sys.executable, "-m", "pzctl", "sim", "serve", "--json", "--modbus", "127.0.0.1:0",
-                             "--plant", "linear"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line, proc.stderr.read()
-        info = json.loads(line)
+    with sim_serve("--modbus", "127.0.0.1:0", "--plant", "linear") as info:
         assert info["host"] == "127.0.0.1" and info["port"] > 0
-        from pzctl.commands.sim_serve import DEFAULT_MAP
-
         d = make_driver(info["port"], DEFAULT_MAP)
         d.activate()
         out = np.zeros(3)
@@ -316,14 +308,6 @@ def test_sim_serve_modbus_cli_serves_a_real_server_on_loopback():
         d.read(out)
         np.testing.assert_allclose(out, [20.0, 0.0, -20.0], atol=1e-5)  # 20 µm/V · (u − 5 V)
         d.shutdown()
-    finally:
-        proc.terminate()
-        try:
-            assert proc.wait(30) == 0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
 
 
 def test_rtu_over_a_pty_null_modem():

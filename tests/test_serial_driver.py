@@ -13,6 +13,7 @@ import pytest
 pytest.importorskip("serial")
 
 from driver_conformance import run_ticks as ticks
+from emulators import sim_serve
 from memory_transport import BinaryFrontEnd, MemoryTransport
 from pzctl.hw.base import DriverError, DriverFault, DriverSpec, DriverState
 from pzctl.hw.serial_driver import SerialDriver
@@ -247,32 +248,9 @@ def test_bad_options_name_their_key(opts, path):
     assert ei.value.path == path
 
 
-def _serve(*args):
-    import json
-    import subprocess
-    import sys
-
-    proc = subprocess.Popen([sys.executable, "-m", "pzctl", "sim", "serve", "--json", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()
-    assert line, proc.stderr.read()
-    return proc, json.loads(line)
-
-
-def _end(proc):
-    proc.terminate()
-    try:
-        assert proc.wait(30) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-
-
 @pytest.mark.parametrize("plant", ["linear", "stage"])
 def test_sim_serve_serial_cli_serves_the_stage_on_a_pty(plant):
-    proc, info = _serve("--serial", "--plant", plant, "--rate", "1000")
-    try:
+    with sim_serve("--serial", "--plant", plant, "--rate", "1000") as info:
         assert info["driver"] == "serial" and os.path.exists(info["port"])
         d = SerialDriver()
         d.configure(DriverSpec(axes=tuple(info["axes"]), rate_hz=1000.0, v_min=(0.0,) * 3, v_max=(10.0,) * 3,
@@ -286,8 +264,6 @@ def test_sim_serve_serial_cli_serves_the_stage_on_a_pty(plant):
         if plant == "linear":
             np.testing.assert_allclose(out, 0.0, atol=1e-9)  # 20 µm/V · (5 V − 5 V)
         d.shutdown()
-    finally:
-        _end(proc)
 
 
 def test_bench_io_reports_its_figures():
