@@ -251,7 +251,18 @@ class NiDriver(Driver):
         super().__init__()
         # survives reset()/configure(): set by an operator's fault reset, consumed by the next activation
         self._operator_recovery = False
-        self._ai = self._ao = self._do = self._wd = None
+        # nidaqmx objects (the package ships no type stubs) and the prebuilt ctypes call of the tick
+        self._ai: Any = None
+        self._ao: Any = None
+        self._do: Any = None
+        self._wd: Any = None
+        self._reader: Any = None
+        self._writer: Any = None
+        self._en_writer: Any = None
+        self._wait_fn: Any = None
+        self._is_late: Any = None
+        self._late_ref: Any = None
+        self._ai_handle: Any = None
 
     @classmethod
     def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> NiOptions:
@@ -273,6 +284,7 @@ class NiDriver(Driver):
             raise ConfigError(f"{self.path}.read_timeout_s", o.read_timeout_s,
                               f"at least two sample periods at {spec.rate_hz:g} Hz ({2.0 / spec.rate_hz:g} s)")
         self.device = o.device
+        self._rate_hz = float(spec.rate_hz)
         self._um_per_v = np.array(o.um_per_v)
         self._offset_v = np.array(o.offset_v)
         self._safe = np.array(spec.safe_volts, dtype=np.float64)
@@ -612,7 +624,7 @@ class NiDriver(Driver):
         if self.consecutive_late >= self.o.max_late:
             raise DriverFault(f"ni: {self.consecutive_late} late ticks in a row (DAQmx {code}, {what}: "
                               f"{LATE_ERRORS.get(-abs(code), '')}): the loop cannot keep "
-                              f"{self.spec.rate_hz:g} Hz")
+                              f"{self._rate_hz:g} Hz")
 
     def _timeout(self, code: int, what: str) -> None:
         """A clock edge that did not come: counted and the tick skipped; a run of them is a fault."""
