@@ -19,6 +19,16 @@ import signal
 import time
 
 
+def make_identifier(cfg, plumb):
+    """The daemon's online identifier for a config (also what offline sessions run, pzctl.experiments)."""
+    from pzctl.ident.online import OnlineIdentifier
+
+    opts = dict(cfg.ident_options)
+    n_k = int(opts.pop("n_k", 500))
+    n_t = int(opts.pop("n_t", 10))
+    return OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts)
+
+
 def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | None = None) -> int:
     from pzctl.daemon.logs import configure_logging, get_logger
     from pzctl.daemon.model import build_initial, pack_weights
@@ -39,13 +49,9 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         os.nice(5)
     weights = SeqBuffer(weights_n, name=weights_name)
     try:
-        from pzctl.ident.online import OnlineIdentifier
-
         plumb = build_initial(cfg)
-        opts = dict(cfg.ident_options)
-        n_k = int(opts.pop("n_k", 500))
-        n_t = int(opts.pop("n_t", 10))
-        ident = OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts)
+        ident = make_identifier(cfg, plumb)
+        n_k, n_t = ident.n_k, int(cfg.ident_options.get("n_t", 10))
     except Exception as exc:
         outq.put({"kind": "error", "error": f"solver start failed: {type(exc).__name__}: {exc}"})
         weights.close()
