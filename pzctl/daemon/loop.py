@@ -1,11 +1,15 @@
 """The real-time loop: one process, one thread, one tick per sample.
 
-Per tick (:meth:`Loop.run`, the only real-time code in pzctl)::
+Per tick (:meth:`Loop.run` paces, :meth:`Loop.tick` is the tick; the only real-time code in pzctl)::
 
     pace (software: sleep to deadline − spin, spin — pacer.wait_until inlined; hardware: driver.read blocks)
-    read → check sensor (NaN / stroke) → reference → decoupler → compensator
-    → bumpless mode blend → safe-state override → limits (range, slew) → write
-    → compensator.commit(applied) → sample row into the shared ring → counters, heartbeat
+    read → check sensor (NaN / stroke)
+    → the control law (pzctl.control.law: reference → decoupler → compensator → bumpless mode blend
+      → safe-state override → limits (range, slew) → compensator.commit)
+    → write → sample row into the shared ring → counters, heartbeat
+
+Offline experiments (pzctl.experiments.session) run this same tick and idle time on a simulated clock.
+Codes, the row layout and the status table live in :mod:`pzctl.daemon.protocol`.
 
 No logging, no locks, no array allocation in the tick (all buffers are preallocated; the sample row's
 r/u/y parts *are* the working arrays). Everything else happens in the tick's idle time ("housekeeping",
@@ -21,6 +25,7 @@ everything up to (and after) the fault.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -28,43 +33,27 @@ import time
 
 import numpy as np
 
+from pzctl.control.law import BAD_OUTPUT, BAD_REFERENCE, RUN, SAFE, ControlLaw
+from pzctl.daemon import protocol as P
 from pzctl.daemon import reference as refs
 from pzctl.daemon.pacer import freeze_gc, setup_realtime
+from pzctl.daemon.protocol import Fault, Mode, State
 
-# ---- states, modes, faults (codes shared with the supervisor) -------------------------------------------
-ST_STARTING, ST_RUNNING, ST_FAULT, ST_STOPPING, ST_STOPPED = 0, 1, 2, 3, 4
-STATE_NAMES = {ST_STARTING: "starting", ST_RUNNING: "running", ST_FAULT: "fault", ST_STOPPING: "stopping",
-               ST_STOPPED: "stopped"}
-MODE_OPEN, MODE_COMP, MODE_COMPDEC = 0, 1, 2
-MODE_NAMES = {MODE_OPEN: "open", MODE_COMP: "comp", MODE_COMPDEC: "comp+dec"}
-MODE_CODES = {v: k for k, v in MODE_NAMES.items()}
-F_NONE, F_SENSOR_NAN, F_SENSOR_RANGE, F_DRIVER, F_DRIVER_ERRORS, F_MISSED, F_WATCHDOG, F_OUTPUT = range(8)
-FAULT_NAMES = {F_NONE: None, F_SENSOR_NAN: "sensor value is NaN", F_SENSOR_RANGE: "sensor value outside stroke",
-               F_DRIVER: "driver fault", F_DRIVER_ERRORS: "too many consecutive driver errors",
-               F_MISSED: "too many consecutive missed ticks", F_WATCHDOG: "watchdog lost (supervisor silent)",
-               F_OUTPUT: "non-finite controller output"}
-
-# ---- ring row layout: 6 fixed columns then r, u, y per axis ----------------------------------------------
+# ---- codes and layouts: one home, pzctl.daemon.protocol (names kept here for existing readers) ------------
+ST_STARTING, ST_RUNNING, ST_FAULT, ST_STOPPING, ST_STOPPED = (int(v) for v in State)
+STATE_NAMES = {int(k): v for k, v in P.STATE_NAMES.items()}
+MODE_OPEN, MODE_COMP, MODE_COMPDEC = (int(v) for v in Mode)
+MODE_NAMES = {int(k): v for k, v in P.MODE_NAMES.items()}
+MODE_CODES = {k: int(v) for k, v in P.MODE_CODES.items()}
+(F_NONE, F_SENSOR_NAN, F_SENSOR_RANGE, F_DRIVER, F_DRIVER_ERRORS, F_MISSED, F_WATCHDOG,
+ F_OUTPUT) = (int(v) for v in Fault)
+FAULT_NAMES = {int(k): v for k, v in P.FAULT_NAMES.items()}
 ROW_T, ROW_K, ROW_LATE, ROW_COMPUTE, ROW_STATE, ROW_FLAGS = range(6)
-ROW_FIXED = 6
-
-
-def row_width(n: int) -> int:
-    return ROW_FIXED + 3 * n
-
-
-# ---- status snapshot layout (loop → supervisor, SeqBuffer) ---------------------------------------------
-STATUS_SCALARS = (
-    "t_mono", "ticks", "missed", "miss_events", "driver_errors", "driver_errors_total", "state", "fault",
-    "fault_axis", "fault_value", "mode", "mode_target", "ref_kind", "weights_version", "swaps", "t_swap",
-    "swap_latency_s", "swap_solve_s", "swap_install_us", "hk_forced", "rate_hz", "paced", "k", "adapting",
-    "t_start", "safe_reached",
-)
-S = {name: i for i, name in enumerate(STATUS_SCALARS)}
-
-
-def status_size(n: int) -> int:
-    return len(STATUS_SCALARS) + 4 * n  # + y, r, u, e
+ROW_FIXED = P.ROW_FIXED
+row_width = P.row_width
+STATUS_SCALARS = P.STATUS_SCALARS
+S = P.S
+status_size = P.status_size
 
 
 class Loop:
@@ -90,12 +79,6 @@ class Loop:
         self.ts = self.period_ns * 1e-9
         self.spin_ns = int((cfg.spin_us if cfg.spin_us is not None else 150.0) * 1000)
         ax = cfg.axes
-        self.vmin = np.array([a.v_min for a in ax])
-        self.vmax = np.array([a.v_max for a in ax])
-        self.dv = np.array([a.slew_v_per_s for a in ax]) * self.ts
-        self.safe = np.array([a.safe_v for a in ax])
-        self.ucenter = np.array([a.u_center for a in ax])
-        self.inv_gain = 1.0 / np.array([a.gain_um_per_v for a in ax])
         self.ylo = [a.stroke_um[0] for a in ax]
         self.yhi = [a.stroke_um[1] for a in ax]
         # the sample row: r, u, y are views into it (so pushing the row is one copy)
@@ -103,25 +86,12 @@ class Loop:
         self.r = self.row[ROW_FIXED : ROW_FIXED + n]
         self.u = self.row[ROW_FIXED + n : ROW_FIXED + 2 * n]
         self.y = self.row[ROW_FIXED + 2 * n : ROW_FIXED + 3 * n]
-        # work buffers
-        self.e = np.zeros(n)
-        self.vd = np.zeros(n)
-        self.yd = np.zeros(n)
-        self.uc = np.zeros(n)
-        self.ul = np.zeros(n)
-        self.uprev = self.safe.copy()
-        self.slo = np.zeros(n)
-        self.shi = np.zeros(n)
+        # the control law computes into r and u (row views); reference → decoupler → compensator → blend
+        # → limits → commit, all in pzctl.control.law
+        self.law = ControlLaw(ax, self.ts, comp, decoupler, P.MODE_CODES[cfg.mode], cfg.transition_s,
+                              r=self.r, u=self.u)
         self.stat = np.zeros(status_size(n))
         self.wbuf = np.zeros(weights.n) if weights is not None else None
-        # reference
-        self.src = refs.Hold(np.zeros(n))
-        self.src_t0 = 0.0
-        # mode: weights of the compensated path (vs. linear open loop) and of the decoupler correction
-        self.mode = MODE_CODES[cfg.mode]
-        self.w_comp = 0.0 if self.mode == MODE_OPEN else 1.0
-        self.w_dec = 1.0 if self.mode == MODE_COMPDEC else 0.0
-        self.dw = 1.0 / max(1.0, cfg.transition_s / self.ts)
         # counters
         self.state = ST_STARTING
         self.fault = F_NONE
@@ -147,6 +117,8 @@ class Loop:
         self.pending_t_db = 0.0
         self.hk_forced = 0
         self.adapting = 1.0 if cfg.ident_enabled else 0.0
+        self.ref_rejects = 0  # ticks on which the reference source failed (the last good one was held)
+        self.ppid = os.getppid()  # the supervisor (the loop is its child)
         self.stop_requested = False
         self.exit_when_safe = False
         self.safe_reached = False
@@ -158,6 +130,28 @@ class Loop:
         self.hk_every_ns = 100_000_000  # force housekeeping at least this often
         self.events: list[dict] = []
 
+    # ---- the law's state, as readers of the loop knew it ------------------------------------------------
+    @property
+    def src(self):
+        """The current reference source (setting it installs it from t = 0 of the loop's time)."""
+        return self.law.src
+
+    @src.setter
+    def src(self, source) -> None:
+        self.law.set_reference(source, self.law.src_t0)
+
+    @property
+    def mode(self) -> int:
+        return int(self.law.mode)
+
+    @property
+    def w_comp(self) -> float:
+        return self.law.w_comp
+
+    @property
+    def w_dec(self) -> float:
+        return self.law.w_dec
+
     # ---- faults (called from the tick: only sets fields; the report goes out in housekeeping) --------
     def _latch(self, code: int, axis: int = -1, value: float = 0.0) -> None:
         if self.fault == F_NONE:
@@ -167,52 +161,138 @@ class Loop:
             self.state = ST_FAULT
             self.safe_reached = False
 
-    # ---- the tick -------------------------------------------------------------------------------------
-    def run(self) -> int:
-        from pzctl.hw.base import DriverError, DriverFault
-
-        drv = self.driver
-        read, write = drv.read, drv.write
-        paced = bool(getattr(drv, "paced", False)) and self.cfg.pacing != "software"
-        comp = self.comp
-        dec = self.dec
-        dec_corr = getattr(dec, "correction", None)
-        ring_push = self.ring.push
-        row = self.row
-        r, u, y, e, vd, yd, uc, ul = self.r, self.u, self.y, self.e, self.vd, self.yd, self.uc, self.ul
-        uprev, slo, shi = self.uprev, self.slo, self.shi
-        vmin, vmax, dv, safe, ucenter, inv_gain = self.vmin, self.vmax, self.dv, self.safe, self.ucenter, \
-            self.inv_gain
-        ylo, yhi = self.ylo, self.yhi
-        axes_range = range(self.n)
-        clock = self.clock
-        period = self.period_ns
-        spin = self.spin_ns
-        sleep = time.sleep
-        ts = self.ts
-        max_missed = self.cfg.max_consecutive_missed
-        max_derr = self.cfg.max_driver_errors
-        beats = self.beats.cells
-        np_subtract, np_add, np_multiply, np_fmax, np_fmin, np_copyto = (
-            np.subtract, np.add, np.multiply, np.fmax, np.fmin, np.copyto)
-        hk_margin = self.hk_margin_ns
-        hk_every = self.hk_every_ns
-        housekeeping = self.housekeeping
-        isfinite = math.isfinite
-        uc_sum = np.add.reduce
-
-        t0 = clock()
+    # ---- the tick ----------------------------------------------------------------------------------------
+    def begin(self) -> None:
+        """Start time, first deadline (the process entry and offline sessions call it once)."""
+        t0 = self.clock()
         self.t_start = t0 * 1e-9
         self.sup_beat_t = t0
-        deadline = t0 + period
-        k = 0
-        last_hk = t0
+        self.deadline = t0 + self.period_ns
+        self.k = 0
+        self.last_hk = t0
         self.state = ST_RUNNING
-        np_copyto(u, uprev)
+        self._paced = bool(getattr(self.driver, "paced", False)) and self.cfg.pacing != "software"
 
+    def tick(self, now: int | None) -> int:
+        """One tick: read → sensor check → control law → write → row into the ring → counters.
+
+        ``now``: the clock when pacing ended (software pacing), or None for a paced driver (its ``read``
+        blocks until the sample clock; the time is taken after it). Returns the clock at the end of the
+        tick. Advances ``self.k`` and ``self.deadline`` (over skipped ticks too)."""
+        from pzctl.hw.base import DriverError, DriverFault
+
+        y, row = self.y, self.row
+        ok_read = True
+        if not self.driver_dead:
+            try:
+                self.driver.read(y)
+            except DriverFault:
+                ok_read = False
+                self._latch(F_DRIVER)
+                self.driver_dead = True
+            except DriverError:
+                ok_read = False
+                self.derr += 1
+                self.derr_total += 1
+                if self.derr >= self.cfg.max_driver_errors:
+                    self._latch(F_DRIVER_ERRORS)
+            else:
+                self.derr = 0
+        else:
+            ok_read = False
+        if now is None:
+            now = self.clock()
+        period = self.period_ns
+        late = now - self.deadline
+        if late >= period:
+            skip = late // period
+            self.missed += skip
+            self.miss_events += 1
+            self.k += skip
+            self.deadline += skip * period
+            late -= skip * period
+            self.consec_missed += skip
+            if self.consec_missed >= self.cfg.max_consecutive_missed:
+                self._latch(F_MISSED, -1, float(self.consec_missed))
+        else:
+            self.consec_missed = 0
+
+        # ---- sensor check ----
+        if ok_read:
+            ylo, yhi = self.ylo, self.yhi
+            for i in range(self.n):
+                v = y[i]
+                if not (ylo[i] <= v <= yhi[i]):
+                    self._latch(F_SENSOR_NAN if v != v else F_SENSOR_RANGE, i, float(v))
+                    break
+        elif self.driver_dead:
+            y.fill(math.nan)
+
+        # ---- the control law (reference, decoupler, compensator, blend, limits, commit) ----
+        k = self.k
+        state = self.state
+        action = RUN if state == ST_RUNNING else SAFE  # fault or stop: to the safe value at the slew limit
+        flags = self.law.step(k * self.ts, y, ok_read, action)
+        if flags:
+            if flags & BAD_OUTPUT:
+                self._latch(F_OUTPUT)
+            if flags & BAD_REFERENCE:
+                self.ref_rejects += 1
+        # ---- write ----
+        if not self.driver_dead:
+            try:
+                self.driver.write(self.u)
+            except DriverFault:
+                self._latch(F_DRIVER)
+                self.driver_dead = True
+            except DriverError:
+                self.derr += 1
+                self.derr_total += 1
+                if self.derr >= self.cfg.max_driver_errors:
+                    self._latch(F_DRIVER_ERRORS)
+        # ---- sample to the ring (recorder + identification), counters ----
+        t_done = self.clock()
+        row[0] = k * self.ts
+        row[1] = k
+        row[2] = late * 1e-3
+        row[3] = (t_done - now) * 1e-3
+        row[4] = self.state
+        row[5] = self.law.mode + (P.ROW_FAULT_FLAG if self.fault else 0.0)
+        self.ring.push(row)
+        self.ticks += 1
+        self.beats.cells[1] = k
+        self.k = k + 1
+        self.deadline += period
+        return t_done
+
+    def idle(self, t_done: int, deadline: int) -> bool:
+        """The tick's idle time: one housekeeping task; True when the loop must exit."""
+        if deadline - t_done <= self.hk_margin_ns:
+            self.hk_forced += 1
+        if self.housekeeping(t_done, deadline):
+            return True
+        self.last_hk = t_done
+        if self.pending_swap:
+            # installed now (between ticks); in use from the next tick on
+            self.pending_swap = False
+            self.swap_latency = max(deadline, self.clock()) * 1e-9 - self.pending_t_db
+            self.swap_event = True
+        return False
+
+    def run(self) -> int:
+        """Pace and tick until told to stop (the loop process's real-time part)."""
+        self.begin()
+        paced = self._paced
+        clock = self.clock
+        spin = self.spin_ns
+        sleep = time.sleep
+        tick, idle = self.tick, self.idle
+        hk_margin = self.hk_margin_ns
+        hk_every = self.hk_every_ns
         while True:
-            # ---- pace ----
-            if not paced:
+            now = None
+            if not paced:  # software pacing: sleep to deadline − spin, then spin (pacer.wait_until inlined)
+                deadline = self.deadline
                 now = clock()
                 early = deadline - spin - now
                 if early > 0:
@@ -220,145 +300,11 @@ class Loop:
                     now = clock()
                 while now < deadline:
                     now = clock()
-            ok_read = True
-            if not self.driver_dead:
-                try:
-                    read(y)
-                except DriverFault:
-                    ok_read = False
-                    self._latch(F_DRIVER)
-                    self.driver_dead = True
-                except DriverError:
-                    ok_read = False
-                    self.derr += 1
-                    self.derr_total += 1
-                    if self.derr >= max_derr:
-                        self._latch(F_DRIVER_ERRORS)
-                else:
-                    self.derr = 0
-            else:
-                ok_read = False
-            if paced:
-                now = clock()
-            late = now - deadline
-            if late >= period:
-                skip = late // period
-                self.missed += skip
-                self.miss_events += 1
-                k += skip
-                deadline += skip * period
-                late -= skip * period
-                self.consec_missed += skip
-                if self.consec_missed >= max_missed:
-                    self._latch(F_MISSED, -1, float(self.consec_missed))
-            else:
-                self.consec_missed = 0
-
-            # ---- sensor check ----
-            if ok_read:
-                for i in axes_range:
-                    v = y[i]
-                    if not (ylo[i] <= v <= yhi[i]):
-                        self._latch(F_SENSOR_NAN if v != v else F_SENSOR_RANGE, i, float(v))
-                        break
-            elif self.driver_dead:
-                y.fill(math.nan)
-
-            # ---- reference, decoupler, compensator ----
-            t = k * ts
-            self.src.value(t - self.src_t0, r)
-            wd = self.w_dec
-            if dec is not None and wd > 0.0 and ok_read:
-                if dec_corr is not None:  # pzctl.control.Decoupler: y_d − r = C(G_a r − G_f y) − r
-                    dec_corr(r, y, vd)
-                else:  # a plain controller on the error
-                    np_subtract(r, y, out=e)
-                    dec.step(e, vd)
-                np_multiply(vd, wd, out=vd)
-                np_add(r, vd, out=yd)
-            else:
-                np_copyto(yd, r)
-            comp.step(yd, uc)
-            if not isfinite(uc_sum(uc)):
-                self._latch(F_OUTPUT)
-            wc = self.w_comp
-            if wc < 1.0:
-                np_multiply(r, inv_gain, out=ul)
-                np_add(ul, ucenter, out=ul)
-                np_multiply(ul, 1.0 - wc, out=ul)
-                np_multiply(uc, wc, out=u)
-                np_add(u, ul, out=u)
-            else:
-                np_copyto(u, uc)
-            if self.state != ST_RUNNING:
-                np_copyto(u, safe)  # fault or stop: head for the safe value (at the slew limit below)
-            # ---- limits: range, then slew (fmax/fmin map NaN to the bound, so NaN never reaches the amp)
-            np_fmax(u, vmin, out=u)
-            np_fmin(u, vmax, out=u)
-            np_subtract(uprev, dv, out=slo)
-            np_add(uprev, dv, out=shi)
-            np_fmax(u, slo, out=u)
-            np_fmin(u, shi, out=u)
-            # ---- write ----
-            if not self.driver_dead:
-                try:
-                    write(u)
-                except DriverFault:
-                    self._latch(F_DRIVER)
-                    self.driver_dead = True
-                except DriverError:
-                    self.derr += 1
-                    self.derr_total += 1
-                    if self.derr >= max_derr:
-                        self._latch(F_DRIVER_ERRORS)
-            comp.commit(u)
-            np_copyto(uprev, u)
-            # ---- sample to the ring (recorder + identification), counters ----
-            t_done = clock()
-            row[0] = t
-            row[1] = k
-            row[2] = late * 1e-3
-            row[3] = (t_done - now) * 1e-3
-            row[4] = self.state
-            row[5] = self.mode + (8.0 if self.fault else 0.0)
-            ring_push(row)
-            self.ticks += 1
-            beats[1] = k
-            # ---- mode blend ramps (bumpless mode switches) ----
-            if self.mode == MODE_OPEN:
-                if wc > 0.0:
-                    self.w_comp = max(0.0, wc - self.dw)
-            elif wc < 1.0:
-                self.w_comp = min(1.0, wc + self.dw)
-            if self.mode == MODE_COMPDEC:
-                if wd < 1.0:
-                    if wd == 0.0 and dec is not None:
-                        self._dec_reset()
-                    self.w_dec = min(1.0, wd + self.dw)
-            elif wd > 0.0:
-                self.w_dec = max(0.0, wd - self.dw)
-            k += 1
-            deadline += period
+            t_done = tick(now)
             # ---- idle time: one housekeeping task if there is room before the next deadline ----
-            if deadline - t_done > hk_margin or t_done - last_hk > hk_every:
-                if deadline - t_done <= hk_margin:
-                    self.hk_forced += 1
-                self.k = k
-                if housekeeping(t_done, deadline):
-                    return 0
-                last_hk = t_done
-                if self.pending_swap:
-                    # installed now (between ticks); in use from the next tick on
-                    self.pending_swap = False
-                    self.swap_latency = max(deadline, clock()) * 1e-9 - self.pending_t_db
-                    self.swap_event = True
-
-    def _dec_reset(self) -> None:
-        """Decoupler switched on: start in steady state at the current reference and position."""
-        try:
-            self.dec.reset(self.r.copy(), self.y.copy())
-        except TypeError:
-            self.dec.reset()
+            deadline = self.deadline
+            if (deadline - t_done > hk_margin or t_done - self.last_hk > hk_every) and idle(t_done, deadline):
+                return 0
 
     # ---- idle-time work (not real time, but short: one task per call) ---------------------------------
     _hk_i = 0
@@ -385,7 +331,7 @@ class Loop:
         else:
             self._hk_watchdog(now_ns)
         if self.state in (ST_FAULT, ST_STOPPING) and not self.safe_reached:
-            if self.driver_dead or bool(np.all(np.abs(self.uprev - self.safe) <= 1e-12)):
+            if self.driver_dead or bool(np.all(np.abs(self.law.uprev - self.law.safe) <= 1e-12)):
                 self.safe_reached = True
                 if self.state == ST_FAULT:
                     self._on_fault_safe()
@@ -465,9 +411,9 @@ class Loop:
         s[7] = self.fault
         s[8] = self.fault_axis
         s[9] = self.fault_value
-        s[10] = self.mode
-        s[11] = self.w_comp + self.w_dec
-        s[12] = getattr(self.src, "kind", 0)
+        s[10] = self.law.mode
+        s[11] = self.law.blend
+        s[12] = getattr(self.law.src, "kind", 0)
         s[13] = self.weights_version
         s[14] = self.swaps
         s[15] = self.t_swap
@@ -496,10 +442,8 @@ class Loop:
             self.sup_beat_t = now_ns
         elif now_ns - self.sup_beat_t > self.wd_ns and self.state == ST_RUNNING:
             self._latch(F_WATCHDOG)
-        if self.fault == F_WATCHDOG and self.safe_reached and os.getppid() != self._ppid:
+        if self.fault == F_WATCHDOG and self.safe_reached and os.getppid() != self.ppid:
             self.exit_when_safe = True  # orphaned: the supervisor is gone for good
-
-    _ppid = os.getppid()
 
     def _event(self, msg: dict) -> None:
         try:
@@ -539,7 +483,7 @@ class Loop:
                 return {"ok": False, "error": f"unknown mode {m!r}; expected open, comp or comp+dec"}
             if m == "comp+dec" and self.dec is None:
                 return {"ok": False, "error": "mode comp+dec needs a decoupler: set control.decoupler in the config"}
-            self.mode = MODE_CODES[m]
+            self.law.set_mode(P.MODE_CODES[m])
             return {"ok": True, "mode": m}
         if op == "adapt":
             self.adapting = 1.0 if msg.get("on") else 0.0
@@ -563,8 +507,7 @@ class Loop:
                 src = refs.Ramp(cur, tgt, float(msg.get("speed") or self.cfg.approach_speed_um_s))
             else:
                 src = refs.approach(cur, msg["source"], self.cfg.approach_speed_um_s)
-            self.src = src
-            self.src_t0 = now_t + self.ts  # starts at the next tick
+            self.law.set_reference(src, now_t + self.ts)  # starts at the next tick
             return {"ok": True, "reference": src.name, "duration_s": src.duration}
         if op == "reset":
             return self._reset()
@@ -597,7 +540,6 @@ class Loop:
         self.sup_beat_t = self.clock()
         self.src = refs.Hold(np.clip(self.y, [a.gain_um_per_v * (a.v_min - a.u_center) for a in self.cfg.axes],
                                      [a.gain_um_per_v * (a.v_max - a.u_center) for a in self.cfg.axes]))
-        self.src_t0 = 0.0
         self.state = ST_RUNNING
         self.safe_reached = False
         return {"ok": True, "state": "running"}
@@ -629,19 +571,12 @@ def resolve_driver_options(cfg) -> dict:
 
 
 def load_decoupler(cfg):
+    """The config's decoupler (control.decoupler), discretised at the loop's rate; None without one."""
     if cfg.decoupler is None:
         return None
-    import pzctl.control as control
+    from pzctl.control.decoupler import load_decoupler as load
 
-    path = cfg.resolve(cfg.decoupler)
-    for name in ("load_decoupler", "load", "from_yaml"):
-        fn = getattr(control, name, None)
-        if fn is not None:
-            try:
-                return fn(path, axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
-            except TypeError:
-                return fn(path)
-    raise RuntimeError("pzctl.control has no decoupler loader (load_decoupler(path)) yet")
+    return load(cfg.resolve(cfg.decoupler), axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
 
 
 def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
@@ -683,10 +618,10 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
         loop._spec = spec
     except Exception as exc:
         log.error("loop start failed", error=f"{type(exc).__name__}: {exc}")
-        with _suppress():
+        with contextlib.suppress(Exception):
             conn.send({"event": "start_failed", "error": f"{type(exc).__name__}: {exc}"})
         if drv is not None:
-            with _suppress():
+            with contextlib.suppress(Exception):
                 drv.shutdown()
         return 1
 
@@ -716,9 +651,9 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
         import gc
 
         gc.enable()
-        with _suppress():
+        with contextlib.suppress(Exception):
             drv.fault(f"loop crashed: {type(exc).__name__}: {exc}")
-        with _suppress():
+        with contextlib.suppress(Exception):
             conn.send({"event": "crashed", "error": f"{type(exc).__name__}: {exc}"})
         log.error("loop crashed", error=f"{type(exc).__name__}: {exc}")
         rc = 1
@@ -727,22 +662,14 @@ def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
     gc.enable()
     loop.state = ST_STOPPED
     loop._hk_status(time.monotonic_ns())
-    with _suppress():
+    with contextlib.suppress(Exception):
         drv.deactivate()
-    with _suppress():
+    with contextlib.suppress(Exception):
         drv.shutdown()
-    with _suppress():
+    with contextlib.suppress(Exception):
         conn.send({"event": "stopped", "fault": loop.fault_text()})
     log.info("loop stopped", ticks=loop.ticks, missed=loop.missed)
     for b in (ring, status, beats, weights):
         if b is not None:
             b.close()
     return rc
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True

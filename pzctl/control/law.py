@@ -1,0 +1,189 @@
+"""The control law: one allocation-free step per tick, the only one in pzctl.
+
+    reference r_k → decoupler (y_d = r + w_dec·(C(G_a r − G_f y) − r)) → compensator u_c = Γ⁻¹(y_d)
+    → bumpless blend u = w_comp·u_c + (1 − w_comp)·(u_center + r/gain) → safe-state override
+    → limits (range, then slew around the previous output; fmax/fmin map NaN to the bound)
+    → compensator.commit(u)
+
+The daemon's loop (:mod:`pzctl.daemon.loop`) calls :meth:`ControlLaw.step` between its read and its
+write; every offline experiment drives that same loop (:mod:`pzctl.experiments.session`), so a figure
+from ``pzctl sim table1`` is a figure of this code.
+
+Modes are rows of :data:`MODE_TABLE`: each names the weight of every path of the
+law (compensated feed-forward, decoupler correction). A switch ramps every weight to its new value over
+``transition_s`` (bumpless); the decoupler starts from steady state at the current reference and
+position when its weight leaves 0. A later path (a servo on the measured position, issue 16) is one more
+weight column in that table and one more term here, blended the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+
+class Mode(IntEnum):
+    OPEN = 0
+    COMP = 1
+    COMPDEC = 2
+
+
+@dataclass(frozen=True)
+class ModeSpec:
+    """One mode of the law: its name and the weight of each path.
+
+    ``comp``: inverse-mPI feed-forward (vs. the linear open-loop command u_center + r/gain); ``dec``: the
+    decoupler's correction of the desired input. A new path (e.g. a strain-gauge servo, issue 16) adds a
+    field here (default 0), the modes that use it set it, and :meth:`ControlLaw.step` ramps it like the
+    others."""
+
+    name: str
+    comp: float
+    dec: float
+    needs_decoupler: bool = False
+
+
+MODE_TABLE: dict[Mode, ModeSpec] = {
+    Mode.OPEN: ModeSpec("open", 0.0, 0.0),
+    Mode.COMP: ModeSpec("comp", 1.0, 0.0),
+    Mode.COMPDEC: ModeSpec("comp+dec", 1.0, 1.0, needs_decoupler=True),
+}
+
+#: what the output does this tick (ControlLaw.step's ``action``)
+RUN, SAFE, HOLD = 0, 1, 2
+#: ControlLaw.step's result bits
+BAD_OUTPUT, BAD_REFERENCE = 1, 2
+
+
+class ControlLaw:
+    """Per-tick control law over preallocated buffers.
+
+    ``r`` and ``u`` may be passed in as views (the daemon's sample row), so that recording a tick is one
+    copy. ``axes``: objects with ``v_min, v_max, u_center, gain_um_per_v, slew_v_per_s, safe_v``.
+    """
+
+    def __init__(self, axes: Sequence[Any], ts: float, comp, decoupler=None, mode: Mode = Mode.COMP,
+                 transition_s: float = 0.05, r: np.ndarray | None = None, u: np.ndarray | None = None) -> None:
+        n = len(axes)
+        self.n = n
+        self.ts = float(ts)
+        self.comp = comp
+        self.dec = decoupler
+        self.vmin = np.array([a.v_min for a in axes], dtype=float)
+        self.vmax = np.array([a.v_max for a in axes], dtype=float)
+        self.dv = np.array([a.slew_v_per_s for a in axes], dtype=float) * self.ts
+        self.safe = np.array([a.safe_v for a in axes], dtype=float)
+        self.ucenter = np.array([a.u_center for a in axes], dtype=float)
+        self.inv_gain = 1.0 / np.array([a.gain_um_per_v for a in axes], dtype=float)
+        self.r = r if r is not None else np.zeros(n)
+        self.u = u if u is not None else np.zeros(n)
+        self.vd = np.zeros(n)
+        self.yd = np.zeros(n)
+        self.uc = np.zeros(n)
+        self.ul = np.zeros(n)
+        self.uprev = self.safe.copy()
+        self.rgood = np.zeros(n)  # the last finite reference (a failing source falls back to holding it)
+        self.slo = np.zeros(n)
+        self.shi = np.zeros(n)
+        np.copyto(self.u, self.uprev)
+        self.mode = Mode(mode)
+        spec = MODE_TABLE[self.mode]
+        self.w_comp = spec.comp
+        self.w_dec = spec.dec if decoupler is not None else 0.0
+        self.dw = 1.0 / max(1.0, transition_s / self.ts)
+        self.src: Any = _Hold(self.r)  # a reference source with value(t, out) (pzctl.daemon.reference)
+        self.src_t0 = 0.0
+
+    # ---- commands (idle time) --------------------------------------------------------------------------
+    def set_mode(self, mode: Mode) -> None:
+        mode = Mode(mode)
+        if MODE_TABLE[mode].dec > 0.0 and self.dec is None:
+            raise ValueError(f"mode {MODE_TABLE[mode].name} needs a decoupler")
+        self.mode = mode
+
+    def set_reference(self, src, t0: float) -> None:
+        self.src = src
+        self.src_t0 = t0
+
+    @property
+    def blend(self) -> float:
+        """Sum of the path weights (the status' ``mode_target`` field)."""
+        return self.w_comp + self.w_dec
+
+    # ---- the tick ----------------------------------------------------------------------------------------
+    def step(self, t: float, y: np.ndarray, y_ok: bool, action: int = RUN) -> int:
+        """One tick at time ``t`` [s] with the measurement ``y`` (``y_ok``: it is valid). Writes ``self.u``
+        (the value to apply, already committed to the compensator). ``action``: :data:`RUN`, :data:`SAFE`
+        (head for the safe value at the slew limit: stop, fault action ramp) or :data:`HOLD` (keep the last
+        output: fault action hold). Returns 0, or a sum of :data:`BAD_OUTPUT` (the compensator's output was
+        not finite; the limits still keep ``u`` finite and in range) and :data:`BAD_REFERENCE` (the source
+        failed or gave a non-finite value; the last good reference is held)."""
+        r, u, vd, yd, uc, ul = self.r, self.u, self.vd, self.yd, self.uc, self.ul
+        flags = 0
+        try:
+            self.src.value(t - self.src_t0, r)
+            ok_ref = math.isfinite(np.add.reduce(r))
+        except Exception:  # a source that cannot evaluate is as bad as one giving NaN
+            ok_ref = False
+        if ok_ref:
+            np.copyto(self.rgood, r)
+        else:
+            np.copyto(r, self.rgood)
+            flags = BAD_REFERENCE
+        wd = self.w_dec
+        if wd > 0.0 and y_ok:
+            self.dec.correction(r, y, vd)  # y_d − r = C(G_a r − G_f y) − r
+            np.multiply(vd, wd, out=vd)
+            np.add(r, vd, out=yd)
+        else:
+            np.copyto(yd, r)
+        self.comp.step(yd, uc)
+        if not math.isfinite(np.add.reduce(uc)):
+            flags += BAD_OUTPUT
+        wc = self.w_comp
+        if wc < 1.0:
+            np.multiply(r, self.inv_gain, out=ul)
+            np.add(ul, self.ucenter, out=ul)
+            np.multiply(ul, 1.0 - wc, out=ul)
+            np.multiply(uc, wc, out=u)
+            np.add(u, ul, out=u)
+        else:
+            np.copyto(u, uc)
+        uprev = self.uprev
+        if action == SAFE:
+            np.copyto(u, self.safe)
+        elif action == HOLD:
+            np.copyto(u, uprev)
+        np.fmax(u, self.vmin, out=u)
+        np.fmin(u, self.vmax, out=u)
+        np.subtract(uprev, self.dv, out=self.slo)
+        np.add(uprev, self.dv, out=self.shi)
+        np.fmax(u, self.slo, out=u)
+        np.fmin(u, self.shi, out=u)
+        self.comp.commit(u)
+        np.copyto(uprev, u)
+        # ramps toward the mode's weights, used from the next tick on (bumpless switches)
+        spec = MODE_TABLE[self.mode]
+        dw = self.dw
+        if wc != spec.comp:
+            self.w_comp = min(spec.comp, wc + dw) if wc < spec.comp else max(spec.comp, wc - dw)
+        if wd != spec.dec and self.dec is not None:
+            if wd == 0.0:
+                self.dec.reset(r.copy(), y.copy())  # once per switch-on: start in steady state
+            self.w_dec = min(spec.dec, wd + dw) if wd < spec.dec else max(spec.dec, wd - dw)
+        return flags
+
+
+class _Hold:
+    """Hold a fixed point (the start-up reference; pzctl.daemon.reference.Hold is the user-facing one)."""
+
+    def __init__(self, r: np.ndarray) -> None:
+        self.r = np.array(r, dtype=float)
+
+    def value(self, t: float, out: np.ndarray) -> None:
+        out[:] = self.r
