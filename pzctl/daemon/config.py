@@ -90,6 +90,7 @@ class DaemonConfig:
     model_options: dict[str, Any]
     ident_enabled: bool
     ident_options: dict[str, Any]
+    ident_startup_s: float  # identification excitation on every axis at start (0: none)
     feed_period_s: float
     approach_speed_um_s: float
     driver_name: str
@@ -308,12 +309,26 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if "n_plays" in model_opts:
         v.num(model, "n_plays", "model", lo=1, hi=100, integer=True)
 
-    ident = v.section(data, "ident", "", {"enabled", "n_k", "n_t", "delay", "feed_period_s", "options"})
+    ident = v.section(data, "ident", "", {"enabled", "n_k", "n_t", "database_s", "window_s", "startup_s", "delay",
+                                          "feed_period_s", "options"})
     ident_enabled = v.boolean(ident, "enabled", "ident", True)
     ident_opts: dict[str, Any] = {}
     for k in ("n_k", "n_t", "delay"):
         if k in ident:
             ident_opts[k] = v.num(ident, k, "ident", lo=0 if k == "delay" else 1, integer=True)
+    # the recursive window in seconds (databases of database_s, window_s of them), so that a change of
+    # loop.rate_hz does not change what the identifier sees; n_k/n_t are the same thing in samples
+    for sec_key, n_key in (("database_s", "n_k"), ("window_s", "n_t")):
+        if sec_key in ident and n_key in ident:
+            raise v.err(f"ident.{sec_key}", ident[sec_key], f"either ident.{sec_key} or ident.{n_key}, not both")
+    if "database_s" in ident:
+        db_s = v.num(ident, "database_s", "ident", lo=0.0, lo_open=True, hi=60.0)
+        ident_opts["n_k"] = max(10, round(db_s * rate))
+    if "window_s" in ident:
+        db_s = ident_opts.get("n_k", 500) / rate
+        win_s = v.num(ident, "window_s", "ident", lo=db_s, hi=3600.0)
+        ident_opts["n_t"] = max(1, round(win_s / db_s))
+    startup_s = v.num(ident, "startup_s", "ident", 0.0, lo=0.0, hi=600.0)
     if "options" in ident:
         if not isinstance(ident["options"], dict):
             raise v.err("ident.options", ident["options"], "a mapping of extra OnlineIdentifier arguments")
@@ -357,7 +372,8 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
         pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio, nice=nice,
         max_consecutive_missed=max_missed, max_driver_errors=max_derr, transition_s=transition_s, mode=mode,
         decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
-        ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
+        ident_options=ident_opts, ident_startup_s=startup_s, feed_period_s=feed, approach_speed_um_s=approach,
+        driver_name=dname,
         driver_options=dict(dopts), recorder_dir=rdir, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
         log_level=level, log_format=fmt, max_request_bytes=maxreq, socket_mode=smode, socket_group=group,
         raw=data,

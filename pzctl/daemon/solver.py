@@ -22,11 +22,55 @@ import time
 def make_identifier(cfg, plumb):
     """The daemon's online identifier for a config (also what offline sessions run, pzctl.experiments)."""
     from pzctl.ident.online import OnlineIdentifier
+    from pzctl.ident.qp import QPSettings
 
     opts = dict(cfg.ident_options)
     n_k = int(opts.pop("n_k", 500))
     n_t = int(opts.pop("n_t", 10))
-    return OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts)
+    qp = {k: float(opts.pop(k)) for k in ("ridge", "eps_sup") if k in opts}  # QPSettings from plain numbers
+    if qp:
+        opts["settings"] = QPSettings(**qp)
+    dec = None
+    if cfg.decoupler is not None:
+        from pzctl.daemon.loop import load_decoupler
+
+        dec = load_decoupler(cfg)
+    return DaemonIdentifier(OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts), n_t, dec)
+
+
+class DaemonIdentifier:
+    """The online identifier as the daemon runs it:
+
+    - with a decoupler configured, it identifies on the decoupled measurement (I + M̃)⁻¹·y
+      (``Decoupler.decouple``): each axis' mPI is then a model of its actuator alone. On the raw
+      measurement it learns the x–y coupling as hysteresis, and in mode comp+dec the decoupler corrects
+      the coupling a second time — measured: the loop ran away (x beyond its 150 µm stroke) after ~60 s of
+      the paper's trajectories;
+    - it publishes nothing until the recursive window is full (n_t databases): a model from the first one
+      or two databases is fitted to part of a loop (and to the start's slew from the safe value) and
+      extrapolates wildly outside it — measured: 100 µm excursions during the start-up excitation."""
+
+    def __init__(self, ident, n_t: int, decoupler=None) -> None:
+        self.ident = ident
+        self.n_t = n_t
+        self.decoupler = decoupler
+
+    def __getattr__(self, name):
+        return getattr(self.ident, name)
+
+    def push(self, U, Y):
+        if self.decoupler is not None:
+            Y = self.decoupler.decouple(Y)
+        ups = self.ident.push(U, Y)
+        held = self.ident.counters["databases"] - len(ups)
+        out = []
+        for up in ups:
+            held += 1
+            if held < self.n_t and up.model is not None:
+                up = type(up)(None, False, f"holding: window {held}/{self.n_t} databases", up.solve_s,
+                              up.sample_index, up.per_axis)
+            out.append(up)
+        return out
 
 
 def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | None = None) -> int:
