@@ -32,17 +32,30 @@ axes:
 
 control:
   mode: comp                # open | comp | comp+dec (comp+dec needs decoupler:)
-  decoupler: null           # a decoupling-controller YAML (pzctl.control)
+  decoupler: decoupler-xyz200m.yaml   # decoupling controller (pzctl identify --out; mode comp+dec uses it)
 
 model:
   initial: linear           # 'linear' (from gain/u_center) or a parameter-set YAML (pzctl weights save)
   n_plays: 10
+  grid:                     # inverse-superposition thresholds on each side of 0: 6 (spacing ≈ 16 µm on
+    n_sup_pos: 6            #   the ±94 µm stroke, finer than the smallest trajectory amplitude, ±18.8 µm,
+    n_sup_neg: 6            #   so S⁻¹ is not linear over a ±1 V trajectory; 3 leaves it nearly linear)
 
 ident:
   enabled: true             # online re-identification in the solver process
-  n_k: 500                  # samples per database
-  n_t: 10                   # databases in the recursive window
+  database_s: 0.5           # seconds per database (n_k = database_s · rate_hz)
+  window_s: 6.0             # the recursive window (n_t = window_s / database_s databases): longer than
+                            #   the longest trajectory period (5 s), so the window always holds a whole loop
+  startup_s: 10.0           # identification excitation on every axis at start (±2 V, 0.23-0.37 Hz,
+                            #   fading in and out over 2 s): z, which the paper's trajectories hold still,
+                            #   gets a model; the first model is published once the window is full
   feed_period_s: 0.01       # how often samples are handed to the solver
+  options:
+    ridge: 1.0e-2           # pull of each solve towards the previous model (relative, scaled Hessian):
+                            #   directions the window does not excite (S⁻¹ beyond the window's range,
+                            #   e.g. a ±2 V Lissajous after a ±1 V rectangle) keep what was known. At the
+                            #   identifier's 1e-9 such a model drove x to 10 V (130 µm for 31 µm) for a
+                            #   whole database; with 1e-2 no tick moves u by more than 0.05 V
 
 reference:
   approach_speed_um_s: 200  # a new trajectory or move starts from the current reference at this speed

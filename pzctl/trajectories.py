@@ -41,12 +41,14 @@ from pzctl.errors import ConfigError, DataError
 
 __all__ = [
     "TRAJECTORIES",
+    "Excitation",
     "Moves",
     "Periodic",
     "Rectangle",
     "Tabulated",
     "Trajectory",
     "circle",
+    "excitation",
     "from_csv",
     "lissajous1",
     "lissajous2",
@@ -458,6 +460,49 @@ def from_csv(path: str | Path, n_axes: int = 3) -> Tabulated:
         raise DataError(str(exc), str(path)) from None
 
 
+class Excitation(Trajectory):
+    """Identification excitation on every axis: r_i = env(t)·A_i·sin(2π f_i t + 0.7 i), with f = 0.30,
+    0.23, 0.37 Hz (x, y, z; distinct, so the axes are not correlated) and an envelope that fades in over
+    ``fade_s``, holds, and fades out to 0 over the last ``fade_s`` (smoothsteps): the fade-out leaves
+    nested minor loops down to the operating point, and the end value is 0 on every axis. ±``amp_v``
+    (default 2 V, the paper's largest trajectory amplitude) of the linearised input. The daemon's start-up
+    identification (``ident.startup_s``) and ``pzctl identify``'s pre-identification use it."""
+
+    FREQS = (0.3, 0.23, 0.37)
+
+    def __init__(self, amp_um: Sequence[float], duration_s: float, fade_s: float = 2.0,
+                 name: str = "excitation") -> None:
+        self.name = name
+        self.amp = tuple(float(a) for a in amp_um)
+        self.n_axes = len(self.amp)
+        if not (duration_s > 0 and math.isfinite(duration_s)):
+            raise ConfigError("duration_s", duration_s, "a duration > 0 s")
+        self.duration = float(duration_s)
+        self.fade_s = min(float(fade_s), 0.5 * self.duration)
+        self._w = tuple(_TWO_PI * self.FREQS[i % 3] for i in range(self.n_axes))
+
+    def _env(self, t: float) -> float:
+        if self.fade_s <= 0.0:
+            return 1.0 if 0.0 <= t <= self.duration else 0.0
+        return _smoothstep(t / self.fade_s) * _smoothstep((self.duration - t) / self.fade_s)
+
+    def value(self, t: float, out: np.ndarray) -> None:
+        env = self._env(t)
+        for i in range(self.n_axes):
+            out[i] = env * self.amp[i] * math.sin(self._w[i] * t + 0.7 * i)
+
+    def sample(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float).ravel()
+        env = (_smoothstep_arr(t / self.fade_s) * _smoothstep_arr((self.duration - t) / self.fade_s)
+               if self.fade_s > 0 else ((t >= 0) & (t <= self.duration)).astype(float))
+        return np.stack([env * self.amp[i] * np.sin(self._w[i] * t + 0.7 * i) for i in range(self.n_axes)], axis=1)
+
+
+def excitation(gain_um_per_v, duration_s: float = 8.0, amp_v: float = 2.0, fade_s: float = 2.0) -> Excitation:
+    g = _gains(gain_um_per_v)
+    return Excitation([amp_v * gi for gi in g], duration_s, fade_s)
+
+
 TRAJECTORIES: dict[str, Callable[..., Trajectory]] = {
     "sinusoid_x": sinusoid_x,
     "sinusoid_y": sinusoid_y,
@@ -465,6 +510,7 @@ TRAJECTORIES: dict[str, Callable[..., Trajectory]] = {
     "rectangle": rectangle,
     "lissajous1": lissajous1,
     "lissajous2": lissajous2,
+    "excitation": excitation,
     "moves": lambda gain_um_per_v, **kw: moves(n_axes=len(_gains(gain_um_per_v)), **kw),
     "csv": lambda gain_um_per_v, **kw: from_csv(n_axes=len(_gains(gain_um_per_v)), **kw),
 }

@@ -1,4 +1,5 @@
-"""``pzctl sim table1``: the paper's Table 1 on the simulated stage (three modes × five trajectories)."""
+"""``pzctl sim table1``: the paper's Table 1 through the daemon's code (three modes × six trajectories, in
+the sequence form and the per-row warm-up form)."""
 
 from __future__ import annotations
 
@@ -8,19 +9,22 @@ from pathlib import Path
 
 
 def register(simsub) -> None:
+    from pzctl.experiments.table1 import DEFAULT_CONFIG, DEFAULT_RATE_HZ
+
     p = simsub.add_parser("table1", help="the paper's Table 1: NRMSE without/with compensation and decoupling",
-                          description="Run sinusoid, circle, rectangle and both Lissajous figures without "
-                          "compensation, with compensation (online identification) and with compensation + "
-                          "decoupling; print the NRMSE beside the paper's.")
-    p.add_argument("--config", default="config/xyz200m-sim.yaml", help="simulated stage YAML")
-    p.add_argument("--decoupler", default="config/decoupler-xyz200m.yaml",
-                   help="decoupler YAML (identified now if the file does not exist)")
-    p.add_argument("--rate", type=float, default=2000.0, help="simulation rate [Hz] (default 2000)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--warmup", type=float, default=3.0, help="warm-up periods before measuring (default 3)")
+                          description="Run the daemon's loop (simulated clock, faster than real time) on the "
+                          "shipped config in modes open, comp and comp+dec over the paper's trajectories, in "
+                          "two forms: back to back, each measured over its first periods (sequence), and "
+                          "after a warm-up on each trajectory; print the NRMSE beside the paper's.")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="daemon config (default: the shipped sim one)")
+    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
+                   help=f"loop rate [Hz] (default {DEFAULT_RATE_HZ:g}, the demo's; 0: the config's)")
+    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: the config's)")
+    p.add_argument("--warmup", type=float, default=3.0, help="warm-up periods of the warm-up form (default 3)")
     p.add_argument("--periods", type=float, default=2.0, help="measured periods (default 2)")
-    p.add_argument("--rows", default=None, help="comma-separated subset of rows (sinusoid, circle, rectangle, "
-                   "lissajous1, lissajous2), for a quick run")
+    p.add_argument("--form", choices=("both", "sequence", "warmup"), default="both")
+    p.add_argument("--latency", type=float, default=None,
+                   help="solve latency [s]: database complete → weights published (default: measured figure)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write Fig. 6 and Fig. 7 as PNG into DIR")
     p.set_defaults(func=run)
@@ -28,32 +32,33 @@ def register(simsub) -> None:
 
 def run(args) -> int:
     from pzctl.errors import ConfigError
-    from pzctl.experiment import ROW_ORDER, ExperimentSettings, format_table, run_table1, targets
+    from pzctl.experiments.table1 import checks, format_table, run_table1
 
-    rows = ROW_ORDER
-    if args.rows:
-        rows = tuple(r.strip() for r in args.rows.split(",") if r.strip())
-        bad = [r for r in rows if r not in ROW_ORDER]
-        if bad or not rows:
-            raise ConfigError("--rows", args.rows, f"a comma-separated subset of {', '.join(ROW_ORDER)}")
-    if args.rate <= 0 or args.warmup < 0 or args.periods <= 0:
+    if args.rate < 0 or args.warmup < 0 or args.periods <= 0:
         raise ConfigError("--rate/--warmup/--periods", (args.rate, args.warmup, args.periods),
-                          "rate > 0, warm-up >= 0, periods > 0")
-    s = ExperimentSettings(rate_hz=args.rate, seed=args.seed, warmup_periods=args.warmup, periods=args.periods)
+                          "rate >= 0 (0: the config's), warm-up >= 0, periods > 0")
+    if args.latency is not None and not args.latency >= 0:
+        raise ConfigError("--latency", args.latency, "a latency >= 0 s")
+    forms = ("sequence", "warmup") if args.form == "both" else (args.form,)
     log = None if args.json else (lambda m: print(m, file=sys.stderr))
-    res = run_table1(args.config, decoupler=args.decoupler, settings=s, rows=rows, keep_signals=bool(args.plots),
-                     log=log)
+    res = run_table1(args.config, rate_hz=args.rate or None, seed=args.seed, periods=args.periods,
+                     warmup_periods=args.warmup, forms=forms, solve_latency_s=args.latency,
+                     keep_signals=bool(args.plots), log=log)
     if args.plots:
         from pzctl.plots import table1_figures
 
         res["plots"] = table1_figures(res, Path(args.plots))
     res.pop("signals", None)
-    res["targets"] = targets(res)
+    res["checks"] = checks(res)
     if args.json:
         json.dump(res, sys.stdout, indent=1)
         print()
     else:
         print(format_table(res))
+        for form, c in res["checks"].items():
+            print(f"{form}: calibrated (±25 % / ±30 %) {c['calibrated_rows']}/{c['n_rows']} rows; "
+                  f"cd ≤ paper {c['cd_le_paper_rows']}/{c['n_rows']}; "
+                  f"improvement ≥ paper {c['improvement_ge_paper_rows']}/{c['n_rows']}")
         for p in res.get("plots", []):
             print(f"wrote {p}")
     return 0

@@ -172,6 +172,13 @@ class Loop:
         self.last_hk = t0
         self.state = ST_RUNNING
         self._paced = bool(getattr(self.driver, "paced", False)) and self.cfg.pacing != "software"
+        if self.cfg.ident_enabled and self.cfg.ident_startup_s > 0:
+            # start-up identification: every axis moves (an axis that only ever holds still would never
+            # pass the identifier's excitation gate and keep the start model's offset for good); ends at 0
+            from pzctl.trajectories import excitation
+
+            exc = excitation([a.gain_um_per_v for a in self.cfg.axes], duration_s=self.cfg.ident_startup_s)
+            self.law.set_reference(refs.Trajectory(exc, "startup identification"), 0.0)
 
     def tick(self, now: int | None) -> int:
         """One tick: read → sensor check → control law → write → row into the ring → counters.

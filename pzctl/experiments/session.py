@@ -118,13 +118,13 @@ class Session:
         cap = max(4 * self.feed_ticks, 1024)
         self._shm: list[Any] = []
         self.ring = SampleRing(cap, P.row_width(n), create=True)
-        self.status = SeqBuffer(P.status_size(n), create=True)
+        self.status_buf = SeqBuffer(P.status_size(n), create=True)
         self.wpub = SeqBuffer(plumb.buffer_size, create=True)
         wread = SeqBuffer(plumb.buffer_size, name=self.wpub.shm.name)
-        self._shm = [self.ring, self.status, self.wpub, wread]
+        self._shm = [self.ring, self.status_buf, self.wpub, wread]
         self.beats = _Beats()
         self.conn, loop_conn = mp.Pipe()
-        self.loop = loop = Loop(cfg, drv, comp, dec, self.ring, self.status, wread, self.beats, loop_conn,
+        self.loop = loop = Loop(cfg, drv, comp, dec, self.ring, self.status_buf, wread, self.beats, loop_conn,
                                 model_plumbing=plumb, clock=self.clock)
         if plumb.n_prepared:
             loop.prepared = PreparedSwap(comp, loop.wbuf[W_HDR + plumb.n_model :])
@@ -176,7 +176,7 @@ class Session:
         if not rows.shape[0]:
             return
         self._rows.append(rows)
-        if self.ident is None:
+        if self.ident is None or not self.adapting:
             return
         pairs = P.ident_pairs(rows, self.n, self._u_prev)
         if pairs is None:
@@ -196,6 +196,19 @@ class Session:
             buf = pack_weights(self.plumb, up.model, self.version, t_db * 1e-9, float(up.solve_s or 0.0))
             self._pending.append((t_db + self.latency_ns, buf))
             self.stats.published += 1
+
+    def startup(self) -> float:
+        """Run the daemon's start-up identification (``ident.startup_s``, if any) to its end; returns the
+        loop time after it."""
+        if self.cfg.ident_enabled and self.cfg.ident_startup_s > 0:
+            self.run(max(0.0, self.cfg.ident_startup_s - self.t) + self.ts)
+        return self.t
+
+    def set_adapt(self, on: bool) -> None:
+        """Identification on/off (the supervisor's ``adapt``: the loop's flag and the solver feed)."""
+        self.command({"op": "adapt", "on": bool(on)})
+        self.adapting = bool(on) and self.ident is not None
+        self._u_prev = None
 
     # ---- commands (through the loop's own command pipe) ------------------------------------------------
     def command(self, msg: dict, max_ticks: int = 100) -> dict:
@@ -240,7 +253,7 @@ class Session:
 
     def status(self) -> dict:
         self.loop._hk_status(self.clock.ns)
-        return P.decode_status(self.status.read_latest(), self.cfg.axis_names)
+        return P.decode_status(self.status_buf.read_latest(), self.cfg.axis_names)
 
     def close(self) -> None:
         if self._closed:
