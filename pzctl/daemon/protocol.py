@@ -40,7 +40,7 @@ STATE_NAMES = {State.STARTING: "starting", State.RUNNING: "running", State.FAULT
 FAULT_NAMES = {Fault.NONE: None, Fault.SENSOR_NAN: "sensor value is NaN",
                Fault.SENSOR_RANGE: "sensor value outside stroke", Fault.DRIVER: "driver fault",
                Fault.DRIVER_ERRORS: "too many consecutive driver errors",
-               Fault.MISSED: "too many consecutive missed ticks",
+               Fault.MISSED: "the loop stalled (missed ticks in a row)",
                Fault.WATCHDOG: "watchdog lost (supervisor silent)", Fault.OUTPUT: "non-finite controller output"}
 
 

@@ -19,7 +19,7 @@ import signal
 import time
 
 
-def make_identifier(cfg, plumb):
+def make_identifier(cfg, plumb, start_model=None):
     """The daemon's online identifier for a config (also what offline sessions run, pzctl.experiments)."""
     from pzctl.ident.online import OnlineIdentifier
     from pzctl.ident.qp import QPSettings
@@ -27,7 +27,9 @@ def make_identifier(cfg, plumb):
     opts = dict(cfg.ident_options)
     n_k = int(opts.pop("n_k", 500))
     n_t = int(opts.pop("n_t", 10))
-    qp = {k: float(opts.pop(k)) for k in ("ridge", "eps_sup") if k in opts}  # QPSettings from plain numbers
+    from pzctl.daemon.config import QP_OPTION_KEYS
+
+    qp = {k: float(opts.pop(k)) for k in QP_OPTION_KEYS if k in opts}  # QPSettings from plain numbers
     if qp:
         opts["settings"] = QPSettings(**qp)
     dec = None
@@ -35,7 +37,8 @@ def make_identifier(cfg, plumb):
         from pzctl.daemon.loop import load_decoupler
 
         dec = load_decoupler(cfg)
-    return DaemonIdentifier(OnlineIdentifier(plumb.grids, plumb.model, n_k=n_k, n_t=n_t, **opts), n_t, dec)
+    model = plumb.model if start_model is None else start_model
+    return DaemonIdentifier(OnlineIdentifier(plumb.grids, model, n_k=n_k, n_t=n_t, **opts), n_t, dec)
 
 
 class DaemonIdentifier:
@@ -93,15 +96,21 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         os.nice(5)
     weights = SeqBuffer(weights_n, name=weights_name)
     try:
+        from pzctl.daemon.model import unpack_model
+
         plumb = build_initial(cfg)
-        ident = make_identifier(cfg, plumb)
-        n_k, n_t = ident.n_k, int(cfg.ident_options.get("n_t", 10))
+        start_model = plumb.model
+        cur = weights.read_latest()
+        if cur is not None:  # a restarted solver carries on from the weights the loop runs on
+            start_model = unpack_model(plumb, cur)
+        ident = make_identifier(cfg, plumb, start_model)
+        n_k, n_t = ident.n_k, ident.n_t
     except Exception as exc:
         outq.put({"kind": "error", "error": f"solver start failed: {type(exc).__name__}: {exc}"})
         weights.close()
         return 1
     outq.put({"kind": "ready", "pid": os.getpid(), "n_k": n_k, "n_t": n_t})
-    version = int(plumb.model.version)
+    version = int(start_model.version)
     ppid = os.getppid()
     runs = failures = 0
     samples = 0

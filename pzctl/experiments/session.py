@@ -206,7 +206,7 @@ class Session:
 
     def set_adapt(self, on: bool) -> None:
         """Identification on/off (the supervisor's ``adapt``: the loop's flag and the solver feed)."""
-        self.command({"op": "adapt", "on": bool(on)})
+        self.command({"kind": "adapt", "on": bool(on)})
         self.adapting = bool(on) and self.ident is not None
         self._u_prev = None
 
@@ -220,13 +220,13 @@ class Session:
             self.run_ticks(1)
             while self.conn.poll():
                 rep = self.conn.recv()
-                if rep.get("id") == mid and "event" not in rep:
+                if rep.get("kind") == "reply" and rep.get("id") == mid:
                     return rep
                 self.events.append(rep)
-        raise TimeoutError(f"no reply to {msg.get('op')!r} within {max_ticks} ticks")
+        raise TimeoutError(f"no reply to {msg.get('kind')!r} within {max_ticks} ticks")
 
     def mode(self, mode: str) -> None:
-        rep = self.command({"op": "mode", "mode": mode})
+        rep = self.command({"kind": "mode", "mode": mode})
         if not rep.get("ok"):
             raise ValueError(rep.get("error"))
 
@@ -236,7 +236,7 @@ class Session:
         from pzctl.daemon.sources import build_source
 
         src = build_source({"name": name, "repeat": repeat, "options": options}, self.cfg)
-        rep = self.command({"op": "track", "source": src})
+        rep = self.command({"kind": "track", "source": src})
         if not rep.get("ok"):
             raise ValueError(rep.get("error"))
         law_src = self.loop.law.src
