@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pzctl.daemon.config import DaemonConfig
+from pzctl.mpi.params import ModelSet
 
 W_HDR = 5
 
@@ -25,7 +26,7 @@ W_HDR = 5
 @dataclass
 class ModelPlumbing:
     grids: list
-    model: object  # ModelSet
+    model: ModelSet
     n_model: int
     n_prepared: int
 

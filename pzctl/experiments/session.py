@@ -253,7 +253,9 @@ class Session:
 
     def status(self) -> dict:
         self.loop._hk_status(self.clock.ns)
-        return P.decode_status(self.status_buf.read_latest(), self.cfg.axis_names)
+        buf = self.status_buf.read_latest()
+        assert buf is not None  # _hk_status just wrote it
+        return P.decode_status(buf, self.cfg.axis_names)
 
     def close(self) -> None:
         if self._closed:
