@@ -12,6 +12,7 @@ import pytest
 
 pytest.importorskip("serial")
 
+from daemon_helpers import wait_for
 from driver_conformance import run_ticks as ticks
 from emulators import sim_serve
 from memory_transport import BinaryFrontEnd, MemoryTransport
@@ -70,9 +71,7 @@ def test_host_clock_tracks_the_plant_and_stops_safe(emu):
     assert st["reads"] == 51 and st["crc_errors"] == 0 and st["timeouts"] == 0
     d.shutdown()
     assert d.state is DriverState.FINALIZED
-    deadline = time.monotonic() + 10
-    while emu.stops == 0 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for(lambda: emu.stops, 10, 0.01)  # the emulator thread has handled STOP
     assert emu.stops == 1 and not emu.streaming
     np.testing.assert_array_equal(emu.u, SAFE)  # the START safe value: STOP leaves outputs there
 
@@ -86,9 +85,7 @@ def test_device_clock_paces_and_counts_missed_samples(emu):
         d.read(out)
         d.write(np.array([1.0, 1.0, 1.0]))
     sent = emu.samples_sent
-    deadline = time.monotonic() + 20
-    while emu.samples_sent < sent + 10 and time.monotonic() < deadline:
-        time.sleep(0.05)  # the host is late: samples pile up
+    wait_for(lambda: emu.samples_sent >= sent + 10, 20, 0.05)  # the host is late: samples pile up
     d.read(out)  # takes the newest, counts the skipped ones
     assert d.stats()["missed_samples"] > 0
     d.read(out)
@@ -164,9 +161,7 @@ def test_device_that_stops_answering_faults_and_goes_safe(emu):
     assert errors == 2
     d.fault("no answer")  # what the loop does on a DriverFault
     assert d.state is DriverState.FAULT
-    deadline = time.monotonic() + 10
-    while emu.stops == 0 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for(lambda: emu.stops, 10, 0.01)
     assert emu.stops == 1  # the device still listens: STOP reached it
     np.testing.assert_array_equal(emu.u, SAFE)
     d.reset()
@@ -178,10 +173,7 @@ def test_device_watchdog_goes_safe_when_the_host_stops_writing(emu):
     d.activate()
     run_ticks(d, 3, u=np.array([7.0, 7.0, 7.0]))
     np.testing.assert_array_equal(emu.u, [7.0, 7.0, 7.0])
-    deadline = time.monotonic() + 10
-    while not emu.watchdog_tripped and time.monotonic() < deadline:
-        time.sleep(0.01)  # the host process "hangs": no setpoints
-    assert emu.watchdog_tripped
+    wait_for(lambda: emu.watchdog_tripped, 10, 0.01)  # the host process "hangs": no setpoints
     np.testing.assert_array_equal(emu.u, SAFE)
     out = np.zeros(3)
     d.read(out)
