@@ -167,11 +167,12 @@ class ErrorBudget:
 
 
 class Reconnect:
-    """A device that went away, retried with linear back-off from :meth:`Driver.read`.
+    """A device that went away, retried at evenly spaced times from :meth:`Driver.read`.
 
     ``lost`` marks the device down (one disconnect per outage) and raises; while down, each ``read``
-    calls ``attempt(connect)``: at most one try per ``interval_s × tries``, ``attempts`` tries in all, then
-    a :class:`DriverFault`. Every tick of an outage raises a :class:`DriverError` (counted by the loop).
+    calls ``attempt(connect)``: try k no earlier than ``k × interval_s`` after the outage began,
+    ``attempts`` tries in all, then a :class:`DriverFault`. Every tick of an outage raises a
+    :class:`DriverError` (counted by the loop).
     """
 
     def __init__(self, opts: ReconnectOptions, label: str, where: str, clock: Clock = time.monotonic):
@@ -200,7 +201,8 @@ class Reconnect:
     def attempt(self, connect: Callable[[], None]) -> None:
         """One reconnection try when due; returns normally once ``connect`` succeeded."""
         assert self.down_since is not None
-        if self.clock() - self.down_since < self.opts.interval_s * max(1, self.tries):
+        # try k (1, 2, ...) no earlier than k × interval after the outage began: evenly spaced tries
+        if self.clock() - self.down_since < self.opts.interval_s * (self.tries + 1):
             raise DriverError(f"{self.label}: {self.where} down; waiting to reconnect")
         self.tries += 1
         try:
