@@ -121,6 +121,7 @@ def record_from_table(
     known = {"t"} | {f"{k}_{a}" for a in axes for k in ("u", "y", "r")}
     extra = tuple(h for h in header if h not in known)
     data, lines = table.data, table.lines
+    word = "row" if table.binary else "line"  # where a bad sample is: a text line or a binary row
     cols = [header.index("t")] + [header.index(k) for k in sorted(known & set(header)) if k != "t"]
     bad = ~np.isfinite(data[:, cols]).all(axis=1)
     dropped = 0
@@ -131,7 +132,7 @@ def record_from_table(
         else:
             first = int(lines[np.argmax(bad)])
             raise DataError(
-                f"line {first}: empty or NaN value ({int(bad.sum())} such rows); "
+                f"{word} {first}: empty or NaN value ({int(bad.sum())} such rows); "
                 "use nan_policy='drop' (--drop-nan) to remove them",
                 source,
             )
@@ -141,7 +142,7 @@ def record_from_table(
     dt = np.diff(t)
     if (dt <= 0).any():
         k = int(np.argmax(dt <= 0))
-        raise DataError(f"line {int(lines[k + 1])}: time does not increase (t={t[k + 1]!r} after {t[k]!r})", source)
+        raise DataError(f"{word} {int(lines[k + 1])}: time does not increase (t={t[k + 1]!r} after {t[k]!r})", source)
     med = float(np.median(dt))
     resampled = False
     cols_by_name = {h: data[:, j] for j, h in enumerate(header)}
@@ -149,7 +150,7 @@ def record_from_table(
         if not resample and not dropped:
             k = int(np.argmax(np.abs(dt - med)))
             raise DataError(
-                f"irregular sampling near line {int(lines[k + 1])}: dt={dt[k]:.6g} s vs median {med:.6g} s; "
+                f"irregular sampling near {word} {int(lines[k + 1])}: dt={dt[k]:.6g} s vs median {med:.6g} s; "
                 "use resample=True (--resample) to interpolate onto a uniform grid",
                 source,
             )

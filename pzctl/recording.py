@@ -41,6 +41,7 @@ class Table:
     source: str
     header_line: int  # file line of the header (f64: the '# columns:' line)
     truncated: bool = False  # a cut last row was dropped
+    binary: bool = False  # .f64: ``lines`` are row numbers after the header
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {c: self.data[:, i] for i, c in enumerate(self.columns)}
@@ -142,7 +143,7 @@ def read_f64(path: str | Path) -> Table:
     n = len(body) // (8 * w)
     data = np.frombuffer(body[: n * 8 * w], dtype="<f8").reshape(n, w).astype(float)
     # "lines" of a binary file: the row index after the header, for messages ("row k")
-    return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w)
+    return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w, binary=True)
 
 
 def read_table(path: str | Path) -> Table:

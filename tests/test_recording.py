@@ -31,8 +31,14 @@ def _rows(n: int, k0: int = 0) -> np.ndarray:
     return r
 
 
+def _recorder(path, chunk_s: float) -> Recorder:
+    """The daemon's recorder on a file opened as its file area opens one (new, regular)."""
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640)
+    return Recorder(fd, str(path), AXES, 1000.0, chunk_s=chunk_s)
+
+
 def _record(path, n=300) -> None:
-    rec = Recorder(str(path), AXES, 1000.0, chunk_s=0.05)
+    rec = _recorder(path, 0.05)
     rec.add(_rows(n))
     rec.close()
 
@@ -68,9 +74,8 @@ def test_a_daemon_killed_with_sigkill_leaves_a_readable_recording(tmp_path):
     code = f"""
 import sys, numpy as np
 sys.path.insert(0, {os.path.dirname(__file__)!r})
-from test_recording import _rows
-from pzctl.daemon.recorder import Recorder
-rec = Recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
+from test_recording import _recorder, _rows
+rec = _recorder({str(path)!r}, 0.01)
 print("ready", flush=True)
 k = 0
 while True:
@@ -140,3 +145,14 @@ def test_binary_garbage_named_csv_is_a_data_error(tmp_path):
     p.write_bytes(np.arange(5.0).tobytes())
     with pytest.raises(DataError, match=r"a\.csv"):
         read_table(p)
+
+
+def test_a_bad_sample_in_a_binary_recording_is_named_by_its_row(tmp_path):
+    path = tmp_path / "r.f64"
+    rec = _recorder(path, 0.05)
+    rows = _rows(100)
+    rows[40, ROW_T] = rows[39, ROW_T]  # a repeated time stamp at row 41 (1-based)
+    rec.add(rows)
+    rec.close()
+    with pytest.raises(DataError, match=r"r\.f64: row 41: time does not increase"):
+        read_csv(path)
