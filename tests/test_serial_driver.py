@@ -270,13 +270,15 @@ def test_bench_io_reports_its_figures():
     res = json.loads(r.stdout)
     assert res["ticks"] == 200 and res["driver_errors"] == 0
     assert {"p50_us", "p99_us", "max_us"} <= set(res["io_per_tick"])
-    # every period of the measured interval is a tick or a counted miss (within the first/last tick's slack)
+    # the figures agree with each other: no more ticks + misses than periods elapsed (a late last tick can
+    # make the interval longer, never shorter), the percentages and rate from the same counts, and every
+    # warm-up and measured tick did one read and one write
     missed, ticks, dur, rate = res["missed_ticks"], res["ticks"], res["duration_s"], res["rate_target_hz"]
-    assert abs(dur * rate - (ticks + missed)) <= 2.5, res
+    assert dur * rate >= ticks + missed - 3, res
     assert res["missed_pct"] == round(100.0 * missed / (ticks + missed), 4)
-    assert res["achieved_rate_hz"] == round(ticks / dur, 1) or abs(res["achieved_rate_hz"] - ticks / dur) < 1.0
+    assert abs(res["achieved_rate_hz"] - ticks / dur) < 1.0
     st = res["driver_stats"]
-    assert st["reads"] == st["writes"] >= ticks and st["timeouts"] == 0 and st["crc_errors"] == 0
+    assert st["reads"] == st["writes"] == ticks + round(0.1 * 500) and st["timeouts"] == 0 and st["crc_errors"] == 0
 
 
 # ---- the protocol over the in-memory transport: scripted exchanges, simulated time -------------------------
