@@ -67,6 +67,8 @@ def test_held_out_nrmse_trained_on_the_whole_record_before_7s(fit_whole_json):
     # the burn-in ends once the input has reached both ends of its range (+150 V at ≈3.5 s, −150 V at ≈4.0 s)
     assert seg["burn_in_detected"] and 3.9 <= seg["burn_in_s"] <= 4.3, seg
     assert 3.0 <= seg["rest_s"] <= 3.5, seg
+    # the rest carries the sensor noise (σ ≈ 0.05 µm on a ±19.7 µm sine): a floor the fit cannot beat
+    assert 0.002 <= seg["noise_floor_nrmse"] <= 0.005 and ax["nrmse_holdout"] >= seg["noise_floor_nrmse"], seg
     # the expected error the CV reports is the hold-out's to within its spread (the record is stationary)
     gap = abs(ax["expected_nrmse"] - ax["nrmse_holdout"])
     assert gap <= max(3 * ax["expected_nrmse_se"], 0.1 * ax["nrmse_holdout"])

@@ -256,7 +256,7 @@ def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
 
     g0, w, p = true_model(5, creep=False)
     p = params_from_weights(g0, w, delay=2)
-    u3 = np.column_stack([excitation(15000, s) for s in (5, 6, 7)])
+    u3 = np.column_stack([excitation(9000, s) for s in (5, 6, 7)])
     Y = np.column_stack([forward_axis(p, u3[:, i])[0] for i in range(3)])
     rng = np.random.default_rng(5)
     Yn = Y + rng.normal(0, 0.02, Y.shape)

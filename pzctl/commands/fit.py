@@ -94,7 +94,9 @@ def run(args) -> int:
                 print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {cv:>17s} {e['nrmse_train']:8.5f} "
                       f"{'-' if ho is None else format(ho, '9.5f')}")
             seg = f.segments
+            nf = seg.get("noise_floor_nrmse")
             print(f"     burn-in {seg['burn_in_s']:.3f} s{' (detected)' if seg['burn_in_detected'] else ''}, "
-                  f"rest {seg['rest_s']:.3f} s{'; ' + seg['note'] if seg['note'] else ''}")
+                  f"rest {seg['rest_s']:.3f} s{'' if nf is None else f' (sensor noise {nf:.5f} of the output std)'}; "
+                  f"delay from {seg['delay_from']}{'; ' + seg['note'] if seg['note'] else ''}")
         print("* chosen by blocked cross-validation inside the training part (one-standard-error rule)")
     return 0

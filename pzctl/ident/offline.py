@@ -121,12 +121,27 @@ class Segments:
     note: str = ""
     delay_from: str = ""
     taus: tuple[float, ...] | None = None  # creep lags for mpi+creep (None: those this axis excites)
+    noise_floor: float | None = None  # sensor noise from the rest segments, over the training output's std
 
     def to_dict(self, ts: float) -> dict:
         sl = slice(self.lo, self.hi)
         return {"burn_in_s": (self.b0 - self.lo) * ts, "burn_in_detected": self.burn_in_detected,
                 "rest_s": float(self.rest[sl].sum() * ts), "folds": len(self.folds), "note": self.note,
-                "delay_from": self.delay_from}
+                "delay_from": self.delay_from, "noise_floor_nrmse": self.noise_floor}
+
+
+def noise_floor(y: np.ndarray, rest: np.ndarray, lo: int, hi: int, b0: int) -> float | None:
+    """What the rest segments carry besides offset and creep: the sensor noise, as a fraction of the
+    training output's std (the floor no model can beat). From first differences (a creep trend cancels),
+    over runs of ≥ 50 rest samples; None without rest."""
+    r = rest[lo:hi]
+    if r.sum() < 50:
+        return None
+    yy = y[lo:hi]
+    both = r[1:] & r[:-1]
+    d = np.diff(yy)[both]
+    sd = float(np.std(y[b0:hi]))
+    return float(np.std(d) / math.sqrt(2) / sd) if sd > 0 else None
 
 
 @dataclass
@@ -203,6 +218,11 @@ def segments(u: np.ndarray, ts: float, lo: int, hi: int, *, detect_burn_in: bool
     edges = [b0 + (n * i) // k for i in range(k + 1)]
     folds = [slice(edges[i], edges[i + 1]) for i in range(k)]
     return Segments(lo, hi, b0, rest, wts, folds, detected, note)
+
+
+def with_noise_floor(seg: Segments, y: np.ndarray) -> Segments:
+    seg.noise_floor = noise_floor(y, seg.rest, seg.lo, seg.hi, seg.b0)
+    return seg
 
 
 # ---- the latency, where it is identifiable independently of the hysteresis model -------------------------
@@ -476,7 +496,8 @@ def fit_record(
                                 rec.source)
     fits: dict[str, AxisFit] = {}
     params = []
-    segs = {a: segments(rec.u[a], ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds) for a in rec.axes}
+    segs = {a: with_noise_floor(segments(rec.u[a], ts, lo, hi, detect_burn_in=train_from is None, n_folds=folds),
+                                rec.y[a]) for a in rec.axes}
     if common and len(rec.axes) > 1:  # one creep grid for all axes: the lags every axis excites
         shared = set.intersection(*(set(excited_taus(rec.u[a], ts, segs[a])) for a in rec.axes))
         for sg in segs.values():
