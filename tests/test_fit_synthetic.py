@@ -175,6 +175,11 @@ def test_fit_refuses_bad_options_with_one_line(tmp_path):
     bad[1234] = np.nan
     with pytest.raises(Exception, match=r"axis x: y_x is not finite at t = 1.234 s"):
         offline.fit_record(Record(t=rec.t, u=rec.u, y={"x": bad}, source="nan.csv"))
+    proc = subprocess.run([sys.executable, "-m", "pzctl", "fit", str(tmp_path / "r.csv"), "--predict",
+                           str(tmp_path / "p.csv")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--predict writes the hold-out" in proc.stderr
+    assert len(proc.stderr.splitlines()) == 1
+    assert not (tmp_path / "p.csv").exists()
     short = Record(t=rec.t[:150], u={"x": rec.u["x"][:150]}, y={"x": rec.y["x"][:150]}, source="short")
     with pytest.raises(Exception, match="training part has 150 samples"):
         offline.fit_record(short)

@@ -6,6 +6,7 @@ import json
 import sys
 
 from pzctl.data import read_csv, write_csv
+from pzctl.errors import DataError
 from pzctl.ident.offline import fit_record, predict_holdout
 
 
@@ -41,6 +42,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    if args.predict and args.holdout is None and args.train_until is None:
+        raise DataError("--predict writes the hold-out's prediction: give --train-until T or --holdout OTHER.csv",
+                        args.data)
     rec = read_csv(args.data, resample=args.resample or args.drop_nan,
                    nan_policy="drop" if args.drop_nan else "error")
     hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
