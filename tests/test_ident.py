@@ -268,7 +268,10 @@ def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
     assert len({f.structure.label().split(", delay")[0] for f in fits.values()}) == 1
     path = tmp_path / "fitted.yaml"
     model.to_yaml(path)
-    text = Path("config/pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    conf = Path(__file__).resolve().parents[1] / "config"
+    text = (conf / "pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    for ref in ("decoupler-xyz200m.yaml", "xyz200m-sim.yaml"):  # files named relative to the config
+        text = text.replace(f": {ref}", f": {conf / ref}")
     cfg_path = tmp_path / "d.yaml"
     cfg_path.write_text(text)
     cfg = load_config(cfg_path, check_driver=False)
