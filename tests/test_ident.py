@@ -256,7 +256,7 @@ def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
 
     g0, w, p = true_model(5, creep=False)
     p = params_from_weights(g0, w, delay=2)
-    u3 = np.column_stack([excitation(15000, s) for s in (5, 6, 7)])
+    u3 = np.column_stack([excitation(9000, s) for s in (5, 6, 7)])
     Y = np.column_stack([forward_axis(p, u3[:, i])[0] for i in range(3)])
     rng = np.random.default_rng(5)
     Yn = Y + rng.normal(0, 0.02, Y.shape)
@@ -268,7 +268,10 @@ def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
     assert len({f.structure.label().split(", delay")[0] for f in fits.values()}) == 1
     path = tmp_path / "fitted.yaml"
     model.to_yaml(path)
-    text = Path("config/pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    conf = Path(__file__).resolve().parents[1] / "config"
+    text = (conf / "pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    for ref in ("decoupler-xyz200m.yaml", "xyz200m-sim.yaml"):  # files named relative to the config
+        text = text.replace(f": {ref}", f": {conf / ref}")
     cfg_path = tmp_path / "d.yaml"
     cfg_path.write_text(text)
     cfg = load_config(cfg_path, check_driver=False)

@@ -6,6 +6,7 @@ import json
 import sys
 
 from pzctl.data import read_csv, write_csv
+from pzctl.errors import DataError
 from pzctl.ident.offline import fit_record, predict_holdout
 
 
@@ -41,6 +42,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    if args.predict and args.holdout is None and args.train_until is None:
+        raise DataError("--predict writes the hold-out's prediction: give --train-until T or --holdout OTHER.csv",
+                        args.data)
     rec = read_csv(args.data, resample=args.resample or args.drop_nan,
                    nan_policy="drop" if args.drop_nan else "error")
     hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
@@ -94,7 +98,9 @@ def run(args) -> int:
                 print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {cv:>17s} {e['nrmse_train']:8.5f} "
                       f"{'-' if ho is None else format(ho, '9.5f')}")
             seg = f.segments
+            nf = seg.get("noise_floor_nrmse")
             print(f"     burn-in {seg['burn_in_s']:.3f} s{' (detected)' if seg['burn_in_detected'] else ''}, "
-                  f"rest {seg['rest_s']:.3f} s{'; ' + seg['note'] if seg['note'] else ''}")
+                  f"rest {seg['rest_s']:.3f} s{'' if nf is None else f' (sensor noise {nf:.5f} of the output std)'}; "
+                  f"delay from {seg['delay_from']}{'; ' + seg['note'] if seg['note'] else ''}")
         print("* chosen by blocked cross-validation inside the training part (one-standard-error rule)")
     return 0
