@@ -37,6 +37,75 @@ GAIN_MIN_BY_CAUSE = {"drift": 0.33, "saturation": 0.15, "rate_dependence": 0.13,
 
 def gain_min(cause: str) -> float:
     return GAIN_MIN_BY_CAUSE.get(cause, GAIN_MIN)
+
+
+#: smallest NRMSE reduction (absolute, on the choose part) worth naming: a relative gain on an already
+#: excellent twin (NRMSE 0.002) is any tiny structural mismatch, not a physical effect
+MIN_DELTA_NRMSE = 0.003
+#: the choose part is cut into this many blocks; a cause must gain in at least MIN_BLOCK_SHARE of them
+#: (a real effect gains everywhere it acts; a term that absorbs structural mismatch gains here and
+#: loses there)
+N_BLOCKS = 5
+MIN_BLOCK_SHARE = 0.8
+
+
+def block_gains(ctx: Context, Y0: np.ndarray, Y1: np.ndarray, i: int) -> list[float]:
+    """Per-block gains 1 − NRMSE(Y1)/NRMSE(Y0) of axis i over the choose part's blocks (valid rows)."""
+    sl = ctx.split.choose
+    rows = np.arange(ctx.Y.shape[0])[sl][ctx.valid[sl]]
+    out = []
+    for b in np.array_split(rows, N_BLOCKS):
+        if b.size < 10:
+            continue
+        e0 = float(np.sum((ctx.Y[b, i] - Y0[b, i]) ** 2))
+        e1 = float(np.sum((ctx.Y[b, i] - Y1[b, i]) ** 2))
+        out.append(1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0)
+    return out
+
+
+#: false-alarm probability of the spectral line test (Bonferroni over the searched bins)
+LINE_ALPHA = 0.01
+
+
+def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple[bool, str]:
+    """A periodic disturbance is a statistical question, not an NRMSE one (a 0.5 µm tone under a 3 µm
+    structural residual gains little NRMSE but is unmistakable): the residual's periodogram over its
+    running median is ≈ Exp(1)/ln 2 where there is no line, so a line found by searching N bins is
+    significant at LINE_ALPHA when it stands ≥ ln(N/α)/ln 2 over the background (fit part); and the
+    tone must be there on the choose part too, at the same frequency with an amplitude within ±50 %
+    and a phase within 45° of the fitted one (a coherent line, not a one-off)."""
+    e = cand.params
+    ev = cand.evidence
+    n_bins = max(int(ev.get("searched_bins", 1)), 1)
+    need = math.log(n_bins / LINE_ALPHA) / math.log(2.0)
+    prom = float(ev.get("peak_to_background", 0.0))
+    if prom < need:
+        return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"
+    sl = ctx.split.choose
+    t = ctx.t[sl]
+    w = 2 * math.pi * float(e["freq_hz"])
+    A = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    c, *_ = np.linalg.lstsq(A, resid[sl, i], rcond=None)
+    amp = math.hypot(c[0], c[1])
+    ph = math.degrees(math.atan2(c[1], c[0]))
+    dph = abs((ph - float(e["phase_deg"]) + 180.0) % 360.0 - 180.0)
+    if not (0.5 <= amp / max(float(e["amplitude_um"]), 1e-300) <= 1.5) or dph > 45.0:
+        return False, (f"the tone is not coherent on the choose part: {amp:.3g} µm at {ph:.0f}° vs fitted "
+                       f"{float(e['amplitude_um']):.3g} µm at {float(e['phase_deg']):.0f}°")
+    return True, ""
+
+
+def significance(cause: str, gain_c: float, n0: float, n1: float, blocks: list[float]) -> tuple[bool, str]:
+    """The rule (docs/analysis.md): choose-part gain ≥ its threshold, an absolute NRMSE reduction
+    ≥ MIN_DELTA_NRMSE, and a gain in ≥ MIN_BLOCK_SHARE of the choose part's blocks. Returns (ok, why not)."""
+    if gain_c < gain_min(cause):
+        return False, f"gain {gain_c:.3f} < {gain_min(cause):.2f}"
+    if n0 - n1 < MIN_DELTA_NRMSE:
+        return False, f"NRMSE reduction {n0 - n1:.4f} < {MIN_DELTA_NRMSE}"
+    share = float(np.mean([g > 0 for g in blocks])) if blocks else 0.0
+    if share < MIN_BLOCK_SHARE:
+        return False, f"gains in {share:.0%} of the choose part's blocks (< {MIN_BLOCK_SHARE:.0%})"
+    return True, ""
 #: held-out share of the record (the last part)
 HOLDOUT_FRAC = 0.4
 MIN_SECONDS = 2.0
@@ -212,9 +281,15 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             n_ext = holdout_nrmse(ctx, Yh, [i], "report")
             gain = 1.0 - n_ext / n_nom if n_nom > 0 else 0.0
             nc = per_axis_c[a]
-            gain_c = 1.0 - holdout_nrmse(ctx, Yh, [i], "choose") / nc if nc > 0 else 0.0
-            r = Ranked(cause, cand.axis, float(gain), cand.params, cand.evidence, float(n_nom), float(n_ext),
-                       bool(gain_c >= gain_min(cause)), cand, gain_choose=float(gain_c))
+            n_c = holdout_nrmse(ctx, Yh, [i], "choose")
+            gain_c = 1.0 - n_c / nc if nc > 0 else 0.0
+            if cause == "periodic_disturbance":
+                ok, why = line_test(ctx, cand, ctx.resid, i)
+            else:
+                ok, why = significance(cause, gain_c, nc, n_c, block_gains(ctx, ctx.Yh, Yh, i))
+            ev = dict(cand.evidence, not_significant_because=why) if why else cand.evidence
+            r = Ranked(cause, cand.axis, float(gain), cand.params, ev, float(n_nom), float(n_ext),
+                       ok, cand, gain_choose=float(gain_c))
             if best is None or r.gain_choose > best.gain_choose:
                 best = r
         if best is None:
@@ -278,7 +353,7 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
         axes = set(top_axes)
         if r.significant and r.axis:
             axes.add(ext.axes.index(r.axis[0]))
-        best: tuple[float, Candidate | None, int] | None = None
+        best: tuple[float, Candidate, int, tuple[bool, str]] | None = None
         for i in sorted(axes):
             if ext.axes[i] in (noid or {}).get(r.cause, {}):
                 continue
@@ -287,18 +362,25 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
             if cand is None:
                 continue
             n_top = holdout_nrmse(ctx2, ctx2.Yh, [i], "choose")
-            n2 = holdout_nrmse(ctx2, cand.model.simulate(ctx2.U, cand.sts), [i], "choose")
+            Y2 = cand.model.simulate(ctx2.U, cand.sts)
+            n2 = holdout_nrmse(ctx2, Y2, [i], "choose")
             g2 = 1.0 - n2 / n_top if n_top > 0 else 0.0
+            if r.cause == "periodic_disturbance":
+                sig = line_test(ctx2, cand, ctx2.resid, i)
+            else:
+                sig = significance(r.cause, g2, n_top, n2, block_gains(ctx2, ctx2.Yh, Y2, i))
             if best is None or g2 > best[0]:
-                best = (g2, cand, i)
+                best = (g2, cand, i, sig)
         if best is None:
             r.gain_given_top = 0.0
             r.significant = False
             continue
-        g2, cand, i = best
+        g2, cand, i, (ok, why) = best
         r.gain_given_top = float(g2)
         r.evidence = dict(r.evidence, gain_given_top=float(g2), top_cause=top.cause)
-        r.significant = bool(g2 >= gain_min(r.cause))
+        if why:
+            r.evidence["not_significant_given_top_because"] = why
+        r.significant = bool(ok)
         if r.significant:
             # report the fit made on top of the named cause (possibly on another axis than alone)
             r.axis, r.params, r.candidate = cand.axis, cand.params, cand

@@ -476,7 +476,7 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
 
 
 def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray | None = None,
-                      tol_hz: float = 0.0) -> tuple[float, float]:
+                      tol_hz: float = 0.0) -> tuple[float, float, int]:
     """Frequency of the most prominent narrow line (power over the running median of the spectrum),
     outside ±tol_hz of the ``exclude`` frequencies (the input's own harmonics/products)."""
     n = r.size
@@ -497,7 +497,9 @@ def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray
         ok &= near > tol_hz
     ratio = np.where(ok, spec / bg, 0.0)
     k = int(np.argmax(ratio))
-    return float(f[k]), float(ratio[k])
+    # independent bins searched (the zero padding interpolates, it adds no independent bins)
+    n_ind = int(np.count_nonzero(ok) * n / nfft) + 1
+    return float(f[k]), float(ratio[k]), n_ind
 
 
 def _tone_ls(r: np.ndarray, t: np.ndarray, f: float) -> tuple[float, float, float]:
@@ -516,7 +518,7 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     tol = 2.0 * df
     lines = input_lines(ctx.U[: nf], ctx.ts)
     excl = excluded_tones(lines, 0.5 / ctx.ts, tol)
-    f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
+    f0, prom, n_bins = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
     f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
                         log=False, iters=20)
     amp_, ph, _ = _tone_ls(r, t, f_best)
@@ -526,6 +528,7 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     e = m.effects["periodic_disturbance"]
     ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300)),
           "input_lines_hz": [round(x, 4) for x, _ in lines[:8]], "excluded_tones": int(excl.size),
+          "searched_bins": n_bins,
           "excluded_tol_hz": tol}
     return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
                      list(ctx.sts), ev)

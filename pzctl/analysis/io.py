@@ -9,6 +9,7 @@ inputs are errors.
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,11 @@ def load_record(path: str | Path, *, columns: str | None = None, resample: bool 
 
 
 def shared_data_dir() -> Path:
-    """``../shared/data`` next to the repository (the real measured records, not part of the repo)."""
+    """The real measured records (not part of the repo): ``$PZCTL_SHARED_DATA`` if set, else
+    ``../shared/data`` next to the repository (as the tests' conftest resolves it)."""
+    env = os.environ.get("PZCTL_SHARED_DATA")
+    if env:
+        return Path(env)
     return Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
