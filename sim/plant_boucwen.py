@@ -76,7 +76,7 @@ class BoucWenWienerPlant:
         # β < γ: the slope is smallest right after a reversal (as in a Preisach/PI loop); loop opening 3–10 %
         self.bw = [(1.0, float(rng.uniform(0.0, 0.08)), float(rng.uniform(0.15, 0.3))) for _ in AXES]
         self.k_lin = [float(rng.uniform(5.0, 6.0)) for _ in AXES]   # µm/V of the reversible part
-        self.k_hys = [float(rng.uniform(3.0, 4.5)) for _ in AXES]   # µm per unit w
+        self.k_hys = [float(rng.uniform(1.0, 1.8)) for _ in AXES]   # µm per unit w
         self.asym = [float(rng.uniform(-2e-3, 2e-3)) for _ in AXES]  # 1/µm, static output asymmetry
         self.noise_um = 0.004
 

@@ -65,19 +65,26 @@ def block_gains(ctx: Context, Y0: np.ndarray, Y1: np.ndarray, i: int) -> list[fl
 
 #: false-alarm probability of the spectral line test (Bonferroni over the searched bins)
 LINE_ALPHA = 0.01
+#: floor of the line test's threshold [power over the running median]: the Hann + 4x zero-padded
+#: periodogram over a ±1 Hz running median has a heavier tail than Exp(1)/ln 2 (the median of a few
+#: independent bins is itself noisy, the peak is searched between bins). Set by Monte Carlo on the
+#: statistic's own null (white and random-walk-coloured noise, 8 000–72 000 samples, seeds 0–99 per
+#: size, 300 records): p99 of the searched maximum 30–43, largest 49.9. No plant simulator involved.
+LINE_RATIO_MIN = 50.0
 
 
 def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple[bool, str]:
     """A periodic disturbance is a statistical question, not an NRMSE one (a 0.5 µm tone under a 3 µm
     structural residual gains little NRMSE but is unmistakable): the residual's periodogram over its
     running median is ≈ Exp(1)/ln 2 where there is no line, so a line found by searching N bins is
-    significant at LINE_ALPHA when it stands ≥ ln(N/α)/ln 2 over the background (fit part); and the
+    significant at LINE_ALPHA when it stands ≥ log2(N/α) over the background (fit part), and at least
+    LINE_RATIO_MIN (the statistic's measured null tail); and the
     tone must be there on the choose part too, at the same frequency with an amplitude within ±50 %
     and a phase within 45° of the fitted one (a coherent line, not a one-off)."""
     e = cand.params
     ev = cand.evidence
     n_bins = max(int(ev.get("searched_bins", 1)), 1)
-    need = math.log(n_bins / LINE_ALPHA) / math.log(2.0)
+    need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
     prom = float(ev.get("peak_to_background", 0.0))
     if prom < need:
         return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"

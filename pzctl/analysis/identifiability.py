@@ -76,15 +76,18 @@ def assess(U: np.ndarray, Yh: np.ndarray, resid: np.ndarray, ts: float, fit: sli
                 f"axis {a} (a gauge error after the mode shows only as level-dependent step transients, "
                 f"otherwise it is the superposition operator's job); would need steps at >= {MIN_STEP_LEVELS} "
                 "levels")
-        # what a MIN_DELAY-sample latency would change, against the nominal residual
-        dy = np.diff(Yh[fit, i]) if Yh is not None else np.diff(u)
+        # what a MIN_DELAY-sample latency would change, against the measurement noise (estimated from the
+        # residual's second differences: robust to everything slower than the sample rate; not the whole
+        # residual, which contains the effect itself)
+        dy = np.diff(Yh[fit, i])
         effect = float(np.sqrt(np.mean(dy**2))) * MIN_DELAY
-        floor = float(np.std(resid[fit, i])) if resid is not None else 0.0
+        d2 = np.diff(resid[fit, i], 2)
+        noise = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / np.sqrt(6.0)
         exc[a]["delay_effect_um"] = effect
-        exc[a]["residual_um"] = floor
-        if effect < floor / 3:
+        exc[a]["noise_um"] = noise
+        if effect < 3 * noise:
             why = (f"not identifiable from this record, because a {MIN_DELAY}-sample latency changes axis {a}'s "
-                   f"output by {effect:.3g} µm rms, below a third of the nominal residual ({floor:.3g} µm); "
+                   f"output by {effect:.3g} µm rms, less than 3x the measurement noise ({noise:.3g} µm); "
                    "would need faster inputs (steps, higher frequencies)")
             out.setdefault("delay", {})[a] = why
             out.setdefault("rate_dependence", {})[a] = why.replace("latency changes", "latency (the size of "

@@ -1,0 +1,169 @@
+"""Model-discrepancy analysis on plants it was not built around (issue 15).
+
+Plant families under ``sim/`` (``preisach_lag``, ``boucwen_wiener``, and the project's stage), three
+excitations, the eight hidden causes (``pzctl.sim.scenarios``). Seeds: the thresholds of the
+significance rule were set on the stage's calibration seeds 0–12 (docs/analysis.md) and on nothing
+here; the evaluation seeds below (``EVAL_SEEDS``) are fixed so the suite cannot flake, and are never
+used to set anything. ``pzctl bench analyze`` draws fresh random ones.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from pzctl.sim import plant_boucwen, plant_preisach
+from pzctl.sim.scenarios import CAUSES, Case, case_record, draw_case, excitation
+
+from pzctl.analysis.effects import _periodogram_peak, excluded_tones, input_lines
+from pzctl.analysis.identifiability import assess, step_levels
+from pzctl.cli import main
+
+EVAL_SEEDS = (41, 42, 43)
+FS = 2000.0
+
+
+def _plant(family: str, seed: int, effects: dict) -> object:
+    cls = {"preisach_lag": plant_preisach.PreisachLagPlant, "boucwen_wiener": plant_boucwen.BoucWenWienerPlant}
+    return cls[family](1.0 / FS, seed, effects)
+
+
+OUTPUT_SIDE = ("drift", "periodic_disturbance", "sensor_nonlinearity", "resonance", "cross_coupling")
+
+
+@pytest.mark.parametrize("family", ["preisach_lag", "boucwen_wiener"])
+@pytest.mark.parametrize("seed", EVAL_SEEDS[:2])
+def test_each_hidden_cause_acts_on_its_axis_and_reaches_the_other_only_through_the_plant(family, seed):
+    """Switching a cause on x changes x; an output-side cause leaves y bit for bit unchanged (same noise
+    draws), an input-side one reaches y only through the plant's linear coupling (a few %)."""
+    rng = np.random.default_rng([seed, 5])
+    U, _ = excitation("multisine_steps", int(4 * FS), 1.0 / FS, 2, rng)
+    Y0 = _plant(family, seed, {}).simulate(U)
+    draw = plant_preisach.draw_cause if family == "preisach_lag" else plant_boucwen.draw_cause
+    for cause in CAUSES:
+        p = draw(cause, np.random.default_rng([seed, len(cause)]), "x", "y")
+        Y1 = _plant(family, seed, {cause: dict(p, axes=["x"])}).simulate(U)
+        dx = np.sqrt(np.mean((Y1[:, 0] - Y0[:, 0]) ** 2))
+        dy = np.sqrt(np.mean((Y1[:, 1] - Y0[:, 1]) ** 2))
+        assert dx > 0.02, f"{family} {cause}: no visible effect on x ({dx:.3g} µm rms)"
+        if cause in OUTPUT_SIDE:
+            assert dy == 0.0, f"{family} {cause} on x changed y by {dy:.3g} µm rms"
+        else:
+            assert dy <= 0.1 * dx, f"{family} {cause} on x reaches y by {dy:.3g} vs {dx:.3g} µm rms"
+
+
+def test_plants_have_a_16_bit_sensor_and_a_sample_of_latency():
+    U = np.full((400, 2), 5.0)
+    U[100:, 0] = 7.0
+    for fam in ("preisach_lag", "boucwen_wiener"):
+        Y = _plant(fam, 1, {}).simulate(U)
+        lsb = 2 * plant_preisach.SENSOR_RANGE_UM / 65536
+        np.testing.assert_allclose(Y / lsb, np.rint(Y / lsb), atol=1e-9)
+        # the step at sample 100 is not seen at sample 100 (ZOH mode b0 = 0 / sensor pipeline)
+        assert abs(Y[100, 0] - Y[99, 0]) < 0.05 * abs(Y[150, 0] - Y[99, 0])
+
+
+def test_harmonics_and_products_of_the_input_lines_are_excluded_tones():
+    """The issue's case: a 1 Hz + 0.37 Hz input makes the plant answer at 1.996 Hz ≈ 2 × 1 Hz — not a
+    disturbance; a 50 Hz line is not a product of low orders and stays a candidate."""
+    ts = 1.0 / FS
+    t = np.arange(int(60 * FS)) * ts
+    U = np.column_stack([5 + 2 * np.sin(2 * np.pi * 1.0 * t) + np.sin(2 * np.pi * 0.37 * t),
+                         5 + np.sin(2 * np.pi * 0.37 * t)])
+    lines = input_lines(U, ts)
+    assert {round(f, 1) for f, _ in lines[:2]} == {1.0, 0.4}
+    tol = 2.0 / 36.0
+    ex = excluded_tones(lines, 0.5 / ts, tol)
+    assert np.min(np.abs(ex - 1.996)) <= tol
+    assert np.min(np.abs(ex - 50.0)) > tol
+    # a residual that is only the 2nd harmonic: the peak search outside the excluded set does not find it
+    r = 0.3 * np.sin(2 * np.pi * 2.0 * t) + 0.01 * np.random.default_rng(1).standard_normal(t.size)
+    f_all, prom_all, _ = _periodogram_peak(r, ts, 1.0)
+    f_ex, prom_ex, _ = _periodogram_peak(r, ts, 1.0, ex, tol)
+    assert abs(f_all - 2.0) < 0.05 and prom_all > 1e3
+    assert abs(f_ex - 2.0) > tol and prom_ex < 50
+
+
+def test_line_test_threshold_holds_its_false_alarm_rate_on_noise():
+    """The line rule's null: on white-noise residuals (evaluation seed 2024; the threshold was set on
+    seeds 0–99), the searched peak over its running median exceeds the threshold in about α of the
+    records (α = 0.01; 60 records, at most 3 allowed by chance). Power, measured: a 0.5-σ tone in
+    8 000 samples is always found (a 0.3-σ one in 47 of these 60)."""
+    from pzctl.analysis.diagnose import LINE_ALPHA, LINE_RATIO_MIN
+
+    ts = 1.0 / FS
+    rng = np.random.default_rng(2024)
+    hits = found = 0
+    t = np.arange(8000) * ts
+    for _ in range(60):
+        r = rng.standard_normal(8000)
+        _, prom, n_bins = _periodogram_peak(r, ts, 1.0)
+        need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
+        hits += prom >= need
+        f0 = rng.uniform(20, 300)
+        f, prom, _ = _periodogram_peak(r + 0.5 * np.sin(2 * np.pi * f0 * t), ts, 1.0)
+        found += prom >= need and abs(f - f0) < 0.5
+    assert hits <= 3
+    assert found == 60
+
+
+def test_identifiability_says_why_and_what_would_be_needed():
+    ts = 1.0 / FS
+    n = int(20 * FS)
+    rng = np.random.default_rng(7)
+    tri, _ = excitation("triangle", n, ts, 2, rng)
+    ms, _ = excitation("multisine_steps", n, ts, 2, rng)
+    assert len(step_levels(ms[:, 0], ts)) >= 3
+    assert step_levels(tri[:, 0], ts) == []
+    fit = slice(0, int(0.6 * n))
+    res = assess(tri, tri - 5.0, np.zeros_like(tri), ts, fit, ("x", "y"), input_lines(tri[: fit.stop], ts))
+    why = res["not_identifiable"]["sensor_nonlinearity"]
+    assert set(why) == {"x", "y"}
+    assert "not identifiable from this record, because" in why["x"] and "would need steps" in why["x"]
+    assert "resonance" in res["not_identifiable"]
+    ok = assess(ms, ms - 5.0, np.zeros_like(ms), ts, fit, ("x", "y"), input_lines(ms[: fit.stop], ts))
+    assert "sensor_nonlinearity" not in ok["not_identifiable"]
+
+
+def test_draw_case_covers_families_excitations_kinds_and_is_seeded():
+    cases = [draw_case(np.random.default_rng([s, 15]), s) for s in range(60)]
+    assert {c.family for c in cases} == {"stage", "preisach_lag", "boucwen_wiener"}
+    assert {c.excitation for c in cases} == {"multisine_steps", "periodic", "triangle"}
+    assert {c.kind for c in cases} == {"null", "single", "pair"}
+    a = draw_case(np.random.default_rng([5, 15]), 5)
+    b = draw_case(np.random.default_rng([5, 15]), 5)
+    assert a.to_dict() == b.to_dict()
+
+
+def test_bench_analyze_runs_and_scores(capsys):
+    """The benchmark end to end on a tiny sample of short records (null cases of the two new families):
+    JSON with the rates, the per-family/excitation breakdown and every case's verdict."""
+    rc = main(["bench", "analyze", "--cases", "2", "--seed-base", str(EVAL_SEEDS[0]), "--seconds", "6",
+               "--families", "preisach_lag,boucwen_wiener", "--excitations", "multisine_steps", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cases"] == 2 and len(out["rows"]) == 2
+    assert out["command"].startswith("pzctl bench analyze --cases 2 --seed-base 41")
+    for k in ("hit_rate", "false_alarm_rate", "pair_rate"):
+        assert set(out[k]) == {"n", "k", "rate"}
+    assert any(g.startswith("family:") for g in out["breakdown"])
+    for r in out["rows"]:
+        assert "error" not in r, r.get("error")
+        assert r["kind"] in ("null", "single", "pair")
+
+
+@pytest.mark.parametrize("seed", EVAL_SEEDS[:1])
+def test_nominal_latency_of_a_sampled_plant_is_not_named_delay(seed):
+    """boucwen_wiener has one sample of sensor pipeline latency on each axis and no hidden cause: the
+    nominal twin takes that latency (reported), and 'delay' is not named."""
+    from pzctl.analysis.diagnose import analyze
+
+    rec = case_record(Case("boucwen_wiener", "multisine_steps", {}, {}, seed), seconds=10.0, fs=FS)
+    res = analyze(rec, None)
+    assert res.ctx.nominal.latency.tolist() == [1, 1]
+    d = res.to_dict()
+    assert d["nominal"]["latency_samples"] == {"x": 1, "y": 1}
+    assert d["cause"] != "delay"
+    assert d["report"]["from_s"] > d["choose"]["from_s"] >= d["holdout"]["from_s"]
