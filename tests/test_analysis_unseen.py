@@ -167,3 +167,23 @@ def test_nominal_latency_of_a_sampled_plant_is_not_named_delay(seed):
     assert d["nominal"]["latency_samples"] == {"x": 1, "y": 1}
     assert d["cause"] != "delay"
     assert d["report"]["from_s"] > d["choose"]["from_s"] >= d["holdout"]["from_s"]
+
+
+def test_nominal_assumptions_are_configurable_and_bad_values_refused(tmp_path, capsys):
+    from pzctl.commands.analyze import load_analysis_config
+    from pzctl.data import write_csv
+
+    rec = case_record(Case("preisach_lag", "multisine_steps", {}, {}, EVAL_SEEDS[0]), seconds=3.0, fs=FS)
+    data = tmp_path / "rec.csv"
+    write_csv(data, rec.t, {**{f"u_{a}": rec.u[a] for a in rec.axes}, **{f"y_{a}": rec.y[a] for a in rec.axes}})
+    only = tmp_path / "nominal.yaml"
+    only.write_text("analysis:\n  nominal:\n    latency_max_samples: 4\n")
+    assert load_analysis_config(str(only)) == (None, {"latency_max_samples": 4})
+    for text, key in (("analysis:\n  nominal:\n    latency_max_samples: -1\n", "analysis.nominal.latency_max_samples"),
+                      ("analysis:\n  nominal:\n    latency: 3\n", "analysis.nominal.latency"),
+                      ("analysis: 7\n", "analysis")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text)
+        assert main(["analyze", str(data), "--config", str(bad), "-q"]) == 2
+        err = capsys.readouterr().err
+        assert key in err and len(err.strip().splitlines()) == 1

@@ -251,11 +251,18 @@ def check_record(record: Record) -> None:
 
 
 def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] = CAUSES,
-            holdout_frac: float = HOLDOUT_FRAC, progress: Callable[[str], None] | None = None) -> Analysis:
-    """The whole analysis of one record. ``config``: a StageConfig (the stage description) or None."""
+            holdout_frac: float = HOLDOUT_FRAC, progress: Callable[[str], None] | None = None,
+            nominal: dict[str, Any] | None = None) -> Analysis:
+    """The whole analysis of one record. ``config``: a StageConfig (the stage description) or None;
+    ``nominal``: what the nominal twin assumes (``analysis.nominal``, see nominal.NOMINAL_DEFAULTS)."""
     t0 = time.perf_counter()
     check_record(record)
     base = base_config(record, config)
+    if nominal:
+        base["analysis"] = {"nominal": dict(nominal)}
+    from pzctl.analysis.nominal import nominal_spec
+
+    nominal_spec(base)  # a bad key or value is refused before any fit
     n_fit = round((1 - holdout_frac) * record.n)
     # three parts: fit | choose (significance, ranking) | report (the gains reported), the held-out share
     # halved between the last two

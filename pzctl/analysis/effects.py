@@ -446,12 +446,17 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
 
     Fundamentals are the lines that are not (within ``tol_hz``) a harmonic of a stronger one. With few
     fundamentals (a periodic trajectory, a triangle) every |m f_a + n f_b|, |m| + |n| ≤ ``order``, is
-    excluded; with many (a multisine) only harmonics up to 5 and second-order products of the 8 strongest,
-    which is where the strong distortion lines of a mildly nonlinear plant lie."""
+    excluded; with many (a multisine) the lines themselves, harmonics up to 5 and second-order products of
+    the 8 strongest, which is where the strong distortion lines of a mildly nonlinear plant lie."""
     from pzctl.analysis.identifiability import _fundamentals
 
     fund = _fundamentals(lines, tol_hz)
     out: set[float] = set()
+    if len(fund) == 1:
+        # one fundamental (every trajectory of the paper, a triangle): the input repeats with period
+        # 1/f0, so does the whole residual — every multiple of f0 is the plant's own answer
+        k = np.arange(1, int(f_max / fund[0]) + 1)
+        return k * fund[0]
     if len(fund) <= 4:
         for a in range(len(fund)):
             for b in range(a, len(fund)):
@@ -463,6 +468,10 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
                         if 0 < v <= f_max:
                             out.add(round(v, 9))
     else:
+        # every input line itself (a linear mismatch leaves a residual line there), harmonics and
+        # second-order products of the strongest
+        for f_, _ in lines:
+            out.add(round(f_, 9))
         strong = fund[:8]
         for a in strong:
             for k in range(1, 6):
@@ -515,9 +524,10 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     r = ctx.resid[ctx.split.burn : nf, i]
     T = nf * ctx.ts
     df = 1.0 / T
-    tol = 2.0 * df
     lines = input_lines(ctx.U[: nf], ctx.ts)
-    excl = excluded_tones(lines, 0.5 / ctx.ts, tol)
+    excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df)
+    # a harmonic grid (one fundamental) is dense: exclude ±1 bin around it, ±2 bins around sparse products
+    tol = (1.0 if excl.size > 1 and np.all(np.abs(np.diff(excl) - (excl[1] - excl[0])) < 1e-9) else 2.0) * df
     f0, prom, n_bins = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
     f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
                         log=False, iters=20)

@@ -22,7 +22,9 @@ def register(sub) -> None:
     )
     p.add_argument("data", help="recording: CSV t,u_<axis>...,y_<axis>...[,r_<axis>...] or the recorder's .csv/.f64")
     p.add_argument("--config", default=None, metavar="STAGE.yaml",
-                   help="stage description (amplifier, structural modes, coupling filter) the twin starts from")
+                   help="stage description (amplifier, structural modes, coupling filter) the twin starts from, "
+                   "and/or an 'analysis: {nominal: {latency_max_samples: N}}' section: what the nominal twin "
+                   "assumes (a file with only that section is allowed)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--report", default=None, metavar="DIR", help="write DIR/report.md with PNG figures")
     p.add_argument("--write-config", default=None, metavar="OUT.yaml",
@@ -46,13 +48,9 @@ def run(args) -> int:
         raise ConfigError("--holdout", args.holdout, "a fraction in [0.1, 0.7]")
     rec = load_record(args.data, columns=args.columns, resample=args.resample or args.drop_nan,
                       drop_nan=args.drop_nan)
-    cfg = None
-    if args.config:
-        from pzctl.sim.stage_config import load_config
-
-        cfg = load_config(args.config)
+    cfg, nominal = load_analysis_config(args.config) if args.config else (None, None)
     progress = None if args.quiet else terminal_progress()
-    res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress)
+    res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress, nominal=nominal)
     if args.write_config:
         Path(args.write_config).write_text(
             f"# pzctl analyze {Path(args.data).name}: nominal twin + {res.cause} (held-out gain {res.gain:.3f})\n"
@@ -66,6 +64,29 @@ def run(args) -> int:
     else:
         print(summary(res))
     return 0
+
+
+def load_analysis_config(path: str):
+    """(StageConfig or None, the ``analysis.nominal`` mapping or None) from ``--config``: a stage YAML,
+    optionally with an ``analysis:`` section (or only that section)."""
+    from pzctl.sim.stage_config import StageConfig
+
+    try:
+        raw = yaml.safe_load(Path(path).read_text()) or {}
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"a readable YAML file ({exc.strerror})") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise ConfigError("<file>", str(path), "a YAML mapping")
+    ana = raw.pop("analysis", None)
+    if ana is not None and not isinstance(ana, dict):
+        raise ConfigError("analysis", ana, "a mapping with a 'nominal' section")
+    nominal = (ana or {}).get("nominal")
+    if nominal is not None and not isinstance(nominal, dict):
+        raise ConfigError("analysis.nominal", nominal, "a mapping, e.g. {latency_max_samples: 2}")
+    cfg = StageConfig.from_dict(raw, where=str(path)) if raw else None
+    return cfg, nominal
 
 
 def summary(res) -> str:
