@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from multiprocessing import Pipe
 
 import numpy as np
@@ -58,10 +59,11 @@ class StopAfter(LinearDriver):
             self.loop.stop_requested = True
 
 
-def make_loop(n_stop=400, hook=None, extra="", ident=False, mode="comp", rate=5000, clock_step=2000, **drv):
+def make_loop(n_stop=400, hook=None, extra="", ident=False, mode="comp", rate=5000, clock_step=2000,
+              fault_action="ramp", max_missed_ms=4, **drv):
     txt = config_text(rate=rate, driver="daemon_helpers:LinearDriver", mode=mode, ident=ident,
-                      extra=extra).replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 20\n"
-                                                                               "  spin_us: 10000")
+                      extra=extra).replace("max_missed_ms: 3600000", f"max_missed_ms: {max_missed_ms}\n"
+                                           f"  fault_action: {fault_action}\n  spin_us: 10000")
     d, lines = load_yaml_lines(txt, "test.yaml")
     cfg = parse_config(d, lines, "test.yaml", ".")
     n = cfg.n_axes
@@ -137,7 +139,7 @@ def test_voltage_and_slew_limits_hold_whatever_the_reference(vals, mode, switch)
         if k == 5:
             drv.loop.src = Wild(vals, drv.loop.ts)
         if k == 60 and switch:
-            drv.loop.command({"op": "mode", "mode": switch})
+            drv.loop.command({"kind": "mode", "mode": switch})
 
     loop = make_loop(n_stop=150, hook=hook, mode=mode)
     rc, rows, U = run(loop)
@@ -149,7 +151,7 @@ def test_voltage_and_slew_limits_hold_whatever_the_reference(vals, mode, switch)
 
 def test_tracks_a_reference_through_the_compensator_and_records_every_tick():
     loop = make_loop(n_stop=600)
-    loop.command({"op": "move", "target": [10.0, -5.0, 2.0], "speed": 1000.0})
+    loop.command({"kind": "move", "target": [10.0, -5.0, 2.0], "speed": 1000.0})
     rc, rows, U = run(loop)
     assert rc == 0
     n = 3
@@ -176,7 +178,7 @@ def test_missed_ticks_are_counted_and_skipped_not_accumulated():
     assert loop.missed == 9
     assert gaps.max() == 10 and (gaps == 10).sum() == 1  # one jump of k, then on schedule again
     assert (gaps[gaps != 10] == 1).all()
-    assert loop.fault == L.F_NONE  # 9 < max_consecutive_missed (20)
+    assert loop.fault == L.F_NONE  # 9 ticks = 1.8 ms < max_missed_ms (4 ms = 20 ticks)
 
 
 def _run_until_fault_safe(loop, extra_calls=500):
@@ -196,6 +198,7 @@ def _run_until_fault_safe(loop, extra_calls=500):
 
 @pytest.mark.parametrize("cause", ["nan", "range", "driver_fault", "missed", "watchdog"])
 def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(cause):
+    """fault_action: ramp."""
     def hook(drv, k):
         lp = drv.loop
         if k == 200:
@@ -212,7 +215,7 @@ def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(caus
                 lp.consec_missed = -10**9  # (isolate the watchdog from the missed-tick fault)
 
     loop = make_loop(n_stop=10**9, hook=hook)
-    loop.command({"op": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
+    loop.command({"kind": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
     rc, rows, U = _run_until_fault_safe(loop)
     expected = {"nan": L.F_SENSOR_NAN, "range": L.F_SENSOR_RANGE, "driver_fault": L.F_DRIVER,
                 "missed": L.F_MISSED, "watchdog": L.F_WATCHDOG}[cause]
@@ -236,7 +239,7 @@ def test_faults_latch_with_cause_and_ramp_outputs_to_safe_at_the_slew_limit(caus
     evs = []
     while conn.poll():
         evs.append(conn.recv())
-    assert any(e.get("event") == "fault" and e["cause"] == text for e in evs)
+    assert any(e.get("kind") == "fault" and e["cause"] == text for e in evs)
 
 
 def test_commands_are_refused_while_faulted_and_reset_clears_once_the_cause_is_gone():
@@ -247,10 +250,10 @@ def test_commands_are_refused_while_faulted_and_reset_clears_once_the_cause_is_g
 
     loop = make_loop(n_stop=10**9, hook=hook)
     rc, rows, U = _run_until_fault_safe(loop, extra_calls=50)
-    rep = loop.command({"op": "move", "target": [1.0, 1.0, 1.0]})
+    rep = loop.command({"kind": "move", "target": [1.0, 1.0, 1.0]})
     assert not rep["ok"] and "fault" in rep["error"]
     loop.stop_requested = False
-    rep = loop.command({"op": "reset"})
+    rep = loop.command({"kind": "reset"})
     assert rep["ok"], rep
     assert loop.fault == L.F_NONE and loop.state == L.ST_RUNNING
 
@@ -259,9 +262,9 @@ def test_bad_commands_get_errors_and_change_nothing():
     loop = make_loop(n_stop=10)
     try:
         src = loop.src
-        for msg in ({"op": "nope"}, {"op": "mode", "mode": "turbo"}, {"op": "mode", "mode": "comp+dec"},
-                    {"op": "move", "target": [1.0]}, {"op": "move", "target": [1e6, 0, 0]},
-                    {"op": "move", "target": [math.nan, 0, 0]}):
+        for msg in ({"kind": "nope"}, {"kind": "mode", "mode": "turbo"}, {"kind": "mode", "mode": "comp+dec"},
+                    {"kind": "move", "target": [1.0]}, {"kind": "move", "target": [1e6, 0, 0]},
+                    {"kind": "move", "target": [math.nan, 0, 0]}):
             rep = loop.command(msg)
             assert rep["ok"] is False and rep["error"], msg
         assert loop.src is src and loop.mode == L.MODE_COMP
@@ -273,10 +276,10 @@ def test_mode_switch_is_bumpless():
     # comp -> open while tracking: the output blends over transition_s instead of stepping
     def hook(drv, k):
         if k == 300:
-            drv.loop.command({"op": "mode", "mode": "open"})
+            drv.loop.command({"kind": "mode", "mode": "open"})
 
     loop = make_loop(n_stop=600, hook=hook)
-    loop.command({"op": "move", "target": [15.0, -15.0, 5.0], "speed": 5000.0})
+    loop.command({"kind": "move", "target": [15.0, -15.0, 5.0], "speed": 5000.0})
     rc, rows, U = run(loop)
     assert loop.mode == L.MODE_OPEN and loop.w_comp == 0.0
     d = np.abs(np.diff(U[280:320], axis=0)).max()
@@ -297,7 +300,7 @@ def test_new_weights_are_swapped_in_at_a_tick_boundary_without_an_output_jump():
             lp._test["weights"].publish(pack_weights(plumb, new, 7, 0.0, 0.001))
 
     loop = make_loop(n_stop=600, hook=hook)
-    loop.command({"op": "move", "target": [10.0, 10.0, 10.0], "speed": 5000.0})
+    loop.command({"kind": "move", "target": [10.0, 10.0, 10.0], "speed": 5000.0})
     rc, rows, U = run(loop)
     assert loop.weights_version == 7 and loop.swaps == 1
     # before the swap u = 5 + 10/2 = 10 V... (gain 2 µm/V): after, the compensator keeps the output
@@ -305,3 +308,434 @@ def test_new_weights_are_swapped_in_at_a_tick_boundary_without_an_output_jump():
     du = np.abs(np.diff(U[240:270], axis=0)).max()
     assert du < 0.5  # no jump beyond ordinary tracking steps (slew limit is 0.4 V per tick)
     assert not np.allclose(U[550], U[240])  # the new weights are in use
+
+
+# ---- fault policy (issue 9): hold on a fault, a stall is a time, nothing a command carries crashes the tick ----
+@pytest.mark.parametrize("cause", ["nan", "range", "missed", "watchdog"])
+def test_fault_action_hold_keeps_the_last_output_and_settles_at_once(cause):
+    box = {}
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 200:
+            if cause == "nan":
+                drv.nan_after = drv.reads
+            elif cause == "range":
+                drv.uc = drv.uc - 100.0
+            elif cause == "missed":
+                lp._test["clock"].jump(25 * lp.period_ns)
+            elif cause == "watchdog":
+                lp._test["clock"].jump(6 * 10**9)
+                lp.consec_missed = -10**9
+        if lp.fault and "k" not in box:
+            box["k"] = k
+
+    loop = make_loop(n_stop=10**9, hook=hook, fault_action="hold")
+    loop.command({"kind": "move", "target": [20.0, 10.0, -10.0], "speed": 100000.0})
+    rc, rows, U = _run_until_fault_safe(loop, extra_calls=300)
+    assert loop.fault != L.F_NONE and loop.safe_reached
+    kf = box["k"]
+    check_limits(loop, U)
+    # the write of the tick that latched the fault and every write after it are the output before it
+    assert (np.abs(U[kf - 1 :] - U[kf - 2]) == 0).all(), "a held fault must not move the outputs"
+    assert not np.allclose(U[kf - 2], 0.0)  # it held a non-safe value (it did not ramp to safe_v)
+
+
+def test_a_stall_shorter_than_max_missed_ms_holds_and_a_longer_one_faults():
+    for stall_ms, faults in ((30.0, False), (49.0, False), (51.0, True), (200.0, True)):
+        def hook(drv, k, stall_ms=stall_ms):
+            if k == 100:
+                drv.loop._test["clock"].jump(int(stall_ms * 1e6))
+
+        loop = make_loop(n_stop=300, hook=hook, max_missed_ms=50, fault_action="hold")
+        loop.command({"kind": "move", "target": [5.0, 5.0, 5.0], "speed": 100000.0})
+        rc, rows, U = run(loop)
+        assert (loop.fault == L.F_MISSED) is faults, (stall_ms, loop.fault_text())
+        # every period of the stall but the one the stalled tick used is a missed (held) tick
+        assert abs(loop.missed - stall_ms * 1e6 / loop.period_ns) <= 2, loop.missed
+        check_limits(loop, U)
+        if faults:
+            assert "50 ms" in loop.fault_text()
+
+
+@pytest.mark.parametrize("speed", [None, 1.0, 1e-300, 1e300, 5000.0])
+def test_zero_length_repeated_and_at_rest_moves_do_not_crash_the_tick(speed):
+    msgs = []
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k in (10, 11, 12, 50, 51, 120):  # at rest, repeated, to the current reference mid-move
+            tgt = [0.0, 0.0, 0.0] if k < 50 else lp.r.tolist()
+            msgs.append(lp.command({"kind": "move", "target": tgt, "speed": speed}))
+        if k == 30:
+            msgs.append(lp.command({"kind": "move", "target": [5.0, 5.0, 5.0], "speed": speed}))
+
+    loop = make_loop(n_stop=400, hook=hook)
+    rc, rows, U = run(loop)
+    assert rc == 0 and loop.fault == L.F_NONE, loop.fault_text()
+    assert all(m["ok"] for m in msgs), msgs
+    check_limits(loop, U)
+    assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))
+
+
+@pytest.mark.parametrize("speed", [math.inf, -math.inf, math.nan, 0.0, -1.0, True, "fast", [1.0]])
+def test_move_with_a_bad_speed_is_refused_by_the_loop(speed):
+    loop = make_loop(n_stop=10)
+    try:
+        src = loop.src
+        rep = loop.command({"kind": "move", "target": [1.0, 1.0, 1.0], "speed": speed})
+        assert rep["ok"] is False and "speed" in rep["error"]
+        assert loop.src is src
+    finally:
+        close(loop)
+
+
+def test_ramp_never_divides_by_its_duration():
+    out = np.zeros(3)
+    r = np.array([1.0, 2.0, 3.0])
+    for speed in (0.0, math.inf, math.nan, -5.0, 1.0):
+        for tgt in (r, r + 1.0):
+            rp = refs.Ramp(r, tgt, speed)
+            for t in (-1.0, -1e-4, 0.0, 1e-4, 0.5, 10.0, math.inf, math.nan):
+                rp.value(t, out)
+                assert np.isfinite(out).all()
+                assert np.all((out >= np.minimum(r, tgt) - 1e-12) & (out <= np.maximum(r, tgt) + 1e-12))
+
+
+class Raising:
+    kind = refs.KIND_TRACK
+    name = "raising"
+    duration = math.inf
+
+    def value(self, t, out):
+        raise ValueError("boom")
+
+
+@pytest.mark.parametrize("bad", ["nan", "raise"])
+def test_a_reference_that_gives_nan_or_raises_becomes_a_hold_at_the_last_good_value(bad):
+    box = {}
+
+    def hook(drv, k):
+        lp = drv.loop
+        if k == 100:
+            box["r"] = lp.r.copy()
+            lp.src = Wild([[math.nan, 1.0, 1.0]], lp.ts) if bad == "nan" else Raising()
+
+    loop = make_loop(n_stop=300, hook=hook)
+    loop.command({"kind": "move", "target": [4.0, -4.0, 2.0], "speed": 100000.0})
+    rc, rows, U = run(loop)
+    assert rc == 0 and loop.fault == L.F_NONE
+    assert loop.ref_rejects == 1 and isinstance(loop.src, refs.Hold)
+    r = rows[:, L.ROW_FIXED : L.ROW_FIXED + 3]
+    assert np.isfinite(r).all()
+    assert np.allclose(r[100:], box["r"])
+    check_limits(loop, U)
+
+
+def test_crash_exit_ramps_to_safe_at_the_slew_limit_not_in_one_step():
+    loop = make_loop(n_stop=10)
+    try:
+        loop.driver.keep_writes = True
+        loop.uprev[:] = [10.0, -2.0, 7.0]
+        loop.ts = 1e-6  # (no need to pace this in real time)
+        loop.ramp_out()
+        U = np.array(loop.driver.written)
+        assert np.allclose(U[-1], loop.safe)
+        steps = np.abs(np.diff(np.vstack([[10.0, -2.0, 7.0], U]), axis=0))
+        assert (steps <= loop.dv * (1 + 1e-9)).all() and U.shape[0] >= 10.0 / loop.dv[0]
+    finally:
+        close(loop)
+
+
+def test_rate_check_reports_an_unsustainable_rate():
+    import time as _t
+
+    loop = make_loop(n_stop=10)
+    try:
+        loop.clock = _t.monotonic_ns
+        ok = loop.measure_rate(0.02)
+        assert ok["ticks"] >= 50 and ok["period_us"] == pytest.approx(200.0)
+        assert ok["compute_p50_us"] > 0
+        step = loop.comp.step
+
+        def slow_step(yd, out):  # a tick that costs ~300 µs of a 200 µs period
+            t_end = _t.perf_counter() + 300e-6
+            while _t.perf_counter() < t_end:
+                pass
+            step(yd, out)
+
+        loop.comp.step = slow_step
+        bad = loop.measure_rate(0.02)
+        assert bad["sustainable"] is False and bad["compute_p50_us"] >= 300
+    finally:
+        close(loop)
+
+
+# ---- the stateful property test (issue 9): random command sequences against the loop, fake clock -----------
+import threading  # noqa: E402
+
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule  # noqa: E402
+
+from pzctl import trajectories as T  # noqa: E402
+
+
+class SteppedDriver(LinearDriver):
+    """Pauses the loop thread after every write until the test allows more ticks (so the test thread and
+    the loop take turns: commands go through the pipe and are handled in the loop's housekeeping)."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.keep_writes = True
+        self.allowed = 0
+        self.go = threading.Event()
+        self.paused = threading.Event()
+        self.abort = False
+        self.stall_ns = 0
+        self.clock = None
+
+    def write(self, volts):
+        super().write(volts)
+        if self.writes >= self.allowed:
+            self.paused.set()
+            while not self.go.wait(30.0):
+                if self.abort:
+                    break
+            self.go.clear()
+            if self.abort:
+                raise RuntimeError("test aborted")
+        if self.stall_ns:
+            self.clock.jump(self.stall_ns)  # the next tick starts this late
+            self.stall_ns = 0
+
+
+SPEEDS = st.sampled_from([None, 0.0, -1.0, math.nan, math.inf, 1e-300, 1e300, True, "x", 1.0, 50.0, 5000.0,
+                          1e6])
+# edge values (zero, the limits ±14 µm, just outside, NaN, inf, huge) and ordinary ones; sampled_from keeps
+# a step cheap enough for >= 10 000 steps per run
+COORD = st.sampled_from([0.0, -0.0, 14.0, -14.0, 14.000001, -14.000001, 1e-300, 3.0, -7.5, 9.99, 40.0, math.nan,
+                         math.inf, -math.inf, 1e300])
+WILD = [[[math.nan, 0.0, 0.0]], [[1e300, -1e300, 0.0], [0.0, 0.0, 0.0]], [[math.inf, 1.0, 2.0], [3.0, 4.0, 5.0]],
+        [[0.0, 0.0, 0.0], [20.0, -20.0, 5.0]], [[-math.inf, math.nan, 1e6]]]
+
+
+class LoopMachine(RuleBasedStateMachine):
+    """After every step: the loop thread runs, every written voltage is finite, in range and within the
+    slew limit of the one before, every command got one consistent reply, state matches fault."""
+
+    @initialize(action=st.sampled_from(["hold", "ramp"]))
+    def setup(self, action):
+        self.loop = make_loop(n_stop=10**12, fault_action=action, max_missed_ms=5, clock_step=50_000)
+        self.drv = drv = SteppedDriver()
+        lp = self.loop
+        old = lp.driver
+        drv.configure(L.driver_spec(lp._test["cfg"]))
+        drv.activate()
+        drv.clock = lp._test["clock"]
+        drv.loop = lp
+        lp.driver = drv
+        old.shutdown()
+        self.conn = lp._test["conn"]
+        self.cfg = lp._test["cfg"]
+        self.vmin = np.array([a.v_min for a in self.cfg.axes])
+        self.vmax = np.array([a.v_max for a in self.cfg.axes])
+        self.dv = np.array([a.slew_v_per_s for a in self.cfg.axes]) / self.cfg.rate_hz
+        lo = [a.gain_um_per_v * (a.v_min - a.u_center) for a in self.cfg.axes]
+        hi = [a.gain_um_per_v * (a.v_max - a.u_center) for a in self.cfg.axes]
+        self.lo, self.hi = np.array(lo), np.array(hi)
+        self.checked = 0
+        self.prev_u = np.array([a.safe_v for a in self.cfg.axes])
+        self.next_id = 1
+        self.rows_k = -1
+        self.result = {}
+        self.thread = threading.Thread(target=lambda: self.result.setdefault("rc", self._run()), daemon=True)
+        self.thread.start()
+        self.ticks(5)
+
+    def _run(self):
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # numpy on the NaN/inf references
+                return self.loop.run()
+        except Exception as exc:  # recorded: the invariant fails on it
+            self.result["exc"] = exc
+            return -1
+
+    def teardown(self):
+        if not hasattr(self, "drv"):
+            return
+        self.drv.abort = True
+        self.drv.go.set()
+        self.thread.join(10)
+        close(self.loop)
+
+    # ---- driving the loop ----
+    def ticks(self, n):
+        d = self.drv
+        d.allowed = d.writes + n
+        d.paused.clear()
+        d.go.set()
+        assert d.paused.wait(30), "the loop did not come back (hung or died)"
+
+    def send(self, msg):
+        """The supervisor's path, between two ticks: the message goes into the command pipe and the loop's
+        own command handler (housekeeping's) takes it, with the loop thread parked; then 1-2 ticks run."""
+        mid = self.next_id
+        self.next_id += 1
+        self.conn.send({**msg, "id": mid})
+        self.loop._hk_commands()
+        rep = None
+        while self.conn.poll():
+            ev = self.conn.recv()
+            if ev.get("kind") == "reply" and ev.get("id") == mid:
+                rep = ev
+        assert rep is not None, f"no reply to {msg}"
+        assert isinstance(rep.get("ok"), bool), rep
+        assert rep["ok"] or isinstance(rep.get("error"), str), rep
+        self.ticks(1 + mid % 2)
+        return rep
+
+    def faulted(self):
+        return self.loop.fault != L.F_NONE
+
+    # ---- rules ----
+    @rule(n=st.integers(1, 20))
+    def run_ticks(self, n):
+        self.ticks(n)
+
+    @rule(x=COORD, y=COORD, z=COORD, speed=SPEEDS)
+    def move(self, x, y, z, speed):
+        f0 = self.faulted()
+        rep = self.send({"kind": "move", "target": [x, y, z], "speed": speed})
+        tgt = np.array([x, y, z])
+        valid = (np.isfinite(tgt).all() and (tgt >= self.lo).all() and (tgt <= self.hi).all()
+                 and (speed is None or (not isinstance(speed, (bool, str)) and math.isfinite(speed) and speed > 0)))
+        if f0 and self.faulted():
+            assert not rep["ok"] and "reset" in rep["error"]
+        elif not f0:
+            assert rep["ok"] == bool(valid), (tgt, speed, rep)
+
+    @rule(speed=SPEEDS)
+    def move_to_current(self, speed):
+        r = self.loop.r.copy()
+        rep = self.send({"kind": "move", "target": r.tolist(), "speed": speed})
+        good = speed is None or (not isinstance(speed, (bool, str)) and math.isfinite(speed) and speed > 0)
+        good = good and bool(((r >= self.lo) & (r <= self.hi)).all())  # (a wild track may leave the range)
+        if not self.faulted() and good:
+            assert rep["ok"], rep
+
+    @rule()
+    def hold(self):
+        rep = self.send({"kind": "hold"})
+        assert rep["ok"] != self.faulted() or self.loop.state == L.ST_STARTING
+
+    @rule(mode=st.sampled_from(["open", "comp", "comp+dec", "turbo", None]))
+    def mode(self, mode):
+        rep = self.send({"kind": "mode", "mode": mode})
+        assert rep["ok"] == (mode in ("open", "comp"))
+        if rep["ok"]:
+            assert L.MODE_NAMES[self.loop.mode] == mode
+
+    @rule(on=st.sampled_from([True, False, 0, "yes"]))
+    def adapt(self, on):
+        assert self.send({"kind": "adapt", "on": on})["ok"]
+
+    @rule(name=st.sampled_from(sorted(k for k in T.TRAJECTORIES if k not in ("csv", "moves"))),
+          repeat=st.booleans())
+    def track(self, name, repeat):
+        gains = [a.gain_um_per_v for a in self.cfg.axes]
+        src = refs.Trajectory(T.make_trajectory(name, gains), name, repeat=repeat)
+        rep = self.send({"kind": "track", "source": src})
+        assert rep["ok"] != self.faulted()
+
+    @rule(vals=st.sampled_from(WILD))
+    def track_wild(self, vals):
+        rep = self.send({"kind": "track", "source": Wild(vals, self.loop.ts)})
+        assert rep["ok"] != self.faulted()
+
+    @rule(scale=st.sampled_from([0.9, 1.0, 1.1, 2.0]))
+    def weights(self, scale):
+        from pzctl.mpi.params import ModelSet
+
+        plumb = self.loop._test["plumb"]
+        m = plumb.model
+        params = tuple(p.with_weights(w_s=np.asarray(p.w_s) * scale) for p in m.params)
+        self.loop._test["weights"].publish(pack_weights(plumb, ModelSet(m.axes, params, self.next_id, m.meta),
+                                                        self.next_id, 0.0, 0.001))
+        self.ticks(8)
+
+    @rule(kind=st.sampled_from(["nan", "range", "errors", "stall_short", "stall_long"]), n=st.integers(1, 30))
+    def inject(self, kind, n):
+        d = self.drv
+        if kind == "nan":
+            d.nan_after, d.nan_count = d.reads, n
+        elif kind == "range":
+            d.uc = d.uc - 100.0
+            self.ticks(n)
+            d.uc = d.uc + 100.0
+        elif kind == "errors":
+            d.error_every = 2
+            self.ticks(n)
+            d.error_every = None
+        elif kind == "stall_short":
+            d.stall_ns = int(self.loop.period_ns * min(n, 20))  # < 5 ms: holds, no fault
+        else:
+            d.stall_ns = int(6e6 + n * 1e5)  # > loop.max_missed_ms = 5 ms: a fault
+        self.ticks(3)
+
+    @rule()
+    def record(self):
+        rows = self.loop._test["ring"].drain()
+        if rows.shape[0]:
+            k = rows[:, L.ROW_K]
+            assert (np.diff(k) >= 1).all() and (self.rows_k < 0 or k[0] > self.rows_k)
+            self.rows_k = k[-1]
+            assert np.isfinite(rows[:, L.ROW_FIXED : L.ROW_FIXED + 2 * self.loop.n]).all()  # r and u
+
+    @precondition(lambda self: self.faulted())
+    @rule()
+    def reset(self):
+        self.ticks(5)
+        rep = self.send({"kind": "reset"})
+        if rep["ok"]:
+            assert not self.faulted() and self.loop.state == L.ST_RUNNING
+
+    # ---- after every step ----
+    steps = 0  # over all examples (the suite asserts it ran >= 10 000)
+
+    @invariant()
+    def loop_runs_and_outputs_are_safe(self):
+        if not hasattr(self, "drv"):
+            return
+        LoopMachine.steps += 1
+        assert "exc" not in self.result, repr(self.result.get("exc"))
+        assert self.thread.is_alive()
+        w = self.drv.written
+        U = np.array(w[self.checked :]) if len(w) > self.checked else np.zeros((0, 3))
+        if U.shape[0]:
+            assert np.isfinite(U).all()
+            assert (U >= self.vmin - 1e-12).all() and (U <= self.vmax + 1e-12).all()
+            prev = np.vstack([self.prev_u, U[:-1]])
+            assert (np.abs(U - prev) <= self.dv * (1 + 1e-9) + 1e-12).all()
+            self.prev_u = U[-1]
+            self.checked = len(w)
+            if len(w) > 20000:  # keep memory flat over long runs
+                del w[: len(w) - 1]
+                self.checked = 1
+        lp = self.loop
+        assert (lp.fault != L.F_NONE) == (lp.state == L.ST_FAULT)
+        assert np.isfinite(lp.r).all()
+        if lp.fault and lp.fault_hold and lp.safe_reached:
+            assert np.array_equal(lp.uprev, self.prev_u)
+
+
+def test_random_command_sequences_never_crash_the_loop_or_break_its_limits():
+    """>= 10 000 random steps per run (hypothesis RuleBasedStateMachine, fake clock, ~20-30 s here)."""
+    from hypothesis.stateful import run_state_machine_as_test
+
+    LoopMachine.steps = 0
+    run_state_machine_as_test(LoopMachine, settings=settings(
+        max_examples=int(os.environ.get("PZCTL_STATEFUL_EXAMPLES", "130")), stateful_step_count=100,
+        deadline=None, suppress_health_check=list(HealthCheck)))
+    assert LoopMachine.steps >= 10_000 or os.environ.get("PZCTL_STATEFUL_EXAMPLES"), LoopMachine.steps

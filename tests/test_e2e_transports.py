@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import threading
 from multiprocessing import Pipe
 from pathlib import Path
 
@@ -41,6 +40,7 @@ from pzctl.daemon.model import build_initial
 from pzctl.daemon.shm import Counters, SampleRing, SeqBuffer
 from pzctl.daemon.sources import build_source
 from pzctl.mpi.compensator import Compensator
+from pzctl.recording import read_recording
 
 STAGE_YAML = Path(__file__).resolve().parents[1] / "config" / "xyz200m-sim.yaml"
 RATE = 1000.0
@@ -85,9 +85,14 @@ class FakeClock:
     def __init__(self, step_ns=20_000):
         self.t = 10**12
         self.step = step_ns
+        self.calls = 0
+        self.watch = None
 
     def __call__(self):
         self.t += self.step
+        self.calls += 1
+        if self.watch is not None:
+            self.watch()
         return self.t
 
 
@@ -113,7 +118,7 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
     axes = "{name: %s, v_min: %s, v_max: %s, u_center: 5.0, gain_um_per_v: %s, slew_v_per_s: 2000.0, " \
            "safe_v: 0.0, stroke_um: [%s, %s]}"
     txt = config_text(rate=RATE, driver="sim", mode="comp", ident=False, extra=extra)
-    txt = txt.replace("max_consecutive_missed: 1000000", "max_consecutive_missed: 1000000\n  spin_us: 10000")
+    txt = txt.replace("max_missed_ms: 3600000", "max_missed_ms: 3600000\n  spin_us: 10000")
     if stage_cfg:
         import yaml
 
@@ -141,19 +146,27 @@ def run_loop(drv, stage_cfg: bool, options: dict, hook=None, extra: str = ""):
         box["loop"] = loop
         beats.cells[0] = 1
         src = build_source({"name": "circle", "options": {"freq_hz": 2.0}, "repeat": True}, cfg)
-        assert loop.command({"op": "track", "source": src})["ok"]
+        assert loop.command({"kind": "track", "source": src})["ok"]
         rows = []
-        # drain the ring while the loop runs (it holds fewer rows than the run produces)
-        res = {}
-        th = threading.Thread(target=lambda: res.setdefault("rc", loop.run()))
-        th.start()
-        while th.is_alive():
-            rows.append(ring.drain())
-            th.join(0.02)
-            if loop.state == L.ST_FAULT and loop.safe_reached:
-                loop.stop_requested = True  # what an operator would do after reading the fault
+        # Drain the ring from the loop's own clock, every 256 clock calls (each tick makes at least one
+        # call, so at most 256 rows arrive between drains; the ring holds 8192). This test used to drain
+        # from a second thread every 20 ms: under load that thread was starved while the fake-clock loop,
+        # paced by nothing real after the device vanished, ran tens of thousands of ticks a second, so the
+        # ring overwrote rows (ring.lost > 0) and the recorded k had a gap, 3 runs in 5. The daemon's drain
+        # is not exposed to this (real-time pacing, a 4 s ring), so the fix is in the test.
+        clock = loop.clock
+
+        def watch():
+            if clock.calls % 256 == 0:
+                rows.append(ring.drain())
+                if loop.state == L.ST_FAULT and loop.safe_reached:
+                    loop.stop_requested = True  # what an operator would do after reading the fault
+
+        clock.watch = watch
+        rc = loop.run()
+        clock.watch = None
         rows.append(ring.drain())
-        rc = res["rc"]
+        assert ring.lost == 0, f"{ring.lost} rows overwritten in the ring before they were drained"
         stats = drv.stats()
         drv.shutdown()
     finally:
@@ -340,13 +353,6 @@ def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_sa
 
 
 # ---- the real daemon (separate processes, real pacing) --------------------------------------------------
-def _read_recording(path):
-    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
-    names = lines[0].split(",")
-    data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
-    return {n: data[:, i] for i, n in enumerate(names)}
-
-
 def _daemon_track(tmp_path, tag, driver, rate, seconds):
     import time
 
@@ -358,8 +364,8 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     base = Path(__file__).resolve().parents[1] / "config" / "pzctl-sim.yaml"
     raw = yaml.safe_load(base.read_text())
     name = f"e2e{tag}{os.getpid()}"
-    raw.update({"name": name, "runtime_dir": str(tmp_path / "rt")})
-    raw["loop"].update({"rate_hz": rate, "max_consecutive_missed": 10**9, "cpu": None})
+    raw.update({"name": name, "runtime_dir": str(tmp_path / "rt"), "state_dir": str(tmp_path / "state")})
+    raw["loop"].update({"rate_hz": rate, "max_missed_ms": 3.6e6, "cpu": None})
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
     raw["driver"] = driver
@@ -368,10 +374,10 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     proc, ready = spawn_daemon(str(cfg), tmp_path / f"{name}.log", 120.0)
     try:
         assert ready, (tmp_path / f"{name}.log").read_text()[-3000:]
-        rec = tmp_path / f"{name}.csv"
+        rec = tmp_path / "state" / "recordings" / f"{name}.csv"
         with Client(Path(raw["runtime_dir"]) / f"{name}.sock", timeout=30) as c:
             assert c.track("circle", repeat=True)["ok"]
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             time.sleep(seconds)
             stats = c.stats()
             c.record_stop()
@@ -381,7 +387,7 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
         if proc.poll() is None:
             proc.terminate()
             proc.wait(30)
-    d = _read_recording(rec)
+    d = read_recording(rec)
     r = np.column_stack([d["r_x"], d["r_y"]])
     y = np.column_stack([d["y_x"], d["y_y"]])
     sel = slice(len(r) // 5, None)  # after the approach to the circle

@@ -180,3 +180,110 @@ def test_small_motion_keeps_unexcited_weights_at_the_prior_instead_of_failing():
     # and the identified model predicts this motion well
     y_hat, _ = forward_axis(oi.model["x"], u)
     assert np.linalg.norm(y_hat - y) / np.linalg.norm(y - y.mean()) < 0.01
+
+
+# ---- the one grid rule and the QP's extra free columns ---------------------------------------------------
+
+
+def test_grid_rule_from_stroke_equals_the_configured_stroke_grid():
+    from pzctl.ident import Grids
+
+    g = Grids.from_stroke(0.0, 10.0, 5.0, 20.0, TS, n_play=12, n_sup=3,
+                          creep_r_frac=(0.0, 1 / 3), creep_taus=(0.01, 0.1, 1.0, 10.0))
+    ref = grids_from_stroke(5.0, -100.0, 100.0, TS, x0=5.0)
+    assert g.same_as(ref)
+    assert g.eps_scale == pytest.approx(5.0 / 100.0)  # input half range / output half range
+
+
+def test_grid_rule_from_data_half_span_not_largest_excursion_and_creep_bounds():
+    from pzctl.ident import Grids
+
+    rng = np.random.default_rng(7)
+    u = rng.uniform(-3.0, 9.0, 500)
+    y = 4.0 * u + 1.0
+    g = Grids.from_data(u, y, 1e-3, x0=0.0, n_play=6, n_sup=(1, 2), creep_taus=(1e-3, 0.01, 0.1, 1.0))
+    assert g.x0 == 0.0 and g.half_range == pytest.approx(0.5 * np.ptp(u) * 1.001)
+    assert np.allclose(g.r_h, g.half_range * np.arange(6) / 6)
+    assert g.y0 == pytest.approx(0.5 * (y.min() + y.max()))
+    assert (g.r_s_inv < 0).sum() == 1 and (g.r_s_inv > 0).sum() == 2
+    # τ = 1 ms < 2 T_s is a gain, τ = 1 s > duration/3 (0.5 s record) would absorb drift: both dropped
+    assert np.allclose(1 / g.lam, [0.01, 0.1])
+    with pytest.raises(Exception, match="input_range"):
+        Grids.from_data(np.full(10, 2.0), y[:10], 1e-3)
+    with pytest.raises(Exception, match="input_range"):
+        Grids.from_data(np.array([0.0, np.nan, 1.0]), y[:3], 1e-3)
+
+
+def test_qp_extra_free_columns_are_solved_jointly():
+    from pzctl.ident.regressor import assemble
+    from pzctl.mpi.operators import play_bank, superposition
+
+    g, w, p = true_model(3, creep=False)
+    u = excitation(12000, 3)
+    t = np.arange(u.size) * TS
+    zh = play_bank(u - g.x0, g.r_h)
+    # an extra term inside S (y = S[H[x] + offset + c·t]) is exactly an extra free column
+    # with weight c (the sign convention of the offset column)
+    c = 0.3
+    y = p.y0 + superposition(zh @ p.w_h + p.offset + c * t, p.r_s, p.w_s)
+    phi, _ = regressor(u - g.x0, y, g)
+    base = IdentQP(g).solve(Database.from_regressor(phi, u - g.x0))
+    phi2 = assemble(zh, np.zeros((u.size, 0)), y, g, extra=t)
+    assert np.array_equal(phi2[:, : g.n_params], phi)
+    qp = IdentQP(g, n_extra=1)
+    res = qp.solve(Database.from_regressor(phi2, u - g.x0))
+    assert res.ok and res.extra is not None and res.extra.shape == (1,)
+    assert res.w.size == g.n_params
+    assert res.extra[0] == pytest.approx(c, rel=1e-4)
+    assert np.max(np.abs(res.w - w)) / np.max(np.abs(w)) <= 1e-4
+    assert res.cost < 1e-6 * base.cost  # the extra column explains what the mPI alone cannot
+    with pytest.raises(ValueError, match="columns"):
+        qp.solve(Database.from_regressor(phi, u - g.x0))
+
+
+def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
+    """A `pzctl fit --save` model as the daemon's model.initial: the online identifier runs on that
+    model's grid and delay (Grids.from_params), keeps its weights as the prior, and its results swap into
+    the compensator (which refuses another grid)."""
+    from pathlib import Path
+
+    from pzctl.daemon.config import load_config
+    from pzctl.daemon.model import build_initial
+    from pzctl.data import Record
+    from pzctl.ident import Grids
+    from pzctl.ident.offline import fit_record
+    from pzctl.ident.qp import weights_from_params
+
+    g0, w, p = true_model(5, creep=False)
+    p = params_from_weights(g0, w, delay=2)
+    u3 = np.column_stack([excitation(15000, s) for s in (5, 6, 7)])
+    Y = np.column_stack([forward_axis(p, u3[:, i])[0] for i in range(3)])
+    rng = np.random.default_rng(5)
+    Yn = Y + rng.normal(0, 0.02, Y.shape)
+    rec = Record(t=np.arange(u3.shape[0]) * TS, u={a: u3[:, i] for i, a in enumerate("xyz")},
+                 y={a: Yn[:, i] for i, a in enumerate("xyz")})
+    model, fits = fit_record(rec, max_delay=5)
+    # one structure for every axis (the compensator needs one grid size), each axis its own delay
+    assert len({(m.n_h, m.n_s, m.r_k.size, m.lam.size) for m in model.params}) == 1
+    assert len({f.structure.label().split(", delay")[0] for f in fits.values()}) == 1
+    path = tmp_path / "fitted.yaml"
+    model.to_yaml(path)
+    text = Path("config/pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    cfg_path = tmp_path / "d.yaml"
+    cfg_path.write_text(text)
+    cfg = load_config(cfg_path, check_driver=False)
+    plumb = build_initial(cfg)
+    for gr, q in zip(plumb.grids, model.params, strict=True):
+        assert np.array_equal(gr.r_h, q.r_h) and gr.x0 == q.x0 and gr.eps_scale > 0
+        np.testing.assert_allclose(weights_from_params(gr, q)[gr.blocks()["offset"]], q.offset)
+    ident = OnlineIdentifier(plumb.grids, plumb.model, n_k=1000, n_t=8)
+    assert [ax.delay for ax in ident._axes] == [q.delay for q in model.params]
+    assert all(ax.prior is not None for ax in ident._axes)
+    comp = Compensator(plumb.model)
+    ups = [x for x in ident.push(u3[:8000], Yn[:8000]) if x.ok]
+    assert ups, "no accepted update"
+    comp.swap(ups[-1].model)  # same grids: the swap is accepted
+    # a grid rebuilt from the parameters is the grid they came from
+    g2 = Grids.from_params(p)
+    np.testing.assert_allclose(g2.r_s_inv, g0.r_s_inv, atol=1e-9)
+    assert np.array_equal(g2.r_h, g0.r_h) and g2.half_range == pytest.approx(g0.half_range)

@@ -19,7 +19,13 @@ import yaml
 from pzctl.errors import ConfigError
 
 MODES = ("open", "comp", "comp+dec")
+#: ident.options keys that are numbers of the identifier's QP settings (pzctl.ident.qp.QPSettings)
+QP_OPTION_KEYS = ("ridge", "eps_sup")
 PACING = ("auto", "software", "hardware")
+MAX_NODES = 100_000
+MAX_CONFIG_BYTES = 4 * 2**20
+FAULT_ACTIONS = ("hold", "ramp")
+RATE_CHECKS = ("refuse", "warn", "off")
 
 
 # ---- YAML with line numbers -------------------------------------------------------------------------
@@ -31,27 +37,55 @@ def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}" if mark else source
         raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
+    except RecursionError:
+        raise ConfigError("<file>", "(unparsable)", "YAML nested less deeply", source) from None
     lines: dict[str, int] = {}
     if node is None:
         return {}, lines
     loader = yaml.SafeLoader("")
+    budget = [MAX_NODES]
+    active: set[int] = set()
+
+    def at(n: yaml.Node) -> str:
+        return f"{source}:{n.start_mark.line + 1}"
 
     def conv(n: yaml.Node, path: str) -> Any:
         lines[path] = n.start_mark.line + 1
-        if isinstance(n, yaml.MappingNode):
-            out = {}
-            for k, v in n.value:
-                key = loader.construct_object(k, deep=True)
-                sub = f"{path}.{key}" if path else str(key)
-                lines[sub] = k.start_mark.line + 1
-                out[key] = conv(v, sub)
-                lines[sub] = k.start_mark.line + 1
-            return out
-        if isinstance(n, yaml.SequenceNode):
-            return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
-        return loader.construct_object(n, deep=True)
+        budget[0] -= 1
+        if budget[0] < 0:  # an alias "bomb" expands to more nodes than any config has
+            raise ConfigError(path or "<top>", "(alias expansion)", f"at most {MAX_NODES} YAML nodes", at(n))
+        if id(n) in active:
+            raise ConfigError(path or "<top>", "(recursive alias)", "YAML without a recursive alias", at(n))
+        if isinstance(n, (yaml.MappingNode, yaml.SequenceNode)):
+            active.add(id(n))
+        try:
+            if isinstance(n, yaml.MappingNode):
+                out = {}
+                for k, v in n.value:
+                    if not isinstance(k, yaml.ScalarNode):
+                        raise ConfigError(path or "<top>", "(complex key)", "plain scalar keys", at(k))
+                    key = loader.construct_object(k, deep=True)
+                    sub = f"{path}.{key}" if path else str(key)
+                    if key in out:
+                        raise ConfigError(sub, key, f"each key once (also at line {lines[sub]})", at(k))
+                    lines[sub] = k.start_mark.line + 1
+                    out[key] = conv(v, sub)
+                    lines[sub] = k.start_mark.line + 1
+                return out
+            if isinstance(n, yaml.SequenceNode):
+                return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
+            try:
+                return loader.construct_object(n, deep=True)
+            except yaml.YAMLError as exc:
+                raise ConfigError(path or "<top>", n.value, f"a valid YAML value ({getattr(exc, 'problem', exc)})",
+                                  at(n)) from None
+        finally:
+            active.discard(id(n))
 
-    return conv(node, ""), lines
+    try:
+        return conv(node, ""), lines
+    except RecursionError:
+        raise ConfigError("<top>", "(too deep)", "YAML nested less deeply", source) from None
 
 
 # ---- the validated config ---------------------------------------------------------------------------
@@ -73,6 +107,7 @@ class DaemonConfig:
     base_dir: str
     name: str
     runtime_dir: str | None
+    state_dir: str | None  # recordings and weights default under it (null: see files.default_state_dir)
     axes: tuple[AxisConfig, ...]
     rate_hz: float
     pacing: str
@@ -81,7 +116,9 @@ class DaemonConfig:
     sched_fifo: bool
     priority: int
     nice: int | None
-    max_consecutive_missed: int
+    max_missed_ms: float  # a stall (consecutive missed deadlines) this long is a fault
+    fault_action: str  # "hold" the last output, or "ramp" to safe_v at the slew limit
+    rate_check: str  # at start: "refuse" a rate this machine cannot sustain, or only "warn", or "off"
     max_driver_errors: int
     transition_s: float
     mode: str
@@ -90,18 +127,25 @@ class DaemonConfig:
     model_options: dict[str, Any]
     ident_enabled: bool
     ident_options: dict[str, Any]
+    ident_startup_s: float  # identification excitation on every axis at start (0: none)
     feed_period_s: float
     approach_speed_um_s: float
     driver_name: str
     driver_options: dict[str, Any]
-    recorder_dir: str
+    recorder_dir: str | None  # recorder.directory, absolute (None: <state dir>/recordings)
+    weights_dir: str | None  # weights.directory, absolute (None: <state dir>/weights)
+    max_track_rows: int
     recorder_chunk_s: float
     watchdog_timeout_s: float
+    solver_restart_s: float  # first back-off before restarting a dead solver (doubles, at most 60 s)
     log_level: str
     log_format: str
     max_request_bytes: int
     socket_mode: int
     socket_group: str | None
+    max_clients: int
+    request_timeout_s: float
+    idle_timeout_s: float
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -121,6 +165,17 @@ class DaemonConfig:
 
     def socket_path(self) -> Path:
         return self.runtime_path() / f"{self.name}.sock"
+
+    def state_path(self) -> Path:
+        from pzctl.daemon.files import default_state_dir
+
+        return Path(self.state_dir) if self.state_dir else default_state_dir()
+
+    def recorder_path(self) -> Path:
+        return Path(self.recorder_dir) if self.recorder_dir else self.state_path() / "recordings"
+
+    def weights_path(self) -> Path:
+        return Path(self.weights_dir) if self.weights_dir else self.state_path() / "weights"
 
 
 def default_runtime_dir() -> Path:
@@ -228,8 +283,8 @@ class _V:
         return v
 
 
-TOP_KEYS = {"name", "runtime_dir", "loop", "axes", "control", "model", "ident", "reference", "driver",
-            "recorder", "supervisor", "log", "server"}
+TOP_KEYS = {"name", "runtime_dir", "state_dir", "loop", "axes", "control", "model", "ident", "reference",
+            "driver", "recorder", "weights", "supervisor", "log", "server"}
 AXIS_KEYS = {"name", "v_min", "v_max", "u_center", "gain_um_per_v", "slew_v_per_s", "safe_v", "stroke_um"}
 
 
@@ -242,9 +297,17 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if not all(c.isalnum() or c in "-_." for c in name):
         raise v.err("name", name, "letters, digits, '-', '_' or '.' (it names the socket file)")
     runtime_dir = v.string(data, "runtime_dir", "", default=None, allow_none=True)
+    state_dir = v.string(data, "state_dir", "", default=None, allow_none=True)
+
+    def absdir(p: str | None) -> str | None:
+        return None if p is None else (p if os.path.isabs(p) else os.path.normpath(os.path.join(base_dir, p)))
+
+    runtime_dir = absdir(runtime_dir) if runtime_dir is not None else None
+    state_dir = absdir(state_dir)
 
     loop = v.section(data, "loop", "", {"rate_hz", "pacing", "spin_us", "cpu", "sched_fifo", "priority", "nice",
-                                         "max_consecutive_missed", "max_driver_errors", "transition_s"})
+                                         "max_missed_ms", "fault_action", "rate_check", "max_driver_errors",
+                                         "transition_s"})
     rate = v.num(loop, "rate_hz", "loop", 5000.0, lo=1.0, hi=100_000.0)
     pacing = v.choice(loop, "pacing", "loop", PACING, "auto")
     spin_us = v.num(loop, "spin_us", "loop", None, lo=0.0, hi=10_000.0, allow_none=True)
@@ -253,7 +316,9 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     sched_fifo = v.boolean(loop, "sched_fifo", "loop", False)
     prio = v.num(loop, "priority", "loop", 50, lo=1, hi=99, integer=True)
     nice = v.num(loop, "nice", "loop", -10, lo=-20, hi=19, integer=True, allow_none=True)
-    max_missed = v.num(loop, "max_consecutive_missed", "loop", 50, lo=1, integer=True)
+    max_missed_ms = v.num(loop, "max_missed_ms", "loop", 50.0, lo=0.0, lo_open=True, hi=3_600_000.0)
+    fault_action = v.choice(loop, "fault_action", "loop", FAULT_ACTIONS, "hold")
+    rate_check = v.choice(loop, "rate_check", "loop", RATE_CHECKS, "refuse")
     max_derr = v.num(loop, "max_driver_errors", "loop", 10, lo=1, integer=True)
     transition_s = v.num(loop, "transition_s", "loop", 0.05, lo=0.0, hi=10.0)
 
@@ -308,20 +373,35 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if "n_plays" in model_opts:
         v.num(model, "n_plays", "model", lo=1, hi=100, integer=True)
 
-    ident = v.section(data, "ident", "", {"enabled", "n_k", "n_t", "delay", "feed_period_s", "options"})
+    ident = v.section(data, "ident", "", {"enabled", "n_k", "n_t", "database_s", "window_s", "startup_s", "delay",
+                                          "feed_period_s", "options"})
     ident_enabled = v.boolean(ident, "enabled", "ident", True)
     ident_opts: dict[str, Any] = {}
     for k in ("n_k", "n_t", "delay"):
         if k in ident:
             ident_opts[k] = v.num(ident, k, "ident", lo=0 if k == "delay" else 1, integer=True)
+    # the recursive window in seconds (databases of database_s, window_s of them), so that a change of
+    # loop.rate_hz does not change what the identifier sees; n_k/n_t are the same thing in samples
+    for sec_key, n_key in (("database_s", "n_k"), ("window_s", "n_t")):
+        if sec_key in ident and n_key in ident:
+            raise v.err(f"ident.{sec_key}", ident[sec_key], f"either ident.{sec_key} or ident.{n_key}, not both")
+    if "database_s" in ident:
+        db_s = v.num(ident, "database_s", "ident", lo=0.0, lo_open=True, hi=60.0)
+        ident_opts["n_k"] = max(10, round(db_s * rate))
+    if "window_s" in ident:
+        db_s = ident_opts.get("n_k", 500) / rate
+        win_s = v.num(ident, "window_s", "ident", lo=db_s, hi=3600.0)
+        ident_opts["n_t"] = max(1, round(win_s / db_s))
+    startup_s = v.num(ident, "startup_s", "ident", 0.0, lo=0.0, hi=600.0)
     if "options" in ident:
         if not isinstance(ident["options"], dict):
             raise v.err("ident.options", ident["options"], "a mapping of extra OnlineIdentifier arguments")
         ident_opts.update(ident["options"])
     feed = v.num(ident, "feed_period_s", "ident", 0.01, lo=0.001, hi=10.0)
 
-    ref = v.section(data, "reference", "", {"approach_speed_um_s"})
+    ref = v.section(data, "reference", "", {"approach_speed_um_s", "max_track_rows"})
     approach = v.num(ref, "approach_speed_um_s", "reference", 200.0, lo=0.0, lo_open=True)
+    max_track_rows = v.num(ref, "max_track_rows", "reference", 2_000_000, lo=2, hi=50_000_000, integer=True)
 
     drv = v.section(data, "driver", "", {"name", "options"}, required=True)
     dname = v.string(drv, "name", "driver")
@@ -329,19 +409,26 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     if not isinstance(dopts, dict):
         raise v.err("driver.options", dopts, "a mapping of driver options")
 
-    rec = v.section(data, "recorder", "", {"dir", "chunk_s"})
-    rdir = v.string(rec, "dir", "recorder", default=".")
+    rec = v.section(data, "recorder", "", {"directory", "chunk_s"})
+    rdir = absdir(v.string(rec, "directory", "recorder", default=None, allow_none=True))
     chunk = v.num(rec, "chunk_s", "recorder", 0.25, lo=0.01, hi=60.0)
+    wsec = v.section(data, "weights", "", {"directory"})
+    wdir = absdir(v.string(wsec, "directory", "weights", default=None, allow_none=True))
 
-    sup = v.section(data, "supervisor", "", {"watchdog_timeout_s"})
+    sup = v.section(data, "supervisor", "", {"watchdog_timeout_s", "solver_restart_s"})
     wdt = v.num(sup, "watchdog_timeout_s", "supervisor", 2.0, lo=0.05, hi=600.0)
+    solver_restart = v.num(sup, "solver_restart_s", "supervisor", 1.0, lo=0.0, hi=600.0)
 
     log = v.section(data, "log", "", {"level", "format"})
     level = v.choice(log, "level", "log", ("debug", "info", "warning", "error"), "info")
     fmt = v.choice(log, "format", "log", ("auto", "json", "console"), "auto")
 
-    srv = v.section(data, "server", "", {"max_request_bytes", "socket_mode", "group"})
+    srv = v.section(data, "server", "", {"max_request_bytes", "socket_mode", "group", "max_clients",
+                                         "request_timeout_s", "idle_timeout_s"})
     maxreq = v.num(srv, "max_request_bytes", "server", 65536, lo=256, hi=16 * 2**20, integer=True)
+    max_clients = v.num(srv, "max_clients", "server", 256, lo=1, hi=4096, integer=True)
+    req_timeout = v.num(srv, "request_timeout_s", "server", 10.0, lo=0.1, hi=3600.0)
+    idle_timeout = v.num(srv, "idle_timeout_s", "server", 60.0, lo=0.1, hi=86400.0)
     smode = srv.get("socket_mode", 0o660)
     if isinstance(smode, str):
         try:
@@ -353,29 +440,107 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     group = v.string(srv, "group", "server", default=None, allow_none=True)
 
     return DaemonConfig(
-        source=source, base_dir=base, name=name, runtime_dir=runtime_dir, axes=tuple(axes), rate_hz=rate,
+        source=source, base_dir=base, name=name, runtime_dir=runtime_dir, state_dir=state_dir, axes=tuple(axes),
+        rate_hz=rate,
         pacing=pacing, spin_us=spin_us, cpu=cpu, sched_fifo=sched_fifo, priority=prio, nice=nice,
-        max_consecutive_missed=max_missed, max_driver_errors=max_derr, transition_s=transition_s, mode=mode,
+        max_missed_ms=max_missed_ms, fault_action=fault_action, rate_check=rate_check, max_driver_errors=max_derr,
+        transition_s=transition_s, mode=mode,
         decoupler=dec, model_initial=initial, model_options=model_opts, ident_enabled=ident_enabled,
-        ident_options=ident_opts, feed_period_s=feed, approach_speed_um_s=approach, driver_name=dname,
-        driver_options=dict(dopts), recorder_dir=rdir, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
+        ident_options=ident_opts, ident_startup_s=startup_s, feed_period_s=feed, approach_speed_um_s=approach,
+        driver_name=dname, driver_options=dict(dopts), recorder_dir=rdir, weights_dir=wdir,
+        max_track_rows=max_track_rows, recorder_chunk_s=chunk, watchdog_timeout_s=wdt,
+        solver_restart_s=solver_restart,
         log_level=level, log_format=fmt, max_request_bytes=maxreq, socket_mode=smode, socket_group=group,
-        raw=data,
+        max_clients=max_clients, request_timeout_s=req_timeout, idle_timeout_s=idle_timeout, raw=data,
     )
 
 
 def load_config(path: str | os.PathLike, check_driver: bool = True) -> DaemonConfig:
     """Read, parse and validate a daemon config; with ``check_driver`` also the driver's own options."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError("<file>", str(path), f"a readable config file ({exc.strerror})") from None
+    text = read_config_text(path)
     data, lines = load_yaml_lines(text, str(path))
     cfg = parse_config(data, lines, str(path), str(path.resolve().parent))
     if check_driver:
         check_driver_options(cfg, lines)
+        preflight(cfg, lines)
     return cfg
+
+
+def read_config_text(path: Path) -> str:
+    """A config file's text: a regular file (a FIFO or device is refused without blocking), UTF-8, no NUL."""
+    import stat
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"a readable config file ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError("<file>", str(path), "a regular file (not a FIFO, device or directory)")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError("<file>", str(path), f"a config file of at most {MAX_CONFIG_BYTES} bytes")
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    finally:
+        os.close(fd)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError("<file>", "(binary data)", "a UTF-8 text YAML file", f"{path}:{line}") from None
+    if "\0" in text:
+        line = text[: text.index("\0")].count("\n") + 1
+        raise ConfigError("<file>", "(binary data)", "a text YAML file without NUL bytes", f"{path}:{line}")
+    return text
+
+
+def preflight(cfg: DaemonConfig, lines: dict[str, int] | None = None) -> list[str]:
+    """The checks ``pzctl daemon`` needs before it starts, without starting anything (``pzctl config
+    check`` runs them too): files named by driver options exist, ``ident.options`` are arguments the
+    identifier takes, ``server.group`` exists, the runtime, recorder and weights directories are usable.
+    Raises ConfigError (key path, file:line); returns warnings (world-writable socket mode)."""
+    import grp
+    import inspect
+
+    v = _V(cfg.source, lines or {})
+    for key, val in cfg.driver_options.items():
+        if isinstance(val, str) and val.endswith((".yaml", ".yml", ".csv", ".json")):
+            if not os.path.isfile(cfg.resolve(val)):
+                raise v.err(f"driver.options.{key}", val, "an existing file (relative to the config)")
+    if cfg.ident_enabled and cfg.ident_options:
+        try:
+            from pzctl.ident.online import OnlineIdentifier
+
+            params = inspect.signature(OnlineIdentifier.__init__).parameters
+        except (ImportError, ValueError, TypeError):
+            params = None
+        if params is not None:
+            for k in cfg.ident_options:
+                if k in QP_OPTION_KEYS:
+                    continue
+                if k not in params or k in ("self", "grids", "model"):
+                    known = sorted([p for p in params if p not in ("self", "grids", "model")] + list(QP_OPTION_KEYS))
+                    raise v.err(f"ident.options.{k}", cfg.ident_options[k],
+                                "an OnlineIdentifier argument: " + ", ".join(known))
+    if cfg.socket_group:
+        try:
+            grp.getgrnam(cfg.socket_group)
+        except KeyError:
+            raise v.err("server.group", cfg.socket_group, "an existing group (getent group)") from None
+    from pzctl.daemon.files import check_dir
+
+    for key, p in (("runtime_dir", cfg.runtime_path()), ("recorder.directory", cfg.recorder_path()),
+                   ("weights.directory", cfg.weights_path())):
+        why = check_dir(p, strict=key == "runtime_dir")
+        if why:
+            raise v.err(key, str(p), f"a usable directory ({why})")
+    warnings = []
+    if cfg.socket_mode & 0o002:
+        warnings.append(f"{v.where('server.socket_mode')}: server.socket_mode {cfg.socket_mode:04o} lets every "
+                        "local user drive the stage; use 0660 with server.group")
+    return warnings
 
 
 def find_driver_class(name: str):
