@@ -446,12 +446,17 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
 
     Fundamentals are the lines that are not (within ``tol_hz``) a harmonic of a stronger one. With few
     fundamentals (a periodic trajectory, a triangle) every |m f_a + n f_b|, |m| + |n| ≤ ``order``, is
-    excluded; with many (a multisine) only harmonics up to 5 and second-order products of the 8 strongest,
-    which is where the strong distortion lines of a mildly nonlinear plant lie."""
+    excluded; with many (a multisine) the lines themselves, harmonics up to 5 and second-order products of
+    the 8 strongest, which is where the strong distortion lines of a mildly nonlinear plant lie."""
     from pzctl.analysis.identifiability import _fundamentals
 
     fund = _fundamentals(lines, tol_hz)
     out: set[float] = set()
+    if len(fund) == 1:
+        # one fundamental (every trajectory of the paper, a triangle): the input repeats with period
+        # 1/f0, so does the whole residual — every multiple of f0 is the plant's own answer
+        k = np.arange(1, int(f_max / fund[0]) + 1)
+        return k * fund[0]
     if len(fund) <= 4:
         for a in range(len(fund)):
             for b in range(a, len(fund)):
@@ -463,6 +468,10 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
                         if 0 < v <= f_max:
                             out.add(round(v, 9))
     else:
+        # every input line itself (a linear mismatch leaves a residual line there), harmonics and
+        # second-order products of the strongest
+        for f_, _ in lines:
+            out.add(round(f_, 9))
         strong = fund[:8]
         for a in strong:
             for k in range(1, 6):
@@ -476,7 +485,7 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
 
 
 def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray | None = None,
-                      tol_hz: float = 0.0) -> tuple[float, float]:
+                      tol_hz: float = 0.0) -> tuple[float, float, int]:
     """Frequency of the most prominent narrow line (power over the running median of the spectrum),
     outside ±tol_hz of the ``exclude`` frequencies (the input's own harmonics/products)."""
     n = r.size
@@ -497,7 +506,9 @@ def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray
         ok &= near > tol_hz
     ratio = np.where(ok, spec / bg, 0.0)
     k = int(np.argmax(ratio))
-    return float(f[k]), float(ratio[k])
+    # independent bins searched (the zero padding interpolates, it adds no independent bins)
+    n_ind = int(np.count_nonzero(ok) * n / nfft) + 1
+    return float(f[k]), float(ratio[k]), n_ind
 
 
 def _tone_ls(r: np.ndarray, t: np.ndarray, f: float) -> tuple[float, float, float]:
@@ -513,10 +524,11 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     r = ctx.resid[ctx.split.burn : nf, i]
     T = nf * ctx.ts
     df = 1.0 / T
-    tol = 2.0 * df
     lines = input_lines(ctx.U[: nf], ctx.ts)
-    excl = excluded_tones(lines, 0.5 / ctx.ts, tol)
-    f0, prom = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
+    excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df)
+    # a harmonic grid (one fundamental) is dense: exclude ±1 bin around it, ±2 bins around sparse products
+    tol = (1.0 if excl.size > 1 and np.all(np.abs(np.diff(excl) - (excl[1] - excl[0])) < 1e-9) else 2.0) * df
+    f0, prom, n_bins = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)
     f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
                         log=False, iters=20)
     amp_, ph, _ = _tone_ls(r, t, f_best)
@@ -526,6 +538,7 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     e = m.effects["periodic_disturbance"]
     ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300)),
           "input_lines_hz": [round(x, 4) for x, _ in lines[:8]], "excluded_tones": int(excl.size),
+          "searched_bins": n_bins,
           "excluded_tol_hz": tol}
     return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
                      list(ctx.sts), ev)
