@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pzctl.daemon import loop as L
+from pzctl.daemon import protocol as P
 from pzctl.daemon.files import FileAccessError, FileArea
 from pzctl.errors import PzctlError
 
@@ -140,8 +140,8 @@ class Handlers:
 
     def cmd_mode(self, req, session):
         m = req.get("mode")
-        if m not in L.MODE_CODES:
-            raise Bad(f"mode: 'mode' must be one of {', '.join(L.MODE_CODES)}, not {m!r}")
+        if m not in P.MODE_CODES:
+            raise Bad(f"mode: 'mode' must be one of {', '.join(P.MODE_CODES)}, not {m!r}")
         return self.sup.loop_call({"kind": "mode", "mode": m})
 
     def cmd_reset(self, req, session):

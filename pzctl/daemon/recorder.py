@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
+from pzctl.daemon.protocol import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
 from pzctl.recording import read_recording as read_recording  # the one reader (re-exported for old callers)
 
 

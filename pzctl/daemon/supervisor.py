@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from pzctl.daemon import loop as L
+from pzctl.daemon import protocol as P
 from pzctl.daemon.config import DaemonConfig
 from pzctl.daemon.locks import InstanceLock, stage_lock
 from pzctl.daemon.logs import Throttle, get_logger
@@ -62,8 +63,8 @@ class LatencyStats:
             self.rows = 0
 
     def add(self, rows: np.ndarray) -> None:
-        late = rows[:, L.ROW_LATE]
-        comp = rows[:, L.ROW_COMPUTE]
+        late = rows[:, P.ROW_LATE]
+        comp = rows[:, P.ROW_COMPUTE]
         with self.lock:
             for h, v in ((self.h_late, late), (self.h_comp, comp)):
                 idx = np.clip((v / self.BIN).astype(np.int64), 0, self.NBINS - 1)
@@ -71,7 +72,7 @@ class LatencyStats:
             self.max_late = max(self.max_late, float(late.max()))
             self.max_comp = max(self.max_comp, float(comp.max()))
             self.rows += rows.shape[0]
-            self.win.append(rows[:, [L.ROW_LATE, L.ROW_COMPUTE]].copy())
+            self.win.append(rows[:, [P.ROW_LATE, P.ROW_COMPUTE]].copy())
             self.win_rows += rows.shape[0]
             while self.win and self.win_rows - self.win[0].shape[0] >= self.window_rows:
                 self.win_rows -= self.win.popleft().shape[0]
@@ -169,8 +170,8 @@ class Supervisor:
                     os.sched_setaffinity(0, others)
         n = self.n
         cap = int(max(16384, cfg.rate_hz * 4))
-        self.ring = SampleRing(cap, L.row_width(n), create=True)
-        self.status_buf = SeqBuffer(L.status_size(n), create=True)
+        self.ring = SampleRing(cap, P.row_width(n), create=True)
+        self.status_buf = SeqBuffer(P.status_size(n), create=True)
         self.beats = Counters(4, create=True)
         self.weights = SeqBuffer(self.plumb.buffer_size, create=True)
         self.blocks = [self.ring, self.status_buf, self.beats, self.weights]
@@ -215,7 +216,7 @@ class Supervisor:
         # published snapshot past "starting", which the loop's housekeeping writes within a few ticks
         def first_status_running() -> bool:
             st = self.status_buf.read_latest()
-            return st is not None and int(st[L.S["state"]]) != L.ST_STARTING
+            return st is not None and int(st[P.S["state"]]) != P.State.STARTING
 
         while not first_status_running():
             if not self.loop_proc.is_alive():
@@ -347,8 +348,7 @@ class Supervisor:
     def _drain(self) -> None:
         cfg = self.cfg
         n = self.n
-        ucols = slice(L.ROW_FIXED + n, L.ROW_FIXED + 2 * n)
-        ycols = slice(L.ROW_FIXED + 2 * n, L.ROW_FIXED + 3 * n)
+        _, ucols, _ = P.row_slices(n)
         ts = 1.0 / cfg.rate_hz
         period = cfg.feed_period_s
         u_prev = None
@@ -371,15 +371,12 @@ class Supervisor:
                 # gets those pairs; a chain broken by a chunk that was not fed starts with NaN (skipped).
                 fed = False
                 if self.adapting and self.solver_alive():
-                    ok = (rows[:, L.ROW_STATE] == L.ST_RUNNING) & np.isfinite(rows[:, ycols]).all(axis=1)
-                    if ok.all():
-                        U = np.empty((rows.shape[0], n))
-                        U[0] = u_prev if u_prev is not None else np.nan
-                        U[1:] = rows[:-1, ucols]
-                        t_start = float(self.status_buf.read_latest()[L.S["t_start"]])
+                    pairs = P.ident_pairs(rows, n, u_prev)  # (the one home of the row → (U, Y) pairing)
+                    if pairs is not None:
+                        U, Y = pairs
+                        t_start = float(self.status_buf.read_latest()[P.S["t_start"]])
                         try:
-                            self.solver_in.put_nowait(("data", U, np.ascontiguousarray(rows[:, ycols]),
-                                                       t_start + float(rows[0, L.ROW_T]), ts))
+                            self.solver_in.put_nowait(("data", U, Y, t_start + float(rows[0, P.ROW_T]), ts))
                             self.solver["fed_samples"] += rows.shape[0]
                             fed = True
                         except queue.Full:
@@ -454,9 +451,9 @@ class Supervisor:
                 st = self.status_buf.read_latest()
                 if st is not None:
                     if prev is not None and st[0] > prev[0]:
-                        self.rate_est = (st[L.S["ticks"]] - prev[L.S["ticks"]]) / (st[0] - prev[0])
+                        self.rate_est = (st[P.S["ticks"]] - prev[P.S["ticks"]]) / (st[0] - prev[0])
                     prev = st
-                    missed = int(st[L.S["missed"]])
+                    missed = int(st[P.S["missed"]])
                     if missed > last_missed:
                         self.log.warning("overruns", missed_ticks=missed - last_missed, total=missed)
                         last_missed = missed
@@ -468,11 +465,11 @@ class Supervisor:
             time.sleep(0.05)
 
     def status_line(self, st) -> str:
-        state = L.STATE_NAMES.get(int(st[L.S["state"]]), "?")
+        state = P.STATE_NAMES.get(int(st[P.S["state"]]), "?")
         if self.fault_text:
             return f"FAULT: {self.fault_text}"
-        return (f"{state} {L.MODE_NAMES.get(int(st[L.S['mode']]), '?')} at {self.rate_est:.0f} Hz, "
-                f"missed {int(st[L.S['missed']])}, weights v{int(st[L.S['weights_version']])}")
+        return (f"{state} {P.MODE_NAMES.get(int(st[P.S['mode']]), '?')} at {self.rate_est:.0f} Hz, "
+                f"missed {int(st[P.S['missed']])}, weights v{int(st[P.S['weights_version']])}")
 
     # ---- loop commands -------------------------------------------------------------------------------------
     def loop_call(self, msg: dict, timeout: float = 10.0) -> dict:
@@ -555,18 +552,16 @@ class Supervisor:
         if st is None:
             out["state"] = "starting"
             return out
-        g = {k: st[i] for k, i in L.S.items()}
-        n = self.n
-        b = len(L.STATUS_SCALARS)
-        ax = cfg.axis_names
-        vec = {name: dict(zip(ax, st[b + j * n : b + (j + 1) * n].tolist(), strict=True))
-               for j, name in enumerate(("position_um", "reference_um", "volts", "error_um"))}
+        d = P.decode_status(st, cfg.axis_names)  # the one status table (pzctl.daemon.protocol)
+        g = {k: st[i] for k, i in P.S.items()}
+        vec = {name: d[v] for name, v in (("position_um", "y"), ("reference_um", "r"), ("volts", "u"),
+                                          ("error_um", "e"))}
         from pzctl.daemon import reference as refs
 
         out.update({
-            "state": L.STATE_NAMES.get(int(g["state"]), "?"),
+            "state": d["state"],
             "fault": self.fault_text if int(g["fault"]) else None,
-            "mode": L.MODE_NAMES.get(int(g["mode"]), "?"),
+            "mode": d["mode"],
             "reference": refs.KIND_NAMES.get(int(g["ref_kind"]), "?"),
             "rate_hz": cfg.rate_hz,
             "rate_achieved_hz": self.rate_est,
@@ -606,8 +601,8 @@ class Supervisor:
             st = self.status_buf.read_latest()
             ramp = 0.0
             if st is not None:
-                b = len(L.STATUS_SCALARS) + 2 * self.n
-                ramp = max(abs(float(st[b + i]) - a.safe_v) / a.slew_v_per_s for i, a in enumerate(cfg.axes))
+                u = P.status_vector(st, "u", self.n)
+                ramp = max(abs(float(u[i]) - a.safe_v) / a.slew_v_per_s for i, a in enumerate(cfg.axes))
             self.log.info("stopping: ramping outputs to the safe value", ramp_s=round(ramp, 3))
             rep = self.loop_call({"kind": "stop"}, timeout=5.0)
             if rep.get("ok"):
