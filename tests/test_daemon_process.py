@@ -544,3 +544,88 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
         U = np.column_stack([data[f"u_{a}"] for a in "xyz"])
         assert np.isfinite(U).all() and (U >= -2.0 - 1e-9).all() and (U <= 12.0 + 1e-9).all()
         assert np.abs(np.diff(U, axis=0)).max() <= 2000.0 / 1000 * (1 + 1e-9)
+
+
+# ---- the control server in process (real sockets): its event loop cannot die ----------------------------
+def _serve(tmp_path, handler=None, **kw):
+    from pzctl.daemon.server import ControlServer
+
+    def echo(req, session):
+        if req["kind"] == "boom":
+            raise RuntimeError("handler bug")
+        return {"ok": True, "kind_seen": req["kind"]}
+
+    srv = ControlServer(str(tmp_path / "s.sock"), handler or echo, is_fast=lambda k: k != "slow", **kw)
+    srv.start()
+    return srv
+
+
+def _ask(path, line=b'{"kind": "ping"}\n', timeout=10.0):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    try:
+        s.connect(path)
+        s.sendall(line)
+        return json.loads(s.makefile("rb").readline())
+    finally:
+        s.close()
+
+
+def test_server_survives_handler_bugs_and_errors_in_its_own_loop_and_reports_health(tmp_path):
+    srv = _serve(tmp_path)
+    try:
+        assert srv.healthy()
+        rep = _ask(srv.path, b'{"kind": "boom"}\n')
+        assert rep["ok"] is False and "internal error" in rep["error"] and "handler bug" not in rep["error"]
+        orig = srv._sweep
+        calls = {"n": 0}
+
+        def broken(now):
+            calls["n"] += 1
+            if calls["n"] <= 3:
+                raise OSError("injected")
+            orig(now)
+
+        srv._sweep = broken
+        wait_for(lambda: srv.loop_errors >= 3, timeout=10)
+        assert _ask(srv.path)["ok"] and srv.healthy()
+    finally:
+        srv.close()
+    assert not srv.healthy()  # closed: the supervisor stops feeding the systemd watchdog
+
+
+def test_server_out_of_file_descriptors_refuses_and_recovers_instead_of_dying(tmp_path):
+    import resource
+
+    srv = _serve(tmp_path)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    clients = ("import json, socket, sys\n"
+               "out = []\n"
+               "socks = []\n"
+               "for i in range(40):\n"
+               "    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM); s.settimeout(30)\n"
+               "    s.connect(sys.argv[1]); s.sendall(b'{\"kind\": \"ping\"}\\n'); socks.append(s)\n"
+               "for s in socks:\n"
+               "    line = s.makefile('rb').readline()\n"
+               "    out.append(json.loads(line) if line else None)\n"
+               "print(json.dumps(out))\n")
+    try:
+        n_open = len(os.listdir("/proc/self/fd"))
+        resource.setrlimit(resource.RLIMIT_NOFILE, (n_open + 8, hard))  # room for ~6 connections
+        p = subprocess.run([sys.executable, "-c", clients, srv.path], capture_output=True, text=True,
+                           timeout=120,  # (the clients get the normal limit back)
+                           preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard)))
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    try:
+        assert p.returncode == 0, p.stderr
+        reps = json.loads(p.stdout)
+        assert all(r is not None for r in reps)  # every client got a line: a reply or a refusal
+        served = [r for r in reps if r["ok"]]
+        refused = [r for r in reps if not r["ok"]]
+        assert served and refused and all("file descriptors" in r["error"] or "busy" in r["error"]
+                                          for r in refused)
+        assert srv.thread.is_alive() and srv.healthy()
+        assert _ask(srv.path)["ok"]  # with descriptors back, it serves again
+    finally:
+        srv.close()
