@@ -30,6 +30,23 @@ def _default_config() -> Path:
     return here
 
 
+def _relocate(raw: dict, base: Path) -> None:
+    """The config is rewritten into a work dir: keep the base config's relative files (driver options,
+    decoupler, initial model) pointing where they were."""
+    def fix(v):
+        if isinstance(v, str) and v.endswith((".yaml", ".yml", ".csv", ".json")) and not os.path.isabs(v):
+            cand = (base.parent / v).resolve()
+            return str(cand) if cand.exists() else v
+        return v
+
+    opts = (raw.get("driver") or {}).get("options") or {}
+    for k, v in list(opts.items()):
+        opts[k] = fix(v)
+    for sec, key in (("control", "decoupler"), ("model", "initial")):
+        if isinstance(raw.get(sec), dict) and key in raw[sec]:
+            raw[sec][key] = fix(raw[sec][key])
+
+
 def _rss_kb(pid) -> int | None:
     try:
         with open(f"/proc/{pid}/status") as fh:
@@ -66,13 +83,7 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
     raw.setdefault("log", {})["format"] = "json"
     if args.driver:
         raw["driver"] = {"name": args.driver, "options": json.loads(args.driver_options or "{}")}
-    else:
-        opts = raw.get("driver", {}).get("options") or {}
-        for k, v in list(opts.items()):  # keep relative files relative to the base config
-            if isinstance(v, str) and v.endswith((".yaml", ".yml")) and not os.path.isabs(v):
-                cand = (base.parent / v).resolve()
-                if cand.exists():
-                    opts[k] = str(cand)
+    _relocate(raw, base)
     cfg_path = workdir / f"{name}.yaml"
     cfg_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     log_path = workdir / f"{name}.log"
@@ -330,12 +341,7 @@ def run_stress(args, workdir: Path) -> dict:
     if args.rate:
         raw.setdefault("loop", {})["rate_hz"] = args.rate
     raw.setdefault("log", {})["format"] = "json"
-    opts = raw.get("driver", {}).get("options") or {}
-    for k, v in list(opts.items()):
-        if isinstance(v, str) and v.endswith((".yaml", ".yml")) and not os.path.isabs(v):
-            cand = (base.parent / v).resolve()
-            if cand.exists():
-                opts[k] = str(cand)
+    _relocate(raw, base)
     cfg_path = workdir / f"{name}.yaml"
     cfg_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     log_path = workdir / f"{name}.log"
