@@ -62,7 +62,8 @@ class FRF:
         b = self.band(f_lo, f_hi)
         if b.freqs.size == 0:
             raise ValueError(f"no FRF lines in [{f_lo}, {f_hi}] Hz")
-        return b.H.real.mean(axis=0)
+        g: np.ndarray = b.H.real.mean(axis=0)
+        return g
 
 
 # ---- excitation ---------------------------------------------------------------------------------------
@@ -97,8 +98,8 @@ def multisine(n_period: int, fs: float, bins: np.ndarray, *, rms: float = 1.0, p
         raise ValueError(f"phases must be 'schroeder' or 'random', got {phases!r}")
     spec = np.zeros(n_period // 2 + 1, dtype=complex)
     spec[bins] = a * np.exp(1j * ph)
-    x = np.fft.irfft(spec, n_period)
-    return x * (rms / np.sqrt(np.mean(x * x)))
+    x: np.ndarray = np.fft.irfft(spec, n_period)
+    return x * (rms / float(np.sqrt(np.mean(x * x))))
 
 
 def log_sweep(n: int, fs: float, f0: float, f1: float, amplitude: float = 1.0) -> np.ndarray:
@@ -106,7 +107,8 @@ def log_sweep(n: int, fs: float, f0: float, f1: float, amplitude: float = 1.0) -
     t = np.arange(n) / fs
     T = n / fs
     L = T / np.log(f1 / f0)
-    return amplitude * np.sin(2 * np.pi * f0 * L * np.expm1(t / L))
+    out: np.ndarray = amplitude * np.sin(2 * np.pi * f0 * L * np.expm1(t / L))
+    return out
 
 
 # ---- estimators ---------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.signal import cont2discrete, tf2ss
@@ -14,11 +15,11 @@ from scipy.signal import cont2discrete, tf2ss
 from pzctl.control.fit import TF
 
 
-def _m(a, shape=None) -> np.ndarray:
-    a = np.array(a, dtype=float, ndmin=2)
+def _m(a: Any, shape: tuple[int, int] | None = None) -> np.ndarray:
+    m: np.ndarray = np.array(a, dtype=float, ndmin=2)
     if shape is not None:
-        a = a.reshape(shape)
-    return a
+        m = m.reshape(shape)
+    return m
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,19 +42,19 @@ class SS:
     # ---- shape ----
     @property
     def n(self) -> int:
-        return self.A.shape[0]
+        return int(self.A.shape[0])
 
     @property
     def n_in(self) -> int:
-        return self.D.shape[1]
+        return int(self.D.shape[1])
 
     @property
     def n_out(self) -> int:
-        return self.D.shape[0]
+        return int(self.D.shape[0])
 
     # ---- constructors ----
     @classmethod
-    def static(cls, D, ts: float | None = None) -> SS:
+    def static(cls, D: Any, ts: float | None = None) -> SS:
         D = _m(D)
         return cls(np.zeros((0, 0)), np.zeros((0, D.shape[1])), np.zeros((D.shape[0], 0)), D, ts)
 
@@ -108,7 +109,8 @@ class SS:
 
     # ---- algebra ----
     def _same(self, other: SS) -> None:
-        if (self.ts is None) != (other.ts is None) or (self.ts is not None and abs(self.ts - other.ts) > 1e-15):
+        if (self.ts is None) != (other.ts is None) or (self.ts is not None and other.ts is not None
+                                                        and abs(self.ts - other.ts) > 1e-15):
             raise ValueError(f"sample times differ: {self.ts} vs {other.ts}")
 
     def then(self, other: SS) -> SS:
@@ -178,9 +180,10 @@ class SS:
         if self.n == 0:
             return self.D.copy()
         one = np.eye(self.n) if self.ts is not None else 0.0
-        return self.C @ np.linalg.solve(one - self.A, self.B) + self.D
+        g: np.ndarray = self.C @ np.linalg.solve(one - self.A, self.B) + self.D
+        return g
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "D": self.D.tolist(),
                 "ts": self.ts}
 
