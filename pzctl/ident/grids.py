@@ -18,10 +18,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pzctl.errors import ConfigError
+
+if TYPE_CHECKING:  # the annotation only; from_params imports pzctl.mpi lazily, as before
+    from pzctl.mpi.params import AxisParams
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +145,7 @@ class Grids:
         )
 
     @classmethod
-    def from_data(cls, u: np.ndarray, y: np.ndarray, ts: float, **kw) -> Grids:
+    def from_data(cls, u: np.ndarray, y: np.ndarray, ts: float, **kw: Any) -> Grids:
         """:meth:`rule` over the range the data reached (margin 1.001), the duration from the sample count."""
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
@@ -151,14 +155,14 @@ class Grids:
 
     @classmethod
     def from_stroke(cls, v_min: float, v_max: float, u_center: float, gain_um_per_v: float, ts: float,
-                    **kw) -> Grids:
+                    **kw: Any) -> Grids:
         """:meth:`rule` over an amplifier input range and its linear stroke, centred on u_center, y0 = 0
         (the daemon and the experiments: fixed grids so databases can be summed)."""
         return cls.rule(v_min, v_max, gain_um_per_v * (v_min - u_center), gain_um_per_v * (v_max - u_center),
                         ts, x0=u_center, y0=0.0, **kw)
 
     @classmethod
-    def from_params(cls, p) -> Grids:
+    def from_params(cls, p: AxisParams) -> Grids:
         """The grid a parameter set was identified on (``pzctl.mpi.AxisParams``): plays and creep as they
         are, S⁻¹ thresholds by the involution (the grid fixes those, the forward ones follow the weights).
         The daemon continues identification on a fitted model's grid this way (databases and swaps need

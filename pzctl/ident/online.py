@@ -153,6 +153,7 @@ class OnlineIdentifier:
             self.counters["solves"] += 1
             per_axis[a] = res
             if res.ok:
+                assert res.params is not None  # ok means solved
                 ax.prior = res.w
                 model = model.replace_axis(a, res.params, version=model.version)
                 accepted += 1

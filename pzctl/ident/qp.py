@@ -206,6 +206,7 @@ class IdentQP:
             self._solver.update(P=np.asfortranarray(P), c=c, G=np.asfortranarray(self._G * d),
                                 x_l=self._x_l / d, x_u=self._x_u / d)
             self._d = d
+        assert self._solver is not None  # _setup made it
         status = self._solver.solve()
         self.runs += 1
         res = self._solver.result
