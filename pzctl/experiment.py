@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from pzctl import resources
 from pzctl.control.decoupler import Decoupler
 from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident, open_loop
 from pzctl.metrics import nrmse_paper
@@ -115,7 +116,7 @@ def run_trajectory(stage, name: str, decoupler: Decoupler, s: ExperimentSettings
 def load_or_identify_decoupler(stage, decoupler: str | Path | Decoupler | None, log=None) -> tuple[Decoupler, str]:
     if isinstance(decoupler, Decoupler):
         return decoupler, "given"
-    path = Path(decoupler) if decoupler is not None else None
+    path = resources.find(decoupler) if decoupler is not None else None
     if path is not None and not path.exists() and not path.is_absolute():
         alt = Path(__file__).resolve().parent.parent / path
         path = alt if alt.exists() else path

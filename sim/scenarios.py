@@ -18,12 +18,12 @@ analysis faces a real structural mismatch.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pzctl.sim.excitation import rich_excitation
 
+from pzctl import resources
 from pzctl.data import Record
 
 #: the stage description used when config/xyz200m-sim.yaml is absent: defaults of the stage's schema,
@@ -34,7 +34,7 @@ DEFAULT_STAGE: dict[str, Any] = {
     "coupling": {"gains": {"xy": -0.025, "yx": -0.02}, "zero_hz": 40.0, "pole_hz": 160.0},
 }
 
-STAGE_YAML = Path(__file__).resolve().parents[1] / "config" / "xyz200m-sim.yaml"
+STAGE_YAML = resources.config_dir() / resources.STAGE
 
 
 def stage_config(axes: tuple[str, ...] = ("x", "y"), effects: dict[str, Any] | None = None):

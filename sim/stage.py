@@ -452,11 +452,9 @@ class Stage:
 def load_stage(path: str | Path = "config/xyz200m-sim.yaml", seed: int = 0, ts: float | None = None,
                overrides: Mapping[str, Any] | None = None) -> Stage:
     """Build a :class:`Stage` from a YAML stage description, with optional nested ``overrides``."""
-    path = Path(path)
-    if not path.exists() and not path.is_absolute():
-        alt = Path(__file__).resolve().parent.parent / path
-        if alt.exists():
-            path = alt
+    from pzctl.resources import find
+
+    path = find(path)  # a user's file as given, else the shipped description of that name
     return Stage(load_config(path, overrides), seed=seed, ts=ts)
 
 

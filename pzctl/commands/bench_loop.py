@@ -21,6 +21,8 @@ from pathlib import Path
 
 import yaml
 
+from pzctl import resources
+
 
 def register(bsub) -> None:
     p = bsub.add_parser("loop", help="loop timing with solver, recorder and status polling running",
@@ -46,7 +48,7 @@ def register(bsub) -> None:
 
 
 def _default_config() -> Path:
-    here = Path(__file__).resolve().parents[2] / "config" / "pzctl-sim.yaml"
+    here = resources.shipped(resources.SIM_CONFIG)
     return here
 
 

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pzctl import resources
 from pzctl.errors import PzctlError
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "pzctl-sim.yaml"
+DEFAULT_CONFIG = resources.shipped(resources.SIM_CONFIG)
 
 
 def register(sub) -> None:
