@@ -5,11 +5,14 @@ from __future__ import annotations
 
 def register(sub) -> None:
     p = sub.add_parser("config", help="daemon configuration tools")
-    csub = p.add_subparsers(dest="config_command", metavar="check")
+    csub = p.add_subparsers(dest="config_command", metavar="check|init")
     csub.required = True
     q = csub.add_parser("check", help="validate a daemon config (exit 2 naming key, value, file:line)")
     q.add_argument("file")
     q.set_defaults(func=cmd_check)
+    from pzctl.commands import config_init
+
+    config_init.register(csub)
 
 
 def cmd_check(args) -> int:
