@@ -35,8 +35,16 @@ from pzctl.recording import read_recording as read_recording  # the one reader (
 
 
 class Recorder:
+    def __new__(cls, path: str, *args, **kwargs):
+        # a file name ending .h5 selects the HDF5 writer (pzctl.h5rec: same interface, layout there)
+        if cls is Recorder and str(path).endswith((".h5", ".hdf5")):
+            from pzctl.h5rec import H5Recorder
+
+            return super().__new__(H5Recorder)
+        return super().__new__(cls)
+
     def __init__(self, path: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
-                 config_source: str = ""):
+                 config_source: str = "", meta: dict | None = None):
         self.path = str(path)
         self.axes = axes
         n = len(axes)
@@ -59,6 +67,8 @@ class Recorder:
             f"# started: {now}  rate_hz: {rate_hz:g}  axes: {','.join(axes)}  config: {config_source}",
             "# t s since start (nominal tick time); r um reference; u V commanded; y um measured",
         ]
+        if meta:  # stage identity, model version (the HDF5 writer keeps them as attributes)
+            head.append("# " + "  ".join(f"{k}: {v}" for k, v in meta.items()))
         if self.binary:
             head.append("# columns: " + ",".join(self.columns))
             head.append("# end")

@@ -579,11 +579,17 @@ class Supervisor:
                 return {"ok": False, "error": f"already recording to {self.recorder.path}"}
             try:
                 self.recorder = Recorder(path, self.cfg.axis_names, self.cfg.rate_hz, self.cfg.recorder_chunk_s,
-                                         self.cfg.source)
+                                         self.cfg.source, meta=self._recording_meta())
             except OSError as exc:
                 return {"ok": False, "error": f"cannot record to {path}: {exc.strerror}"}
         self.log.info("recording", file=path)
         return {"ok": True, "path": path}
+
+    def _recording_meta(self) -> dict:
+        """What a recording keeps about its source: the stage's identity and the model version at start."""
+        cur = self.weights.read_latest()
+        return {"stage_identity": str(self.loop_info.get("identity") or ""), "driver": self.cfg.driver_name,
+                "model_version": int(cur[0]) if cur is not None else 0, "model_initial": str(self.cfg.model_initial)}
 
     def cmd_record_stop(self, req):
         with self.rec_lock:
