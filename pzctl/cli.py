@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.control",
     "pzctl.commands.config",
     "pzctl.commands.identify",
+    "pzctl.commands.convert",
 )
 
 

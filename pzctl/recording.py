@@ -1,5 +1,6 @@
 """The one reader of recorded files: CSV tables (the shared format of :mod:`pzctl.data`) and the daemon
-recorder's ``.csv`` and ``.f64`` files, as named columns of float64.
+recorder's ``.csv``, ``.f64`` and ``.h5`` (HDF5, written by :mod:`pzctl.h5rec`) files, as named columns
+of float64.
 
 Everything that reads a recording goes through here, so the rules are the same everywhere:
 
@@ -9,6 +10,7 @@ Everything that reads a recording goes through here, so the rules are the same e
 - a daemon killed mid-write (SIGKILL) leaves a file readable up to its last complete row: the recorder
   ends every row with a newline, so in a file it wrote (first line ``# pzctl recording``) an unterminated
   last line is a cut row and is dropped (``Table.truncated``); in a ``.f64`` file a partial last row is;
+  an ``.h5`` file a killed daemon left open (SWMR) is read in SWMR mode, up to its last flushed chunk;
 - a path that is not a regular file (a directory, a FIFO that would block the reader) is refused.
 
 Semantics (which columns an identification needs, NaN policy, resampling) are :mod:`pzctl.data`'s.
@@ -20,8 +22,9 @@ import csv
 import io
 import os
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +32,9 @@ from pzctl.errors import DataError
 
 #: first line of every file the daemon's recorder writes
 RECORDING_MAGIC = "# pzctl recording"
+#: HDF5 recordings (written by pzctl.h5rec; layout in docs/recordings.md): format attribute, table dataset
+H5_FORMAT = "pzctl recording v1"
+H5_DATASET = "samples"
 
 
 @dataclass(frozen=True)
@@ -41,17 +47,25 @@ class Table:
     source: str
     header_line: int  # file line of the header (f64: the '# columns:' line)
     truncated: bool = False  # a cut last row was dropped
+    meta: dict[str, Any] = field(default_factory=dict)  # HDF5 root attributes (config, stage identity, …)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {c: self.data[:, i] for i, c in enumerate(self.columns)}
 
 
-def _read_bytes(path: str | Path) -> bytes:
-    p = str(path)
+def _read_check(p: str) -> None:
     try:
         st = os.stat(p)
-        if not stat.S_ISREG(st.st_mode):
-            raise DataError("not a regular file (a recording is read from a file, not a pipe or directory)", p)
+    except OSError as exc:
+        raise DataError(f"cannot read: {exc.strerror}", p) from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise DataError("not a regular file (a recording is read from a file, not a pipe or directory)", p)
+
+
+def _read_bytes(path: str | Path) -> bytes:
+    p = str(path)
+    _read_check(p)
+    try:
         with open(p, "rb") as fh:
             return fh.read()
     except OSError as exc:
@@ -145,11 +159,62 @@ def read_f64(path: str | Path) -> Table:
     return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w)
 
 
+def _h5_open(path: str):
+    """Open an HDF5 recording read-only; a file left open by a killed writer opens in SWMR mode."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        if "already open for write" in str(exc) or "consistency flags" in str(exc):
+            try:
+                return h5py.File(path, "r", swmr=True)
+            except OSError as exc2:
+                raise DataError(f"not a readable HDF5 file: {exc2}", path) from None
+        raise DataError(f"not a readable HDF5 file: {str(exc).split('(')[0].strip()}", path) from None
+
+
+def read_h5(path: str) -> tuple[tuple[str, ...], np.ndarray, dict[str, Any]]:
+    """(columns, data (N, n_columns) float64, root attributes) of an HDF5 recording.
+
+    Also reads a file of one 1-D dataset per column (what other tools write: ``/t``, ``/y_x`` …)."""
+    with _h5_open(path) as f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                 for k, v in f.attrs.items()}
+        if H5_DATASET in f:
+            ds = f[H5_DATASET]
+            cols_attr = ds.attrs.get("columns", attrs.get("columns"))
+            if cols_attr is None:
+                raise DataError(f"dataset /{H5_DATASET} has no 'columns' attribute", path)
+            cols = tuple(c.strip() for c in (cols_attr.decode() if isinstance(cols_attr, bytes)
+                                             else str(cols_attr)).split(","))
+            if ds.ndim != 2 or ds.shape[1] != len(cols):
+                raise DataError(f"dataset /{H5_DATASET} has shape {ds.shape}, expected (N, {len(cols)})", path)
+            return cols, np.asarray(ds[...], dtype=float), attrs
+        names = [k for k, v in f.items() if getattr(v, "ndim", None) == 1]
+        if not names:
+            raise DataError(f"no /{H5_DATASET} dataset and no 1-D column datasets", path)
+        n = min(f[k].shape[0] for k in names)  # columns written one by one: a kill may leave them uneven
+        cols = tuple(["t", *sorted(k for k in names if k != "t")] if "t" in names else sorted(names))
+        data = np.column_stack([np.asarray(f[c][:n], dtype=float) for c in cols]) if n else np.empty((0, len(cols)))
+        return cols, data, attrs
+
+
+def read_hdf5(path: str | Path) -> Table:
+    """An HDF5 recording (``.h5``/``.hdf5``); a file left open by a killed daemon reads up to its last chunk."""
+    p = str(path)
+    _read_check(p)
+    cols, data, attrs = read_h5(p)
+    return Table(cols, data, np.arange(data.shape[0], dtype=np.int64) + 1, p, 0, False, attrs)
+
+
 def read_table(path: str | Path) -> Table:
-    """Read a ``.f64`` or CSV file (by suffix) into a :class:`Table`."""
+    """Read a ``.f64``, ``.h5`` or CSV file (by suffix) into a :class:`Table`."""
     p = str(path)
     if p.endswith(".f64"):
         return read_f64(p)
+    if p.endswith((".h5", ".hdf5")):
+        return read_hdf5(p)
     raw = _read_bytes(p)
     try:
         text = raw.decode()
@@ -159,5 +224,5 @@ def read_table(path: str | Path) -> Table:
 
 
 def read_recording(path: str | Path) -> dict[str, np.ndarray]:
-    """A recording (``.csv`` or ``.f64``) as {column name: array}; a row cut by a kill is dropped."""
+    """A recording (``.csv``, ``.f64`` or ``.h5``) as {column name: array}; a row cut by a kill is dropped."""
     return read_table(path).as_dict()
