@@ -14,6 +14,7 @@ Treatment of bad data is explicit, never silent:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,7 @@ class Record:
     dropped_rows: int = 0
     resampled: bool = False
     extra: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()  # what reading left out and why ("axis z skipped: input u_z is constant")
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -77,10 +79,12 @@ def read_csv(
     nan_policy: str = "error",
     resample: bool = False,
     dt_tolerance: float = 0.01,
+    axes: Sequence[str] | None = None,
+    skip_still: bool = False,
 ) -> Record:
-    """A recording file (CSV, or the recorder's ``.f64``) as a :class:`Record`."""
+    """A recording file (CSV, or the recorder's ``.f64`` / ``.h5``) as a :class:`Record`."""
     return record_from_table(read_table(path), min_samples=min_samples, nan_policy=nan_policy,
-                             resample=resample, dt_tolerance=dt_tolerance)
+                             resample=resample, dt_tolerance=dt_tolerance, axes=axes, skip_still=skip_still)
 
 
 def parse_csv(
@@ -91,9 +95,11 @@ def parse_csv(
     nan_policy: str = "error",
     resample: bool = False,
     dt_tolerance: float = 0.01,
+    axes: Sequence[str] | None = None,
+    skip_still: bool = False,
 ) -> Record:
     return record_from_table(parse_table(text, source=source), min_samples=min_samples, nan_policy=nan_policy,
-                             resample=resample, dt_tolerance=dt_tolerance)
+                             resample=resample, dt_tolerance=dt_tolerance, axes=axes, skip_still=skip_still)
 
 
 def record_from_table(
@@ -103,22 +109,36 @@ def record_from_table(
     nan_policy: str = "error",
     resample: bool = False,
     dt_tolerance: float = 0.01,
+    axes: Sequence[str] | None = None,
+    skip_still: bool = False,
 ) -> Record:
-    """Give a read :class:`~pzctl.recording.Table` the meaning of the shared format (see the module)."""
+    """Give a read :class:`~pzctl.recording.Table` the meaning of the shared format (see the module).
+
+    ``axes``: use only these (an axis not in the file is an error; columns of the others are ignored,
+    NaNs there included). ``skip_still``: an axis whose input never moved is left out with a note in
+    ``Record.notes`` instead of being an error (unless named in ``axes``, or no axis is left)."""
     source = table.source
     start = table.header_line - 1
     header = list(table.columns)
     if "t" not in header:
         raise DataError(f"header (line {start + 1}) has no 't' column: {header}", source)
-    axes = [a for a in AXIS_NAMES if f"u_{a}" in header or f"y_{a}" in header]
-    if not axes:
+    present = [a for a in AXIS_NAMES if f"u_{a}" in header or f"y_{a}" in header]
+    if not present:
         raise DataError(f"header (line {start + 1}) has no u_<axis>/y_<axis> columns (axes x, y, z)", source)
+    chosen = tuple(axes) if axes is not None else None
+    if chosen is not None:
+        if not chosen:
+            raise DataError("no axes selected", source)
+        for a in chosen:
+            if a not in present:
+                raise DataError(f"axis {a}: not in the recording (axes here: {','.join(present)})", source)
+    axes = [a for a in present if chosen is None or a in chosen]
     for a in axes:
         for kind in ("u", "y"):
             if f"{kind}_{a}" not in header:
                 raise DataError(f"axis {a}: column {kind}_{a} missing from header (line {start + 1})", source)
     known = {"t"} | {f"{k}_{a}" for a in axes for k in ("u", "y", "r")}
-    extra = tuple(h for h in header if h not in known)
+    extra = tuple(h for h in header if h not in known and not (h[:2] in ("u_", "y_", "r_") and h[2:] in present))
     data, lines = table.data, table.lines
     cols = [header.index("t")] + [header.index(k) for k in sorted(known & set(header)) if k != "t"]
     bad = ~np.isfinite(data[:, cols]).all(axis=1)
@@ -144,7 +164,19 @@ def record_from_table(
     med = float(np.median(dt))
     resampled = False
     cols_by_name = {h: data[:, j] for j, h in enumerate(header)}
-    if dropped or np.max(np.abs(dt - med)) > dt_tolerance * med:
+    irregular = bool(np.max(np.abs(dt - med)) > dt_tolerance * med)
+    notes: list[str] = []
+    if irregular and not resample and not dropped and "k" in header:
+        # the daemon's recording: t is the nominal tick time, a gap is ticks the loop skipped under load
+        # (it held its output); on the tick grid they are interpolated, and said so
+        k = data[:, header.index("k")]
+        dk = np.diff(k)
+        if (dk >= 1).all() and np.allclose(dt, dk * med, rtol=dt_tolerance, atol=1e-9):
+            skipped = int((dk - 1).sum())
+            notes.append(f"{skipped} loop ticks skipped ({skipped / (skipped + k.size):.1%} of the record, "
+                         f"longest gap {int(dk.max()) - 1}): interpolated onto the tick grid")
+            resample = True
+    if dropped or irregular:
         if not resample and not dropped:
             k = int(np.argmax(np.abs(dt - med)))
             raise DataError(
@@ -158,13 +190,19 @@ def record_from_table(
         resampled = True
     u = {a: np.ascontiguousarray(cols_by_name[f"u_{a}"]) for a in axes}
     y = {a: np.ascontiguousarray(cols_by_name[f"y_{a}"]) for a in axes}
-    for a in axes:
+    for a in list(axes):
         if np.ptp(u[a]) == 0:
-            raise DataError(f"axis {a}: input u_{a} is constant ({u[a][0]!r}); nothing to identify", source)
+            msg = f"axis {a}: input u_{a} is constant ({u[a][0]!r}); nothing to identify"
+            if not skip_still or chosen is not None or len(axes) == 1:
+                raise DataError(msg + (" (leave it out of --axes)" if chosen is not None and len(axes) > 1
+                                       else ""), source)
+            notes.append(f"axis {a} skipped: it never moved (input u_{a} is constant at {u[a][0]:g} V)")
+            axes.remove(a)
+            del u[a], y[a]
     r = {a: np.ascontiguousarray(cols_by_name[f"r_{a}"]) for a in axes if f"r_{a}" in header}
     return Record(
         t=np.ascontiguousarray(t), u=u, y=y, r=r, source=source, dropped_rows=dropped,
-        resampled=resampled, extra=extra,
+        resampled=resampled, extra=extra, notes=tuple(notes),
     )
 
 
