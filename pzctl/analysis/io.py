@@ -12,23 +12,24 @@ from pathlib import Path
 
 from pzctl.data import Record, parse_csv, record_from_table
 from pzctl.errors import DataError
-from pzctl.recording import read_f64
+from pzctl.recording import read_table
 
 
 def load_record(path: str | Path, *, columns: str | None = None, resample: bool = False,
-                drop_nan: bool = False) -> Record:
+                drop_nan: bool = False, axes=None, skip_still: bool = False) -> Record:
     path = Path(path)
-    kw = {"resample": resample, "nan_policy": "drop" if drop_nan else "error"}
-    if path.suffix == ".f64":
-        return record_from_table(read_f64(path), **kw)
+    kw = {"resample": resample, "nan_policy": "drop" if drop_nan else "error", "axes": axes,
+          "skip_still": skip_still}
+    if columns is None:  # every format the recorder writes (.csv, .f64, .h5), through the one reader
+        return record_from_table(read_table(path), **kw)
     try:
         text = path.read_text()
     except OSError as exc:
         raise DataError(f"cannot read: {exc.strerror}", str(path)) from exc
-    if columns is not None:
-        names = [c.strip() for c in columns.split(",")]
-        names = [c if c else f"_ignored{i}" for i, c in enumerate(names)]
-        text = ",".join(names) + "\n" + text
+    # a header-less CSV given its column names
+    names = [c.strip() for c in columns.split(",")]
+    names = [c if c else f"_ignored{i}" for i, c in enumerate(names)]
+    text = ",".join(names) + "\n" + text
     return parse_csv(text, source=str(path), **kw)
 
 

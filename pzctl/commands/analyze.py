@@ -8,6 +8,7 @@ from pathlib import Path
 
 import yaml
 
+from pzctl.commands.fit import parse_axes
 from pzctl.errors import ConfigError
 
 
@@ -34,6 +35,9 @@ def register(sub) -> None:
                    "e.g. ',t,y_x,u_x'")
     p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
     p.add_argument("--drop-nan", action="store_true", help="drop rows with empty/NaN cells (then resample)")
+    p.add_argument("--axes", default=None, metavar="x,y", type=parse_axes,
+                   help="analyse only these axes (default: every axis that moved; one that never moved is skipped "
+                   "with a note)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress indication")
     p.set_defaults(func=run)
 
@@ -45,7 +49,9 @@ def run(args) -> int:
     if not 0.1 <= args.holdout <= 0.7:
         raise ConfigError("--holdout", args.holdout, "a fraction in [0.1, 0.7]")
     rec = load_record(args.data, columns=args.columns, resample=args.resample or args.drop_nan,
-                      drop_nan=args.drop_nan)
+                      drop_nan=args.drop_nan, axes=args.axes, skip_still=True)
+    for note in rec.notes:
+        print(f"pzctl analyze: note: {note}", file=sys.stderr)
     cfg = None
     if args.config:
         from pzctl.sim.stage_config import load_config

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
-from pzctl.data import read_csv, write_csv
+from pzctl.data import AXIS_NAMES, read_csv, write_csv
 from pzctl.ident.offline import fit_record, predict_holdout
 
 
@@ -18,7 +19,10 @@ def register(sub) -> None:
         "of its range) only drives the operator states. The hold-out (the rest after --train-until, or "
         "--holdout FILE) is only used for the reported figures.",
     )
-    p.add_argument("data", help="CSV recording: t,u_<axis>...,y_<axis>...")
+    p.add_argument("data", help="recording: CSV t,u_<axis>...,y_<axis>... or the recorder's .csv/.f64/.h5")
+    p.add_argument("--axes", default=None, metavar="x,y", type=parse_axes,
+                   help="identify only these axes (default: every axis that moved; one that never moved is "
+                   "skipped with a note)")
     p.add_argument("--train-from", type=float, default=None, metavar="T0",
                    help="start of the training part [s]; earlier samples only drive the operator states "
                    "(default: detected burn-in)")
@@ -37,10 +41,21 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def parse_axes(text: str) -> tuple[str, ...]:
+    """``--axes x,y`` → ("x", "y"): known names, no repeats (else a usage error naming the option)."""
+    axes = tuple(a.strip() for a in text.split(",") if a.strip())
+    if not axes or any(a not in AXIS_NAMES for a in axes) or len(set(axes)) != len(axes):
+        names = ",".join(AXIS_NAMES)
+        raise argparse.ArgumentTypeError(f"{text!r}: expected distinct axis names from {names}, e.g. x,y")
+    return axes
+
+
 def run(args) -> int:
     rec = read_csv(args.data, resample=args.resample or args.drop_nan,
-                   nan_policy="drop" if args.drop_nan else "error")
-    hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
+                   nan_policy="drop" if args.drop_nan else "error", axes=args.axes, skip_still=True)
+    for note in rec.notes:
+        print(f"pzctl fit: note: {note}", file=sys.stderr)
+    hold = read_csv(args.holdout, resample=args.resample, axes=rec.axes) if args.holdout else None
 
     def progress(msg: str) -> None:
         if not args.quiet:
