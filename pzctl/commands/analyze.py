@@ -43,8 +43,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from pzctl.analysis.diagnose import analyze, terminal_progress
+    from pzctl.analysis.diagnose import analyze
     from pzctl.analysis.io import load_record
+    from pzctl.progress import progress_for
 
     if not 0.1 <= args.holdout <= 0.7:
         raise ConfigError("--holdout", args.holdout, "a fraction in [0.1, 0.7]")
@@ -57,8 +58,8 @@ def run(args) -> int:
         from pzctl.sim.stage_config import load_config
 
         cfg = load_config(args.config)
-    progress = None if args.quiet else terminal_progress()
-    res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress)
+    with progress_for(args, "analyze") as progress:
+        res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress)
     if args.write_config:
         Path(args.write_config).write_text(
             f"# pzctl analyze {Path(args.data).name}: nominal twin + {res.cause} (held-out gain {res.gain:.3f})\n"

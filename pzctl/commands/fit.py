@@ -8,6 +8,7 @@ import sys
 
 from pzctl.data import AXIS_NAMES, read_csv, write_csv
 from pzctl.ident.offline import fit_record, predict_holdout
+from pzctl.progress import progress_for
 
 
 def register(sub) -> None:
@@ -37,8 +38,17 @@ def register(sub) -> None:
     p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
     p.add_argument("--drop-nan", action="store_true", help="drop rows with empty/NaN cells (then resample)")
     p.add_argument("--json", action="store_true", help="print figures as JSON")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress display (it shows only on a terminal)")
     p.set_defaults(func=run)
+
+
+def _expected_candidates(max_delay: int) -> int:
+    """Structures select_structure scores per axis (delay grid, its refinement, every size, the final delay
+    check): only to draw the progress bar, so an estimate (capped at 99 % until the axis is done)."""
+    from pzctl.ident.offline import KINDS, SIZES
+
+    step = max(1, max_delay // 10)
+    return max_delay // step + 1 + 2 * step - 2 + sum(len(SIZES[k]) for k in KINDS) + 4
 
 
 def parse_axes(text: str) -> tuple[str, ...]:
@@ -57,12 +67,22 @@ def run(args) -> int:
         print(f"pzctl fit: note: {note}", file=sys.stderr)
     hold = read_csv(args.holdout, resample=args.resample, axes=rec.axes) if args.holdout else None
 
-    def progress(msg: str) -> None:
-        if not args.quiet:
-            print(f"  {msg}", file=sys.stderr)
+    prog = progress_for(args, "fit")
+    n_ax = len(rec.axes)
+    expected = _expected_candidates(args.max_delay)
+    at = {"axis": -1, "seen": 0}
 
-    model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
-                             max_delay=args.max_delay, folds=args.folds, progress=progress)
+    def progress(msg: str) -> None:
+        if msg.startswith("axis "):
+            at["axis"] += 1
+            at["seen"] = 0
+        elif "CV NRMSE" in msg:
+            at["seen"] += 1
+        prog.fraction((max(at["axis"], 0) + min(at["seen"] / expected, 0.99)) / n_ax, msg)
+
+    with prog:
+        model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
+                                 max_delay=args.max_delay, folds=args.folds, progress=progress)
     if args.save:
         model.to_yaml(args.save)
     if args.predict and (hold is not None or args.train_until is not None):
