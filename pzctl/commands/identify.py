@@ -72,8 +72,11 @@ def run(args) -> int:
         stage = load_stage(args.config, seed=args.seed, ts=1.0 / args.rate)
         source = str(args.config)
     try:
-        res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
-                       method=args.discretisation)
+        from pzctl.progress import progress_for
+
+        with progress_for(args, "identify") as prog:
+            res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
+                           method=args.discretisation, progress=prog)
     finally:
         if drv is not None:
             drv.deactivate()

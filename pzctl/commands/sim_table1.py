@@ -40,9 +40,11 @@ def run(args) -> int:
         raise ConfigError("--rate/--warmup/--periods", (args.rate, args.warmup, args.periods),
                           "rate > 0, warm-up >= 0, periods > 0")
     s = ExperimentSettings(rate_hz=args.rate, seed=args.seed, warmup_periods=args.warmup, periods=args.periods)
-    log = None if args.json else (lambda m: print(m, file=sys.stderr))
-    res = run_table1(args.config, decoupler=args.decoupler, settings=s, rows=rows, keep_signals=bool(args.plots),
-                     log=log)
+    from pzctl.progress import progress_for
+
+    with progress_for(args, "sim table1") as log:
+        res = run_table1(args.config, decoupler=args.decoupler, settings=s, rows=rows,
+                         keep_signals=bool(args.plots), log=log if log.enabled else None)
     if args.plots:
         from pzctl.plots import table1_figures
 

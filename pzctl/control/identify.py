@@ -133,19 +133,24 @@ def fit_all(fr: FRF, s: SweepSettings):
 
 def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: SweepSettings | None = None,
              model_kind: str = "rational", filter_order: int = 2, cutoff_hz: float = 30.0,
-             method: str = "tustin", keep_records: bool = False) -> IdentResult:
-    """The whole procedure on a stage object (``pzctl.sim.stage.Stage`` or anything with its interface)."""
+             method: str = "tustin", keep_records: bool = False, progress=None) -> IdentResult:
+    """The whole procedure on a stage object (``pzctl.sim.stage.Stage`` or anything with its interface).
+    ``progress``: called with a message at each step (pzctl.progress)."""
+    say = progress or (lambda msg: None)
     t0 = time.perf_counter()
     ident = ident or default_ident(1.0 / stage.ts)
     s = sweep_settings or SweepSettings()
     stage.reset()
     loop = CompensatedLoop(stage, ident=ident)
+    say(f"pre-identification of the mPI models ({s.pre_s:g} s)")
     loop.run(pre_excitation(stage, s.pre_s))
     n_db = int(loop.ident.counters["databases"]) if loop.ident is not None else 0
     swaps = loop.swaps
     loop.freeze()
+    say("multisine sweep of the compensated plant")
     fr, rec = sweep(loop, s)
     t_sim = time.perf_counter() - t0
+    say("fitting the FRF models, designing the decoupler")
     ap, ra, cp, err, ecp = fit_all(fr, s)
     axes = tuple(stage.axes)
     plant = tuple(tuple(row) for row in (ra if model_kind == "rational" else ap))
