@@ -35,17 +35,13 @@ from pzctl.recording import read_recording as read_recording  # the one reader (
 
 
 class Recorder:
-    def __new__(cls, path: str, *args, **kwargs):
-        # a file name ending .h5 selects the HDF5 writer (pzctl.h5rec: same interface, layout there)
-        if cls is Recorder and str(path).endswith((".h5", ".hdf5")):
-            from pzctl.h5rec import H5Recorder
+    """Writes to ``fd``, a new regular file the caller opened (see :class:`pzctl.daemon.files.FileArea`:
+    the recorder never opens a path itself); ``name`` is for status and logs (its extension picks the
+    format)."""
 
-            return super().__new__(H5Recorder)
-        return super().__new__(cls)
-
-    def __init__(self, path: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
-                 config_source: str = "", meta: dict | None = None):
-        self.path = str(path)
+    def __init__(self, fd: int, name: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
+                 config_source: str = ""):
+        self.path = str(name)
         self.axes = axes
         n = len(axes)
         self.n = n
@@ -55,7 +51,7 @@ class Recorder:
                         + ["k", "late_us", "state", "flags"])
         # ring row -> file column order
         self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
-        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+        self.fd = fd
         self.rows = 0
         self.t0: float | None = None
         self.pending: list[np.ndarray] = []
@@ -67,8 +63,6 @@ class Recorder:
             f"# started: {now}  rate_hz: {rate_hz:g}  axes: {','.join(axes)}  config: {config_source}",
             "# t s since start (nominal tick time); r um reference; u V commanded; y um measured",
         ]
-        if meta:  # stage identity, model version (the HDF5 writer keeps them as attributes)
-            head.append("# " + "  ".join(f"{k}: {v}" for k, v in meta.items()))
         if self.binary:
             head.append("# columns: " + ",".join(self.columns))
             head.append("# end")
