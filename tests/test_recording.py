@@ -31,8 +31,14 @@ def _rows(n: int, k0: int = 0) -> np.ndarray:
     return r
 
 
+def open_recorder(path, *args, **kw) -> Recorder:
+    """A Recorder on a new file, opened the way the daemon's file area does (the recorder takes an fd)."""
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640)
+    return Recorder(fd, os.path.basename(str(path)), *args, **kw)
+
+
 def _record(path, n=300) -> None:
-    rec = Recorder(str(path), AXES, 1000.0, chunk_s=0.05)
+    rec = open_recorder(path, AXES, 1000.0, chunk_s=0.05)
     rec.add(_rows(n))
     rec.close()
 
@@ -68,9 +74,8 @@ def test_a_daemon_killed_with_sigkill_leaves_a_readable_recording(tmp_path):
     code = f"""
 import sys, numpy as np
 sys.path.insert(0, {os.path.dirname(__file__)!r})
-from test_recording import _rows
-from pzctl.daemon.recorder import Recorder
-rec = Recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
+from test_recording import _rows, open_recorder
+rec = open_recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
 print("ready", flush=True)
 k = 0
 while True:
