@@ -346,8 +346,12 @@ class Handlers:
         # the drain thread and shutdown never wait for a client's file
         fd, name = self.records.create(req.get("name"))
         try:
+            cur = sup.weights.read_latest()  # what the recording keeps about its source
+            meta = {"stage_identity": str(sup.loop_info.get("identity") or ""), "driver": self.cfg.driver_name,
+                    "model_version": int(cur[0]) if cur is not None else 0,
+                    "model_initial": str(self.cfg.model_initial)}
             rec = Recorder(fd, name, self.cfg.axis_names, self.cfg.rate_hz, self.cfg.recorder_chunk_s,
-                           self.cfg.source)
+                           self.cfg.source, meta=meta)
         except OSError as exc:
             os.close(fd)
             raise Bad(f"record_start: {name}: {exc.strerror}") from None

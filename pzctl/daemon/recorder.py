@@ -39,8 +39,16 @@ class Recorder:
     the recorder never opens a path itself); ``name`` is for status and logs (its extension picks the
     format)."""
 
+    def __new__(cls, fd: int, name: str, *args, **kwargs):
+        # a name ending .h5 selects the HDF5 writer (pzctl.h5rec: same interface, layout there)
+        if cls is Recorder and str(name).endswith((".h5", ".hdf5")):
+            from pzctl.h5rec import H5Recorder
+
+            return super().__new__(H5Recorder)
+        return super().__new__(cls)
+
     def __init__(self, fd: int, name: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
-                 config_source: str = ""):
+                 config_source: str = "", meta: dict | None = None):
         self.path = str(name)
         self.axes = axes
         n = len(axes)
@@ -63,6 +71,8 @@ class Recorder:
             f"# started: {now}  rate_hz: {rate_hz:g}  axes: {','.join(axes)}  config: {config_source}",
             "# t s since start (nominal tick time); r um reference; u V commanded; y um measured",
         ]
+        if meta:  # stage identity, model version (the HDF5 writer keeps them as attributes)
+            head.append("# " + "  ".join(f"{k}: {v}" for k, v in meta.items()))
         if self.binary:
             head.append("# columns: " + ",".join(self.columns))
             head.append("# end")
