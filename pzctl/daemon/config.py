@@ -490,8 +490,10 @@ def preflight(cfg: DaemonConfig, lines: dict[str, int] | None = None) -> list[st
     v = _V(cfg.source, lines or {})
     for key, val in cfg.driver_options.items():
         if isinstance(val, str) and val.endswith((".yaml", ".yml", ".csv", ".json")):
-            if not os.path.isfile(cfg.resolve(val)):
-                raise v.err(f"driver.options.{key}", val, "an existing file (relative to the config)")
+            from pzctl.resources import find  # beside the config, else a shipped file of that name
+
+            if not find(val, base=cfg.base_dir).is_file():
+                raise v.err(f"driver.options.{key}", val, "an existing file (relative to the config, or shipped)")
     if cfg.ident_enabled and cfg.ident_options:
         try:
             from pzctl.ident.online import OnlineIdentifier
