@@ -43,13 +43,13 @@ class H5Recorder(Recorder):
 
     Constructed through ``Recorder(path, ...)`` when ``path`` ends with ``.h5`` (the recorder's hook)."""
 
-    def __init__(self, path: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
+    def __init__(self, fd: int, name: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
                  config_source: str = "", meta: Mapping[str, Any] | None = None):
         import h5py
 
         from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
 
-        self.path = str(path)
+        self.path = str(name)
         self.axes = axes
         n = len(axes)
         self.n = n
@@ -58,16 +58,18 @@ class H5Recorder(Recorder):
         self.columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
                         + ["k", "late_us", "state", "flags"])
         self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
-        self.fd = -1
+        self.fd = fd
         self.rows = 0
         self.t0: float | None = None
         self.pending: list[np.ndarray] = []
         self.pending_rows = 0
         self.chunks = 0
         try:
-            self.h5 = h5py.File(self.path, "w", libver="latest")
-        except OSError as exc:  # the supervisor reports OSError as "cannot record to PATH: ..."
-            raise OSError(exc.errno or 5, str(exc).split("(")[0].strip() or "cannot create", self.path) from None
+            # the caller opened the file (the daemon's file policy: exclusive, no symlinks); HDF5 opens it
+            # again through the descriptor's /proc link, i.e. that very inode, never a path that could change
+            self.h5 = h5py.File(f"/proc/self/fd/{fd}", "w", libver="latest")
+        except OSError as exc:  # the handler reports OSError as "record_start: NAME: ..."
+            raise OSError(exc.errno or 5, str(exc).split("(")[0].strip() or "cannot create HDF5 file") from None
         try:
             a = self.h5.attrs
             a["format"] = FORMAT
@@ -105,18 +107,17 @@ class H5Recorder(Recorder):
         self.chunks += 1
 
     def close(self) -> None:
-        if getattr(self, "h5", None) is None or not self.h5:
+        if self.fd < 0:
             return
         try:
             self.flush()
         finally:
             self.h5.close()
             try:  # the data on disk before close() returns, as the CSV recorder's fsync
-                fd = os.open(self.path, os.O_RDONLY)
-                os.fsync(fd)
-                os.close(fd)
-            except OSError:
-                pass
+                os.fsync(self.fd)
+            finally:
+                os.close(self.fd)
+                self.fd = -1
 
 
 def _config_text(source: str) -> str:

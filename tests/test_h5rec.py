@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from daemon_helpers import DaemonProc, wait_for
-from test_recording import AXES, _rows
+from test_recording import AXES, _rows, open_recorder
 
 from pzctl import resources
 from pzctl.cli import main as cli
@@ -27,7 +27,7 @@ from pzctl.recording import read_recording, read_table
 
 
 def _record(path, n=300, **kw) -> None:
-    rec = Recorder(str(path), AXES, 1000.0, chunk_s=0.05, **kw)
+    rec = open_recorder(path, AXES, 1000.0, chunk_s=0.05, **kw)
     rec.add(_rows(n))
     rec.close()
 
@@ -37,7 +37,10 @@ def test_h5_holds_the_same_table_as_csv_and_f64_with_attributes(tmp_path):
     cfg.write_text("# my config\nname: x\n")
     for s in (".csv", ".f64", ".h5"):
         _record(tmp_path / f"r{s}", config_source=str(cfg), meta={"stage_identity": "sim (seed 3)", "model_version": 7})
-    assert isinstance(Recorder(str(tmp_path / "t.h5"), AXES, 1000.0), H5Recorder)
+    rec = open_recorder(tmp_path / "t.h5", AXES, 1000.0)
+    assert isinstance(rec, H5Recorder) and isinstance(rec, Recorder)
+    rec.close()
+    assert rec.fd == -1
     h5, f64, csv = (read_table(tmp_path / f"r{s}") for s in (".h5", ".f64", ".csv"))
     assert h5.columns == f64.columns == csv.columns
     np.testing.assert_array_equal(h5.data, f64.data)
@@ -57,9 +60,8 @@ def test_a_writer_killed_with_sigkill_leaves_a_readable_h5(tmp_path):
     code = f"""
 import sys
 sys.path.insert(0, {os.path.dirname(__file__)!r})
-from test_recording import _rows
-from pzctl.daemon.recorder import Recorder
-rec = Recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
+from test_recording import _rows, open_recorder
+rec = open_recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
 print("ready", flush=True)
 k = 0
 while True:
@@ -90,6 +92,7 @@ def _sim_config(tmp_path) -> str:
     raw.update(name="test", runtime_dir=str(tmp_path / "run"))
     raw["loop"].update(rate_hz=1000, cpu=None, max_missed_ms=3600000)
     raw["supervisor"] = {"watchdog_timeout_s": 5.0}
+    raw["recorder"] = {"directory": str(tmp_path), "chunk_s": 0.25}
     return yaml.safe_dump(raw)
 
 
@@ -99,7 +102,7 @@ def test_sigkill_of_a_real_daemon_mid_recording_leaves_a_readable_h5(tmp_path):
         rec = tmp_path / "kill.h5"
         with d.client() as c:
             c.track("circle")
-            c.record_start(str(rec))
+            c.record_start(rec.name)
             wait_for(lambda: c.status()["recording"]["rows"] > 1200)
         d.kill()  # SIGKILL to the whole process group
     t = read_table(rec)
