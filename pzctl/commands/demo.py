@@ -68,7 +68,7 @@ def run(args) -> int:
     raw.setdefault("loop", {})["rate_hz"] = args.rate
     opts = raw.get("driver", {}).get("options", {})
     if isinstance(opts.get("stage_config"), str) and not Path(opts["stage_config"]).is_absolute():
-        opts["stage_config"] = str(cfg_path.parent / opts["stage_config"])
+        opts["stage_config"] = str(resources.find(opts["stage_config"], base=cfg_path.parent))
     demo_cfg = Path(tmp.name) / "demo.yaml"
     demo_cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     args.config = str(demo_cfg)
