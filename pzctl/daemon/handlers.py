@@ -118,6 +118,21 @@ class Handlers:
         self.sup.stop_event.set()
         return {"ok": True, "state": "stopping"}
 
+    def cmd_stream(self, req, session):
+        """Loop samples after counter ``since`` (null: start now), every ``decimate``-th, as one base64
+        little-endian float64 block of rows (t, r…, u…, y…) (pzctl.daemon.tap; client: pzctl.scripting)."""
+        from pzctl.daemon.tap import MAX_ROWS_PER_REPLY
+
+        since = req.get("since")
+        if since is not None and (isinstance(since, bool) or not isinstance(since, int) or since < 0):
+            raise Bad("stream: 'since' must be null or a sample counter >= 0")
+        dec = number(req, "decimate", "stream", lo=1, hi=1e6, default=1)
+        if dec != int(dec):
+            raise Bad("stream: 'decimate' must be a whole number")
+        mx = number(req, "max_rows", "stream", lo=1, hi=MAX_ROWS_PER_REPLY, default=MAX_ROWS_PER_REPLY)
+        return {"ok": True, "axes": list(self.cfg.axis_names), "rate_hz": self.cfg.rate_hz,
+                **self.sup.tap.since(since, int(dec), int(mx))}
+
     # ---- the loop ---------------------------------------------------------------------------------------
     def cmd_hold(self, req, session):
         return self.sup.loop_call({"kind": "hold"})

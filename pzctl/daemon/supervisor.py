@@ -178,6 +178,9 @@ class Supervisor:
         names = {"ring": self.ring.name, "ring_capacity": cap, "status": self.status_buf.name,
                  "beats": self.beats.name, "weights": self.weights.name, "weights_n": self.weights.n}
         self.stats = LatencyStats(window_rows=int(cfg.rate_hz * 10))
+        from pzctl.daemon.tap import SampleTap
+
+        self.tap = SampleTap(cfg.n_axes, cfg.rate_hz)  # recent samples for stream requests (scope, notebooks)
         ctx = mp.get_context("spawn")
         self.ctx = ctx
         if cfg.ident_enabled:
@@ -359,6 +362,7 @@ class Supervisor:
             rows = self.ring.drain()
             if rows.shape[0]:
                 self.stats.add(rows)
+                self.tap.add(rows)
                 with self.rec_lock:
                     if self.recorder is not None:
                         try:
