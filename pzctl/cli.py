@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.config",
     "pzctl.commands.identify",
     "pzctl.commands.convert",
+    "pzctl.commands.scope",
 )
 
 
