@@ -47,6 +47,7 @@ class Table:
     source: str
     header_line: int  # file line of the header (f64: the '# columns:' line)
     truncated: bool = False  # a cut last row was dropped
+    binary: bool = False  # .f64 and .h5: ``lines`` are row numbers after the header
     meta: dict[str, Any] = field(default_factory=dict)  # HDF5 root attributes (config, stage identity, …)
 
     def as_dict(self) -> dict[str, np.ndarray]:
@@ -156,7 +157,7 @@ def read_f64(path: str | Path) -> Table:
     n = len(body) // (8 * w)
     data = np.frombuffer(body[: n * 8 * w], dtype="<f8").reshape(n, w).astype(float)
     # "lines" of a binary file: the row index after the header, for messages ("row k")
-    return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w)
+    return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w, binary=True)
 
 
 def _h5_open(path: str):
@@ -205,7 +206,8 @@ def read_hdf5(path: str | Path) -> Table:
     p = str(path)
     _read_check(p)
     cols, data, attrs = read_h5(p)
-    return Table(cols, data, np.arange(data.shape[0], dtype=np.int64) + 1, p, 0, False, attrs)
+    return Table(cols, data, np.arange(data.shape[0], dtype=np.int64) + 1, p, 0, truncated=False, binary=True,
+                 meta=attrs)
 
 
 def read_table(path: str | Path) -> Table:

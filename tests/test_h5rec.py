@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from daemon_helpers import DaemonProc, wait_for
-from test_recording import AXES, _rows, open_recorder
+from test_recording import AXES, _rows
 
 from pzctl import resources
 from pzctl.cli import main as cli
@@ -24,6 +24,12 @@ from pzctl.data import read_csv
 from pzctl.errors import DataError
 from pzctl.h5rec import H5Recorder
 from pzctl.recording import read_recording, read_table
+
+
+def open_recorder(path, *args, **kw) -> Recorder:
+    """The daemon's recorder on a new file, opened as its file area opens one (the recorder takes an fd)."""
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640)
+    return Recorder(fd, os.path.basename(str(path)), *args, **kw)
 
 
 def _record(path, n=300, **kw) -> None:
@@ -60,7 +66,8 @@ def test_a_writer_killed_with_sigkill_leaves_a_readable_h5(tmp_path):
     code = f"""
 import sys
 sys.path.insert(0, {os.path.dirname(__file__)!r})
-from test_recording import _rows, open_recorder
+from test_recording import _rows
+from test_h5rec import open_recorder
 rec = open_recorder({str(path)!r}, ("x", "y"), 1000.0, chunk_s=0.01)
 print("ready", flush=True)
 k = 0

@@ -37,6 +37,82 @@ GAIN_MIN_BY_CAUSE = {"drift": 0.33, "saturation": 0.15, "rate_dependence": 0.13,
 
 def gain_min(cause: str) -> float:
     return GAIN_MIN_BY_CAUSE.get(cause, GAIN_MIN)
+
+
+#: smallest NRMSE reduction (absolute, on the choose part) worth naming: a relative gain on an already
+#: excellent twin (NRMSE 0.002) is any tiny structural mismatch, not a physical effect
+MIN_DELTA_NRMSE = 0.003
+#: the choose part is cut into this many blocks; a cause must gain in at least MIN_BLOCK_SHARE of them
+#: (a real effect gains everywhere it acts; a term that absorbs structural mismatch gains here and
+#: loses there)
+N_BLOCKS = 5
+MIN_BLOCK_SHARE = 0.8
+
+
+def block_gains(ctx: Context, Y0: np.ndarray, Y1: np.ndarray, i: int) -> list[float]:
+    """Per-block gains 1 − NRMSE(Y1)/NRMSE(Y0) of axis i over the choose part's blocks (valid rows)."""
+    sl = ctx.split.choose
+    rows = np.arange(ctx.Y.shape[0])[sl][ctx.valid[sl]]
+    out = []
+    for b in np.array_split(rows, N_BLOCKS):
+        if b.size < 10:
+            continue
+        e0 = float(np.sum((ctx.Y[b, i] - Y0[b, i]) ** 2))
+        e1 = float(np.sum((ctx.Y[b, i] - Y1[b, i]) ** 2))
+        out.append(1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0)
+    return out
+
+
+#: false-alarm probability of the spectral line test (Bonferroni over the searched bins)
+LINE_ALPHA = 0.01
+#: floor of the line test's threshold [power over the running median]: the Hann + 4x zero-padded
+#: periodogram over a ±1 Hz running median has a heavier tail than Exp(1)/ln 2 (the median of a few
+#: independent bins is itself noisy, the peak is searched between bins). Set by Monte Carlo on the
+#: statistic's own null (white and random-walk-coloured noise, 8 000–72 000 samples, seeds 0–99 per
+#: size, 300 records): p99 of the searched maximum 30–43, largest 49.9. No plant simulator involved.
+LINE_RATIO_MIN = 50.0
+
+
+def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple[bool, str]:
+    """A periodic disturbance is a statistical question, not an NRMSE one (a 0.5 µm tone under a 3 µm
+    structural residual gains little NRMSE but is unmistakable): the residual's periodogram over its
+    running median is ≈ Exp(1)/ln 2 where there is no line, so a line found by searching N bins is
+    significant at LINE_ALPHA when it stands ≥ log2(N/α) over the background (fit part), and at least
+    LINE_RATIO_MIN (the statistic's measured null tail); and the
+    tone must be there on the choose part too, at the same frequency with an amplitude within ±50 %
+    and a phase within 45° of the fitted one (a coherent line, not a one-off)."""
+    e = cand.params
+    ev = cand.evidence
+    n_bins = max(int(ev.get("searched_bins", 1)), 1)
+    need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
+    prom = float(ev.get("peak_to_background", 0.0))
+    if prom < need:
+        return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"
+    sl = ctx.split.choose
+    t = ctx.t[sl]
+    w = 2 * math.pi * float(e["freq_hz"])
+    A = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    c, *_ = np.linalg.lstsq(A, resid[sl, i], rcond=None)
+    amp = math.hypot(c[0], c[1])
+    ph = math.degrees(math.atan2(c[1], c[0]))
+    dph = abs((ph - float(e["phase_deg"]) + 180.0) % 360.0 - 180.0)
+    if not (0.5 <= amp / max(float(e["amplitude_um"]), 1e-300) <= 1.5) or dph > 45.0:
+        return False, (f"the tone is not coherent on the choose part: {amp:.3g} µm at {ph:.0f}° vs fitted "
+                       f"{float(e['amplitude_um']):.3g} µm at {float(e['phase_deg']):.0f}°")
+    return True, ""
+
+
+def significance(cause: str, gain_c: float, n0: float, n1: float, blocks: list[float]) -> tuple[bool, str]:
+    """The rule (docs/analysis.md): choose-part gain ≥ its threshold, an absolute NRMSE reduction
+    ≥ MIN_DELTA_NRMSE, and a gain in ≥ MIN_BLOCK_SHARE of the choose part's blocks. Returns (ok, why not)."""
+    if gain_c < gain_min(cause):
+        return False, f"gain {gain_c:.3f} < {gain_min(cause):.2f}"
+    if n0 - n1 < MIN_DELTA_NRMSE:
+        return False, f"NRMSE reduction {n0 - n1:.4f} < {MIN_DELTA_NRMSE}"
+    share = float(np.mean([g > 0 for g in blocks])) if blocks else 0.0
+    if share < MIN_BLOCK_SHARE:
+        return False, f"gains in {share:.0%} of the choose part's blocks (< {MIN_BLOCK_SHARE:.0%})"
+    return True, ""
 #: held-out share of the record (the last part)
 HOLDOUT_FRAC = 0.4
 MIN_SECONDS = 2.0
@@ -54,14 +130,16 @@ class Ranked:
     nrmse_extended: float
     significant: bool
     candidate: Candidate | None = field(default=None, repr=False)
-    #: held-out gain of this extension on top of the named cause's extended twin (None for the top cause)
+    #: choose-part gain of this extension on top of the named cause's extended twin (None for the top cause)
     gain_given_top: float | None = None
+    #: the gain on the choose part (significance and ranking are decided on it; ``gain`` is the report part's)
+    gain_choose: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {"cause": self.cause, "axis": list(self.axis), "gain": self.gain, "params": _plain(self.params),
                 "evidence": _plain(self.evidence), "nrmse_nominal": self.nrmse_nominal,
                 "nrmse_extended": self.nrmse_extended, "significant": self.significant,
-                "gain_given_top": _plain(self.gain_given_top)}
+                "gain_choose": _plain(self.gain_choose), "gain_given_top": _plain(self.gain_given_top)}
 
 
 @dataclass
@@ -79,6 +157,13 @@ class Analysis:
     base: dict[str, Any] = field(repr=False)
     elapsed_s: float = 0.0
     nominal_nrmse_per_axis: dict[str, float] = field(default_factory=dict)
+    #: {cause: {axis: "not identifiable from this record, because …, would need …"}}
+    not_identifiable: dict[str, dict[str, str]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    excitation: dict[str, Any] = field(default_factory=dict)
+    choose: tuple[float, float] = (0.0, 0.0)
+    report: tuple[float, float] = (0.0, 0.0)
+    nominal_assumptions: dict[str, Any] = field(default_factory=dict)
 
     @property
     def best(self) -> Ranked | None:
@@ -99,10 +184,19 @@ class Analysis:
             "nrmse_extended": self.nrmse_extended,
             "gain": self.gain,
             "holdout": {"from_s": self.holdout[0], "to_s": self.holdout[1]},
+            "choose": {"from_s": self.choose[0], "to_s": self.choose[1]},
+            "report": {"from_s": self.report[0], "to_s": self.report[1]},
+            "not_identifiable": self.not_identifiable,
+            "warnings": self.warnings,
+            "excitation": _plain(self.excitation),
             "ranked": [r.to_dict() for r in self.ranked],
             "gain_min": GAIN_MIN,
             "gain_min_by_cause": {c: gain_min(c) for c in CAUSES},
             "nominal": {"nrmse_holdout_per_axis": self.nominal_nrmse_per_axis,
+                        "assumptions": _plain(self.nominal_assumptions),
+                        "latency_samples": {a: int(v) for a, v in zip(self.ctx.nominal.axes, self.ctx.nominal.latency
+                                                                       if self.ctx.nominal.latency is not None
+                                                                       else [0] * self.ctx.nominal.n, strict=True)},
                         "modes": {a: {"freq_hz": f, "damping": z} for a, (f, z) in
                                   zip(self.ctx.nominal.axes, self.ctx.nominal.modes, strict=True)},
                         "coupling": {self.ctx.nominal.axes[i] + self.ctx.nominal.axes[j]: g
@@ -157,59 +251,99 @@ def check_record(record: Record) -> None:
 
 
 def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] = CAUSES,
-            holdout_frac: float = HOLDOUT_FRAC, progress: Callable[[str], None] | None = None) -> Analysis:
-    """The whole analysis of one record. ``config``: a StageConfig (the stage description) or None."""
+            holdout_frac: float = HOLDOUT_FRAC, progress: Callable[[str], None] | None = None,
+            nominal: dict[str, Any] | None = None) -> Analysis:
+    """The whole analysis of one record. ``config``: a StageConfig (the stage description) or None;
+    ``nominal``: what the nominal twin assumes (``analysis.nominal``, see nominal.NOMINAL_DEFAULTS)."""
     t0 = time.perf_counter()
     check_record(record)
     base = base_config(record, config)
+    if nominal:
+        base["analysis"] = {"nominal": dict(nominal)}
+    from pzctl.analysis.nominal import nominal_spec
+
+    nominal_spec(base)  # a bad key or value is refused before any fit
     n_fit = round((1 - holdout_frac) * record.n)
-    split = Split(record.n, n_fit, int(min(max(0.1 / record.ts, 50), 0.1 * n_fit)))
+    # three parts: fit | choose (significance, ranking) | report (the gains reported), the held-out share
+    # halved between the last two
+    split = Split(record.n, n_fit, int(min(max(0.1 / record.ts, 50), 0.1 * n_fit)),
+                  n_fit + (record.n - n_fit) // 2)
     say = progress or (lambda s: None)
     say(f"fitting the nominal twin on {split.n_fit * record.ts:.1f} s ({len(record.axes)} axes)")
     nominal, sts = fit_nominal(record, base, split, progress=say)
     ctx = Context(record.U(), record.Y(), record.ts, split, nominal, sts, base)
     idx_all = list(range(nominal.n))
-    per_axis = {a: holdout_nrmse(ctx, ctx.Yh, [i]) for i, a in enumerate(nominal.axes)}
+    per_axis = {a: holdout_nrmse(ctx, ctx.Yh, [i], "report") for i, a in enumerate(nominal.axes)}
+    per_axis_c = {a: holdout_nrmse(ctx, ctx.Yh, [i], "choose") for i, a in enumerate(nominal.axes)}
+    from pzctl.analysis.effects import input_lines
+    from pzctl.analysis.identifiability import assess
+
+    ident = assess(ctx.U, ctx.Yh, ctx.resid, ctx.ts, split.fit, nominal.axes, input_lines(ctx.U[: split.n_fit], ctx.ts))
+    noid = ident["not_identifiable"]
     ranked: list[Ranked] = []
     for cause in causes:
         best: Ranked | None = None
         for i, a in enumerate(nominal.axes):
+            if a in noid.get(cause, {}):
+                continue
             say(f"extension {cause} on axis {a}")
             cand = FITTERS[cause](ctx, i)
             if cand is None:
                 continue
             Yh = cand.model.simulate(ctx.U, cand.sts)
             n_nom = per_axis[a]
-            n_ext = holdout_nrmse(ctx, Yh, [i])
+            n_ext = holdout_nrmse(ctx, Yh, [i], "report")
             gain = 1.0 - n_ext / n_nom if n_nom > 0 else 0.0
-            r = Ranked(cause, cand.axis, float(gain), cand.params, cand.evidence, float(n_nom), float(n_ext),
-                       bool(gain >= gain_min(cause)), cand)
-            if best is None or r.gain > best.gain:
+            nc = per_axis_c[a]
+            n_c = holdout_nrmse(ctx, Yh, [i], "choose")
+            gain_c = 1.0 - n_c / nc if nc > 0 else 0.0
+            if cause == "periodic_disturbance":
+                ok, why = line_test(ctx, cand, ctx.resid, i)
+            else:
+                ok, why = significance(cause, gain_c, nc, n_c, block_gains(ctx, ctx.Yh, Yh, i))
+            ev = dict(cand.evidence, not_significant_because=why) if why else cand.evidence
+            r = Ranked(cause, cand.axis, float(gain), cand.params, ev, float(n_nom), float(n_ext),
+                       ok, cand, gain_choose=float(gain_c))
+            if best is None or r.gain_choose > best.gain_choose:
                 best = r
         if best is None:
             why = {"cross_coupling": "needs at least two axes",
                    "resonance": "no oscillatory mode or spectral peak in the residual to start from"}
-            best = Ranked(cause, (), 0.0, {}, {"skipped": why.get(cause, "no candidate")}, float("nan"),
-                          float("nan"), False)
+            ev: dict[str, Any] = {"skipped": why.get(cause, "no candidate")}
+            if cause in noid:
+                ev = {"skipped": "not identifiable", "not_identifiable": noid[cause]}
+            best = Ranked(cause, (), 0.0, {}, ev, float("nan"), float("nan"), False)
         ranked.append(best)
-    # significant causes first (by gain), then the rest (by gain)
-    ranked.sort(key=lambda r: (not r.significant, -r.gain))
-    explain_away(ctx, ranked, say)
+    # significant causes first (by choose-part gain), then the rest
+    ranked.sort(key=lambda r: (not r.significant, -r.gain_choose))
+    explain_away(ctx, ranked, say, noid)
     hold = (float(record.t[split.n_fit] - record.t[0]), float(record.t[-1] - record.t[0]))
     if ranked and ranked[0].significant:
         top = ranked[0]
         res = Analysis(top.cause, top.axis, top.params, top.nrmse_nominal, top.nrmse_extended, top.gain, hold,
                        ranked, ctx, record, base)
     else:
-        n_nom = holdout_nrmse(ctx, ctx.Yh, idx_all)
+        n_nom = holdout_nrmse(ctx, ctx.Yh, idx_all, "report")
         res = Analysis("none", tuple(nominal.axes), {}, n_nom, n_nom, 0.0, hold, ranked, ctx, record, base)
     res.nominal_nrmse_per_axis = per_axis
+    res.not_identifiable = noid
+    res.warnings = ident["warnings"]
+    res.excitation = ident["excitation"]
+    t0r = record.t[0]
+    res.choose = (float(record.t[split.choose.start] - t0r), float(record.t[split.choose.stop - 1] - t0r))
+    res.report = (float(record.t[split.report.start] - t0r), float(record.t[-1] - t0r))
+    from pzctl.analysis.nominal import nominal_spec
+
+    res.nominal_assumptions = dict(nominal_spec(base), structure="per-axis mPI (12 plays, 3+3 superposition, "
+                                   "creep lags) -> lead-lag linear coupling -> one 2nd-order structural mode "
+                                   "per axis; latency 0..latency_max_samples per axis")
     res.elapsed_s = time.perf_counter() - t0
     say(f"done in {res.elapsed_s:.1f} s: {res.cause}")
     return res
 
 
-def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None]) -> None:
+def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
+                 noid: dict[str, dict[str, str]] | None = None) -> None:
     """Every other cause is refitted on top of the named (top) cause's extended twin — on the top cause's
     axis, and on its own axis if it was significant alone — and is significant only if it still gains
     its threshold there (``gain_given_top``, also in its evidence). A candidate that merely imitates the
@@ -233,31 +367,40 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None])
         axes = set(top_axes)
         if r.significant and r.axis:
             axes.add(ext.axes.index(r.axis[0]))
-        best: tuple[float, Candidate | None, int] | None = None
+        best: tuple[float, Candidate, int, tuple[bool, str]] | None = None
         for i in sorted(axes):
+            if ext.axes[i] in (noid or {}).get(r.cause, {}):
+                continue
             say(f"extension {r.cause} on axis {ext.axes[i]} on top of {top.cause}")
             cand = FITTERS[r.cause](ctx2, i)
             if cand is None:
                 continue
-            n_top = holdout_nrmse(ctx2, ctx2.Yh, [i])
-            n2 = holdout_nrmse(ctx2, cand.model.simulate(ctx2.U, cand.sts), [i])
+            n_top = holdout_nrmse(ctx2, ctx2.Yh, [i], "choose")
+            Y2 = cand.model.simulate(ctx2.U, cand.sts)
+            n2 = holdout_nrmse(ctx2, Y2, [i], "choose")
             g2 = 1.0 - n2 / n_top if n_top > 0 else 0.0
+            if r.cause == "periodic_disturbance":
+                sig = line_test(ctx2, cand, ctx2.resid, i)
+            else:
+                sig = significance(r.cause, g2, n_top, n2, block_gains(ctx2, ctx2.Yh, Y2, i))
             if best is None or g2 > best[0]:
-                best = (g2, cand, i)
+                best = (g2, cand, i, sig)
         if best is None:
             r.gain_given_top = 0.0
             r.significant = False
             continue
-        g2, cand, i = best
+        g2, cand, i, (ok, why) = best
         r.gain_given_top = float(g2)
         r.evidence = dict(r.evidence, gain_given_top=float(g2), top_cause=top.cause)
-        r.significant = bool(g2 >= gain_min(r.cause))
+        if why:
+            r.evidence["not_significant_given_top_because"] = why
+        r.significant = bool(ok)
         if r.significant:
             # report the fit made on top of the named cause (possibly on another axis than alone)
             r.axis, r.params, r.candidate = cand.axis, cand.params, cand
             r.evidence = dict(cand.evidence, gain_given_top=float(g2), top_cause=top.cause)
     ranked.sort(key=lambda r: (r is not top, not r.significant,
-                               -(r.gain_given_top if r.gain_given_top is not None else r.gain)))
+                               -(r.gain_given_top if r.gain_given_top is not None else r.gain_choose)))
 
 
 def terminal_progress(stream=sys.stderr) -> Callable[[str], None] | None:
