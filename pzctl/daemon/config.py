@@ -157,8 +157,11 @@ class DaemonConfig:
         return len(self.axes)
 
     def resolve(self, p: str) -> str:
-        """A path from the config, relative to the config file's directory."""
-        return p if os.path.isabs(p) else os.path.normpath(os.path.join(self.base_dir, p))
+        """A path from the config, relative to the config file's directory; a bare name not found there is
+        the shipped file of that name if there is one (pzctl.resources: configs from ``pzctl config init``)."""
+        from pzctl.resources import find
+
+        return p if os.path.isabs(p) else os.path.normpath(str(find(p, base=self.base_dir)))
 
     def runtime_path(self) -> Path:
         return Path(self.runtime_dir) if self.runtime_dir else default_runtime_dir()
@@ -359,8 +362,10 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     mode = v.choice(control, "mode", "control", MODES, "comp")
     dec = v.string(control, "decoupler", "control", default=None, allow_none=True)
     base = base_dir
-    if dec is not None and not os.path.isfile(dec if os.path.isabs(dec) else os.path.join(base, dec)):
-        raise v.err("control.decoupler", dec, "an existing decoupler YAML file (relative to the config)")
+    from pzctl.resources import find  # beside the config, else a shipped file of that name
+
+    if dec is not None and not find(dec, base=base).is_file():
+        raise v.err("control.decoupler", dec, "an existing decoupler YAML file (relative to the config, or shipped)")
     if mode == "comp+dec" and dec is None:
         raise v.err("control.mode", mode, "open or comp, or set control.decoupler to a decoupler file "
                     "(mode comp+dec needs one)")
