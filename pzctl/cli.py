@@ -27,6 +27,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pzctl.commands.control",
     "pzctl.commands.config",
     "pzctl.commands.identify",
+    "pzctl.commands.convert",
+    "pzctl.commands.scope",
 )
 
 

@@ -24,9 +24,11 @@ from pathlib import Path
 
 import yaml
 
+from pzctl import resources
+
 
 def _default_config() -> Path:
-    here = Path(__file__).resolve().parents[2] / "config" / "pzctl-sim.yaml"
+    here = resources.shipped(resources.SIM_CONFIG)
     return here
 
 

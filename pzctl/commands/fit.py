@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
-from pzctl.data import read_csv, write_csv
+from pzctl.data import AXIS_NAMES, read_csv, write_csv
 from pzctl.errors import DataError
 from pzctl.ident.offline import fit_record, predict_holdout
+from pzctl.progress import progress_for
 
 
 def register(sub) -> None:
@@ -19,7 +21,10 @@ def register(sub) -> None:
         "of its range) only drives the operator states. The hold-out (the rest after --train-until, or "
         "--holdout FILE) is only used for the reported figures.",
     )
-    p.add_argument("data", help="CSV recording: t,u_<axis>...,y_<axis>...")
+    p.add_argument("data", help="recording: CSV t,u_<axis>...,y_<axis>... or the recorder's .csv/.f64/.h5")
+    p.add_argument("--axes", default=None, metavar="x,y", type=parse_axes,
+                   help="identify only these axes (default: every axis that moved; one that never moved is "
+                   "skipped with a note)")
     p.add_argument("--train-from", type=float, default=None, metavar="T0",
                    help="start of the training part [s]; earlier samples only drive the operator states "
                    "(default: detected burn-in)")
@@ -37,8 +42,26 @@ def register(sub) -> None:
     p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
     p.add_argument("--drop-nan", action="store_true", help="drop rows with empty/NaN cells (then resample)")
     p.add_argument("--json", action="store_true", help="print figures as JSON")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress display (it shows only on a terminal)")
     p.set_defaults(func=run)
+
+
+def _expected_candidates(max_delay: int) -> int:
+    """Structures select_structure scores per axis (delay grid, its refinement, every size, the final delay
+    check): only to draw the progress bar, so an estimate (capped at 99 % until the axis is done)."""
+    from pzctl.ident.offline import KINDS, SIZES
+
+    step = max(1, max_delay // 10)
+    return max_delay // step + 1 + 2 * step - 2 + sum(len(SIZES[k]) for k in KINDS) + 4
+
+
+def parse_axes(text: str) -> tuple[str, ...]:
+    """``--axes x,y`` → ("x", "y"): known names, no repeats (else a usage error naming the option)."""
+    axes = tuple(a.strip() for a in text.split(",") if a.strip())
+    if not axes or any(a not in AXIS_NAMES for a in axes) or len(set(axes)) != len(axes):
+        names = ",".join(AXIS_NAMES)
+        raise argparse.ArgumentTypeError(f"{text!r}: expected distinct axis names from {names}, e.g. x,y")
+    return axes
 
 
 def run(args) -> int:
@@ -46,15 +69,28 @@ def run(args) -> int:
         raise DataError("--predict writes the hold-out's prediction: give --train-until T or --holdout OTHER.csv",
                         args.data)
     rec = read_csv(args.data, resample=args.resample or args.drop_nan,
-                   nan_policy="drop" if args.drop_nan else "error")
-    hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
+                   nan_policy="drop" if args.drop_nan else "error", axes=args.axes, skip_still=True)
+    for note in rec.notes:
+        print(f"pzctl fit: note: {note}", file=sys.stderr)
+    hold = read_csv(args.holdout, resample=args.resample, axes=rec.axes) if args.holdout else None
+
+    prog = progress_for(args, "fit")
+    n_ax = len(rec.axes)
+    expected = _expected_candidates(args.max_delay)
+    at = {"axis": -1, "seen": 0}
 
     def progress(msg: str) -> None:
-        if not args.quiet:
-            print(f"  {msg}", file=sys.stderr)
+        if msg.startswith("axis "):
+            at["axis"] += 1
+            at["seen"] = 0
+        elif "CV NRMSE" in msg:
+            at["seen"] += 1
+        prog.fraction((max(at["axis"], 0) + min(at["seen"] / expected, 0.99)) / n_ax, msg)
 
-    model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
-                             max_delay=args.max_delay, folds=args.folds, common=not args.per_axis, progress=progress)
+    with prog:
+        model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
+                                 max_delay=args.max_delay, folds=args.folds, common=not args.per_axis,
+                                 progress=progress)
     if args.save:
         model.to_yaml(args.save)
     if args.predict and (hold is not None or args.train_until is not None):

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from pzctl import resources
+
 #: Table 1 of the paper: (row, axis) → (NRMSE, NRMSE_c, NRMSE_cd)
 PAPER: dict[tuple[str, str], tuple[float, float, float]] = {
     ("sinusoid", "x"): (0.1299, 0.0263, 0.0163),
@@ -49,7 +51,7 @@ ROW_ORDER = ("sinusoid", "circle", "rectangle", "lissajous1", "lissajous2")
 SEQUENCE = ("sinusoid_x", "sinusoid_y", "circle", "rectangle", "lissajous1", "lissajous2")
 MODES = {"none": "open", "c": "comp", "cd": "comp+dec"}
 COLUMNS = {"none": "nrmse", "c": "nrmse_c", "cd": "nrmse_cd"}
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "pzctl-sim.yaml"
+DEFAULT_CONFIG = resources.shipped(resources.SIM_CONFIG)  # package data: works after a wheel install
 DEFAULT_RATE_HZ = 2000.0
 
 
