@@ -1,12 +1,12 @@
-"""End to end on the simulated stage: start the daemon, track the circle, check status, compare the
-recorded NRMSE with the offline simulation's figure (pzctl.experiment, same stage, same identification
-settings), stop it, read the recording."""
+"""End to end on the simulated stage: start the daemon, let it run its start-up identification, track the
+circle, check status, compare the recorded NRMSE with the offline session's (pzctl.experiments.session:
+the daemon's own loop, identifier and swap path on a simulated clock, same config), stop it, read the
+recording."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 from daemon_helpers import DaemonProc, wait_for
@@ -16,30 +16,12 @@ from pzctl.daemon.recorder import read_recording
 ROOT = Path(__file__).resolve().parents[1]
 STAGE = ROOT / "config" / "xyz200m-sim.yaml"
 RATE = 2000.0
+PERIODS = 2.0
 
 pytestmark = pytest.mark.slow
 
 
-def _nrmse(r, y):
-    return float(np.linalg.norm(r - y) / np.linalg.norm(r))
-
-
-@pytest.fixture(scope="module")
-def offline():
-    from pzctl.sim.stage import load_stage
-
-    from pzctl.experiment import ExperimentSettings, run_trajectory
-
-    if not STAGE.exists():
-        pytest.skip("config/xyz200m-sim.yaml not there")
-    stage = load_stage(STAGE, seed=0, ts=1.0 / RATE)
-    s = ExperimentSettings(rate_hz=RATE, warmup_periods=2.0, periods=2.0)
-    res = run_trajectory(stage, "circle", None, s, modes=("none", "c"))
-    return {m: {a: res["modes"][m]["axes"][a]["nrmse"] for a in ("x", "y")} for m in ("none", "c")}, s
-
-
-def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simulation(tmp_path, offline):
-    figures, settings = offline
+def _raw(tmp_path) -> dict:
     raw = yaml.safe_load((ROOT / "config" / "pzctl-sim.yaml").read_text())
     raw["name"] = "e2e"
     raw["runtime_dir"] = str(tmp_path / "rt")
@@ -47,18 +29,46 @@ def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simula
     raw["loop"]["rate_hz"] = RATE
     raw["loop"]["max_missed_ms"] = 3.6e6  # a loaded CI machine must not fault the run
     raw["loop"]["cpu"] = None
-    ident = settings.ident_settings()
-    raw["ident"].update({"n_k": ident.n_k, "n_t": ident.n_t})
     raw["driver"]["options"]["stage_config"] = str(STAGE)
+    raw["control"]["decoupler"] = str(ROOT / "config" / "decoupler-xyz200m.yaml")
+    return raw
+
+
+@pytest.fixture(scope="module")
+def offline():
+    from pzctl.experiments.session import Session
+    from pzctl.experiments.table1 import experiment_config
+    from pzctl.metrics import nrmse_paper
+
+    cfg = experiment_config(ROOT / "config" / "pzctl-sim.yaml", RATE)
+    out = {}
+    for mode in ("open", "comp"):
+        with Session(cfg, adapt=mode != "open") as s:
+            s.startup()
+            s.mode(mode)
+            t0, period = s.track("circle")
+            s.run(t0 + PERIODS * period - s.t)
+            rec = s.recording().window(t0, t0 + PERIODS * period)
+            out[mode] = {a: nrmse_paper(rec.r[:, i], rec.y[:, i]) for i, a in enumerate("xy")}
+    return out
+
+
+def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_session(tmp_path, offline):
+    from pzctl import trajectories as T
+    from pzctl.commands.demo import measure
+
+    raw = _raw(tmp_path)
+    startup = raw["ident"]["startup_s"]
     with DaemonProc(tmp_path, yaml.safe_dump(raw), name="e2e") as d, d.client() as c:
         s = c.status()
         assert s["state"] == "running" and s["driver"]["name"] == "sim" and "simulated" in s["driver"]["identity"]
         rec = tmp_path / "state" / "recordings" / "circle.csv"
         c.record_start(rec.name)
+        wait_for(lambda: c.status()["ticks"] >= startup * RATE, timeout=600, step=0.2)
         c.track("circle")
         period = 1.0 / 0.3
-        t_total = (settings.warmup_periods + settings.periods) * period + 0.5  # + the approach ramp
-        wait_for(lambda: c.status()["recording"]["rows"] >= t_total * RATE, timeout=600, step=0.5)
+        n_rows = c.status()["recording"]["rows"] + (PERIODS * period + 1.0) * RATE
+        wait_for(lambda: c.status()["recording"]["rows"] >= n_rows, timeout=600, step=0.5)
         s = c.status()
         assert s["state"] == "running" and s["fault"] is None and s["reference"] == "track"
         assert s["solver"]["solves"] > 0 and s["weights"]["swaps"] > 0 and s["weights"]["version"] > 0
@@ -68,14 +78,13 @@ def test_daemon_tracks_the_circle_on_the_simulated_stage_like_the_offline_simula
         assert d.wait() == 0
     data = read_recording(rec)
     assert data["t"].size == out["rows"]
-    # the last two periods, by tick index (skipped ticks, if any, are gaps in k)
-    k = data["k"]
-    m = k >= k[-1] - settings.periods * period * RATE
-    got = {a: _nrmse(data[f"r_{a}"][m], data[f"y_{a}"][m]) for a in ("x", "y")}
+    traj = T.make_trajectory("circle", [a["gain_um_per_v"] for a in raw["axes"]])
+    got = measure(data, traj, PERIODS, startup, raw["reference"]["approach_speed_um_s"])
     for a in ("x", "y"):
-        # compensated: far better than open loop, and close to the offline run, which swaps each new model
-        # in within the tick and never misses one (measured here: daemon 0.018/0.016 on a loaded machine,
-        # offline 0.006/0.009, open loop 0.15/0.14, paper's compensated figure 0.025/0.028)
-        assert got[a] < 0.2 * figures["none"][a], (a, got, figures)
-        assert got[a] <= 3.0 * figures["c"][a] + 0.005, (a, got, figures)
-    print(f"\nNRMSE daemon {got}, offline {figures['c']}, open loop {figures['none']}")
+        # the same loop code, identifier and swap path as the offline session: only the clock is real here
+        # (solve latency, pick-up, missed ticks); the issue's bound is 1.2× the offline figure
+        assert got["nrmse"][a] <= 1.2 * offline["comp"][a], (a, got["nrmse"], offline)
+        assert got["nrmse"][a] < 0.2 * offline["open"][a]
+    assert got["mean_abs_um"]["z"] <= 0.5, got["mean_abs_um"]  # the still axis too (start-up identification)
+    print(f"\nNRMSE daemon {got['nrmse']}, offline {offline['comp']}, open loop {offline['open']}; "
+          f"mean |e| {got['mean_abs_um']}")

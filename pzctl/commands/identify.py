@@ -1,8 +1,9 @@
 """``pzctl identify``: multisine identification of the compensated stage and the decoupler design.
 
-Runs on the simulated stage (``--config STAGE.yaml``); the procedure (pre-identification of the mPI
-compensator, one multisine experiment per axis, FRF, fits, decoupler, pole check) is
-:mod:`pzctl.control.identify` and works on any object with the stage interface (reset/step/simulate).
+Runs on the simulated stage (``--config STAGE.yaml``, under the shipped daemon config) or through any
+daemon config's driver (``--daemon-config``); the procedure (pre-identification of the mPI compensator,
+one multisine experiment per axis, FRF, fits, decoupler, pole check) is :mod:`pzctl.control.identify`,
+run through the daemon's own loop (:mod:`pzctl.experiments.session`).
 ``--fsm DIR`` instead estimates the 3 × 3 FRF of the measured FSM benchmark data (Floren et al.,
 CC BY 4.0) with the same estimator and fits.
 """
@@ -46,38 +47,33 @@ def run(args) -> int:
     if args.fsm:
         return _fsm(args)
     from pzctl.control.identify import identify
-    from pzctl.sim.stage import load_stage
+    from pzctl.experiments.table1 import DEFAULT_CONFIG, experiment_config
 
     if args.rate <= 0:
         raise ConfigError("--rate", args.rate, "a rate > 0 Hz")
-    drv = None
     if args.daemon_config:
-        from pzctl.control.hwstage import DriverStage
         from pzctl.daemon.config import load_config
-        from pzctl.daemon.loop import driver_spec
-        from pzctl.hw.base import load_driver
 
         cfg = load_config(args.daemon_config)
-        drv = load_driver(cfg.driver_name)()
-        try:  # a driver that fails to come up is still shut down (its port closed), then the error shows
-            drv.configure(driver_spec(cfg))
-            drv.activate()
-            stage = DriverStage(drv, cfg, pace=False if args.no_pace else None)
-        except BaseException:
-            drv.shutdown()
-            raise
+        if cfg.decoupler is not None:  # the decoupler being identified must not shape its own measurement
+            cfg = experiment_config(args.daemon_config, None, {"control.decoupler": None, "control.mode": "comp"})
         args.rate = cfg.rate_hz
         source = f"{args.daemon_config} (driver {cfg.driver_name})"
+        realtime = not args.no_pace
     else:
-        stage = load_stage(args.config, seed=args.seed, ts=1.0 / args.rate)
+        stage = Path(args.config)
+        if not stage.exists() and not stage.is_absolute():
+            stage = Path(__file__).resolve().parents[2] / args.config
+        if not stage.exists():
+            raise ConfigError("--config", args.config, "an existing simulated stage YAML")
+        # the shipped daemon config on this stage: its grids, identification window, limits
+        cfg = experiment_config(DEFAULT_CONFIG, args.rate, {
+            "driver.options.stage_config": str(stage.resolve()), "driver.options.seed": int(args.seed),
+            "control.decoupler": None, "control.mode": "comp"})
         source = str(args.config)
-    try:
-        res = identify(stage, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
-                       method=args.discretisation)
-    finally:
-        if drv is not None:
-            drv.deactivate()
-            drv.shutdown()
+        realtime = False
+    res = identify(cfg, model_kind=args.model, filter_order=args.order, cutoff_hz=args.cutoff,
+                   method=args.discretisation, realtime=realtime)
     rep = res.report
     rep["config"] = source
     if args.out:

@@ -5,7 +5,7 @@
 - :mod:`pzctl.control.lti`: state-space toolkit (combine, invert, discretise, poles, per-tick filter);
 - :mod:`pzctl.control.decoupler`: design, the per-tick ``Decoupler`` and its YAML form;
 - :mod:`pzctl.control.identify`: the identification procedure (``pzctl identify``);
-- :mod:`pzctl.control.loop`: deterministic simulation loops of the compensated stage;
+- :mod:`pzctl.control.law`: the control law, one step per tick (the daemon's loop and every experiment);
 - :mod:`pzctl.control.fsm`: the measured FSM benchmark's FRF.
 
 For the daemon: ``load_decoupler(path, axes=..., ts=...)`` → ``Decoupler`` with ``reset(r0, y0)``,

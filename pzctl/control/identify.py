@@ -1,14 +1,17 @@
 """Identification of the compensated plant by a multisine on each axis, fits, and the decoupler design
 (paper §4.2): the procedure behind ``pzctl identify``.
 
+Everything runs through the daemon's own loop (:class:`pzctl.experiments.session.Session`: its control
+law, identifier and swap path; on a simulated clock for the sim driver, paced in real time for hardware).
+
 1. **Pre-identification** (the mPI compensator needs a model before the plant it linearises can be
-   measured): the compensator starts from the linear model and runs with online identification over
-   recursive databases on a three-axis sine excitation at the trajectories' amplitude (±2 V, 0.23–0.37 Hz)
-   for ``pre_s`` seconds; the model is then frozen.
+   measured): the daemon's start-up excitation (``pzctl.trajectories.excitation``: ±2 V, 0.23–0.37 Hz on
+   every axis) for ``pre_s`` seconds with online identification over the config's recursive window; then
+   identification is switched off (the model frozen).
 2. **Sweep**: one experiment per axis: a Schroeder-phase multisine on that axis's desired input
    (log-spaced lines ``f_lo``–``f_hi``), the other axes held at 0 µm; ``skip`` transient periods, then
-   ``periods`` measured periods. The plant is taken as the loop sees it: y_d,k → y_{k−1} (one sample of
-   loop delay, see :mod:`pzctl.control.loop`).
+   ``periods`` measured periods. The plant is taken as the loop sees it: y_d,k → y_{k−1} (a recorded row
+   holds the position read at the start of its tick: one sample of loop delay).
 3. **FRF** by the period-averaged DFT ratio at the excited lines (``frf_periodic``), MIMO by least squares
    over the experiments (here U is diagonal).
 4. **Fits** per element on [f_lo, fit_hi]: the paper's first-order all-pass, and a low-order rational
@@ -29,7 +32,6 @@ import numpy as np
 from pzctl.control.decoupler import Decoupler, DecouplerDesign, plant_ss
 from pzctl.control.fit import fit_allpass, fit_error, fit_rational
 from pzctl.control.frf import FRF, frf_periodic, multisine, multisine_bins
-from pzctl.control.loop import CompensatedLoop, IdentSettings, default_ident
 
 
 @dataclass
@@ -69,37 +71,29 @@ def period_samples(ts: float, seconds: float = 4.096) -> int:
     return int(2 ** round(np.log2(seconds / ts)))
 
 
-def pre_excitation(stage, seconds: float) -> np.ndarray:
-    n = round(seconds / stage.ts)
-    t = np.arange(n) * stage.ts
-    amp = 2.0 * np.asarray(stage.gain_um_per_v)  # ±2 V of the linearised input, as the trajectories
-    freqs = (0.3, 0.23, 0.37)
-    R = np.zeros((n, len(stage.axes)))
-    env = np.minimum(1.0, t / 2.0)
-    for i in range(len(stage.axes)):
-        R[:, i] = env * amp[i] * np.sin(2 * np.pi * freqs[i % 3] * t + 0.7 * i)
-    return R
+def sweep(session, s: SweepSettings) -> tuple[FRF, dict]:
+    """One multisine experiment per axis through the (frozen) compensator, mode comp; FRF y_d → y_{k−1}."""
+    from pzctl.daemon import reference as refs
 
-
-def sweep(loop: CompensatedLoop, s: SweepSettings, decoupler: Decoupler | None = None) -> tuple[FRF, dict]:
-    """One multisine experiment per axis through the (frozen) compensator; FRF y_d → y_{k−1}."""
-    st = loop.stage
-    n = len(st.axes)
+    ts = session.ts
+    n = session.n
     if s.n_period is None:
-        s.n_period = period_samples(st.ts)
-    bins = multisine_bins(s.n_period, 1.0 / st.ts, s.f_lo, s.f_hi, s.n_lines)
-    ms = multisine(s.n_period, 1.0 / st.ts, bins, rms=s.rms_um)
+        s.n_period = period_samples(ts)
+    bins = multisine_bins(s.n_period, 1.0 / ts, s.f_lo, s.f_hi, s.n_lines)
+    ms = multisine(s.n_period, 1.0 / ts, bins, rms=s.rms_um)
     N = (s.skip + s.periods) * s.n_period
     R_all = np.zeros((n, N, n))
     Y_all = np.zeros((n, N, n))
     for j in range(n):
-        R = np.zeros((N, n))
-        R[:, j] = np.tile(ms, s.skip + s.periods)
-        res = loop.run(R, decoupler)
-        R_all[j] = res.R if decoupler is not None else res.YD
-        # the loop's measurement at tick k is y_{k−1}: periodic steady state → circular shift by one
-        Y_all[j] = np.roll(res.Y, 1, axis=0)
-    fr = frf_periodic(R_all, Y_all, 1.0 / st.ts, s.n_period, bins=bins, skip_periods=s.skip)
+        R = np.zeros((N + 1, n))
+        R[:N, j] = np.tile(ms, s.skip + s.periods)
+        R[N, j] = ms[0]
+        t0 = session.play(refs.Samples(ts, R, name=f"multisine {j}"))
+        session.run(t0 + N * ts - session.t + ts)
+        rec = session.recording().window(t0 - 0.5 * ts, t0 + (N - 0.5) * ts)
+        R_all[j] = rec.r[:N]
+        Y_all[j] = rec.y[:N]  # y read at tick k answers u_{k−1}: already y_{k−1} against r_k
+    fr = frf_periodic(R_all, Y_all, 1.0 / ts, s.n_period, bins=bins, skip_periods=s.skip)
     return fr, {"R": R_all, "Y": Y_all, "bins": bins}
 
 
@@ -131,37 +125,48 @@ def fit_all(fr: FRF, s: SweepSettings):
     return ap, ra, cp, err, ecp
 
 
-def identify(stage, *, ident: IdentSettings | None = None, sweep_settings: SweepSettings | None = None,
-             model_kind: str = "rational", filter_order: int = 2, cutoff_hz: float = 30.0,
-             method: str = "tustin", keep_records: bool = False) -> IdentResult:
-    """The whole procedure on a stage object (``pzctl.sim.stage.Stage`` or anything with its interface)."""
+def identify(cfg, *, sweep_settings: SweepSettings | None = None, model_kind: str = "rational",
+             filter_order: int = 2, cutoff_hz: float = 30.0, method: str = "tustin", keep_records: bool = False,
+             realtime: bool = False, driver=None, seed: int | None = None) -> IdentResult:
+    """The whole procedure on a daemon config (``pzctl.daemon.config``): its driver, rate, grids and
+    identification window. ``realtime``: pace on the real clock (hardware)."""
+    from pzctl.daemon import reference as refs
+    from pzctl.experiments.session import Session
+    from pzctl.trajectories import excitation
+
     t0 = time.perf_counter()
-    ident = ident or default_ident(1.0 / stage.ts)
     s = sweep_settings or SweepSettings()
-    stage.reset()
-    loop = CompensatedLoop(stage, ident=ident)
-    loop.run(pre_excitation(stage, s.pre_s))
-    n_db = int(loop.ident.counters["databases"]) if loop.ident is not None else 0
-    swaps = loop.swaps
-    loop.freeze()
-    fr, rec = sweep(loop, s)
+    with Session(cfg, seed=seed, realtime=realtime, driver=driver, adapt=True) as sess:
+        if cfg.mode != "comp":
+            sess.mode("comp")
+        exc = excitation([a.gain_um_per_v for a in cfg.axes], duration_s=s.pre_s)
+        t_exc = sess.play(refs.Trajectory(exc, "pre-identification"))
+        sess.run(t_exc + s.pre_s - sess.t)
+        n_db = sess.stats.databases
+        swaps = sess.loop.swaps
+        sess.set_adapt(False)
+        fr, rec = sweep(sess, s)
+        ts = sess.ts
+        axes = tuple(cfg.axis_names)
     t_sim = time.perf_counter() - t0
     ap, ra, cp, err, ecp = fit_all(fr, s)
-    axes = tuple(stage.axes)
     plant = tuple(tuple(row) for row in (ra if model_kind == "rational" else ap))
     coupling = tuple(tuple(row) for row in cp) if model_kind == "rational" else None
-    design = DecouplerDesign(axes, plant, stage.ts, filter_order, cutoff_hz, method, None,
-                             {"identified_with": "multisine", "sweep": s.to_dict(), "ident": ident.to_dict(),
+    ident = {"n_k": cfg.ident_options.get("n_k"), "n_t": cfg.ident_options.get("n_t"),
+             "grid": cfg.model_options.get("grid"), "options": {k: v for k, v in cfg.ident_options.items()
+                                                               if k not in ("n_k", "n_t")}}
+    design = DecouplerDesign(axes, plant, ts, filter_order, cutoff_hz, method, None,
+                             {"identified_with": "multisine", "sweep": s.to_dict(), "ident": ident,
                               "model_kind": model_kind}, coupling)
     dec = Decoupler(design)
     # cross-checks: the designed loop against both fitted plant models
-    p_ap = dec.closed_loop_poles(plant_ss(ap, stage.ts))
-    p_ra = dec.closed_loop_poles(plant_ss(ra, stage.ts))
+    p_ap = dec.closed_loop_poles(plant_ss(ap, ts))
+    p_ra = dec.closed_loop_poles(plant_ss(ra, ts))
     summ = dec.summary()
     low = fr.low_frequency_gain(2.0)
     report = {
         "axes": list(axes),
-        "ts": stage.ts,
+        "ts": ts,
         "pre_identification": {"seconds": s.pre_s, "databases": n_db, "swaps": swaps},
         "frf_lines": int(fr.freqs.size),
         "low_frequency_gain": low.tolist(),

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing as mp
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,7 +84,10 @@ class Session:
     (``driver.options.overrides``); ``seed``: the sim driver's noise seed."""
 
     def __init__(self, cfg, *, seed: int | None = None, overrides: dict | None = None,
-                 solve_latency_s: float = SOLVE_LATENCY_S, adapt: bool | None = None) -> None:
+                 solve_latency_s: float = SOLVE_LATENCY_S, adapt: bool | None = None, realtime: bool = False,
+                 driver=None) -> None:
+        """``realtime``: pace the ticks on the real clock (a hardware driver: ``pzctl identify -d``);
+        ``driver``: an already constructed driver (default: the config's, built here)."""
         from pzctl.daemon.config import find_driver_class
         from pzctl.daemon.loop import Loop, driver_spec, load_decoupler
         from pzctl.daemon.model import W_HDR, build_initial
@@ -98,11 +102,12 @@ class Session:
         n = self.n = cfg.n_axes
         self.ts = 1.0 / cfg.rate_hz
         self.latency_ns = round(solve_latency_s * 1e9)
-        self.clock = SimClock()
+        self.realtime = bool(realtime)
+        self.clock = time.monotonic_ns if self.realtime else SimClock()
         self.plumb = plumb = build_initial(cfg)
         comp = Compensator(plumb.model)
         dec = load_decoupler(cfg)
-        drv = find_driver_class(cfg.driver_name)()
+        drv = driver if driver is not None else find_driver_class(cfg.driver_name)()
         spec = driver_spec(cfg)
         if seed is not None or overrides is not None:
             opts = dict(spec.options)
@@ -111,8 +116,12 @@ class Session:
             if overrides is not None:
                 opts["overrides"] = overrides
             spec = dataclasses.replace(spec, options=opts)
-        drv.configure(spec)
-        drv.activate()
+        try:  # a driver that fails to come up is still shut down (its port closed), then the error shows
+            drv.configure(spec)
+            drv.activate()
+        except BaseException:
+            drv.shutdown()
+            raise
         self.driver = drv
         self.feed_ticks = max(1, round(cfg.feed_period_s * cfg.rate_hz))
         cap = max(4 * self.feed_ticks, 1024)
@@ -154,12 +163,20 @@ class Session:
     def run_ticks(self, n_ticks: int) -> None:
         loop, clock, beats = self.loop, self.clock, self.beats.cells
         tick, idle = loop.tick, loop.idle
+        if self.realtime:
+            from pzctl.daemon.pacer import wait_until
+
+            paced = loop._paced
         for _ in range(int(n_ticks)):
-            clock.ns = loop.deadline
-            beats[0] = clock.ns
-            if self._pending and self._pending[0][0] <= clock.ns:
+            if self.realtime:
+                now = None if paced else wait_until(loop.deadline, loop.spin_ns, clock)
+                beats[0] = clock()
+            else:
+                clock.ns = now = loop.deadline
+                beats[0] = now
+            if self._pending and self._pending[0][0] <= beats[0]:
                 self.wpub.publish(self._pending.pop(0)[1])
-            t_done = tick(clock.ns)
+            t_done = tick(now)
             if idle(t_done, loop.deadline):
                 raise RuntimeError("the loop exited during an offline session")
             self.stats.ticks += 1
@@ -184,7 +201,7 @@ class Session:
             return
         U, Y = pairs
         self._u_prev = U[-1] if rows.shape[0] == 1 else rows[-1, P.row_slices(self.n)[1]].copy()
-        t_db = self.clock.ns
+        t_db = int(self.clock())
         for up in self.ident.push(U, Y):
             self.stats.databases += 1
             if up.solve_s is not None:
@@ -230,6 +247,15 @@ class Session:
         if not rep.get("ok"):
             raise ValueError(rep.get("error"))
 
+    def play(self, src) -> float:
+        """Run a reference source object (pzctl.daemon.reference) through the loop's ``track``; returns the
+        loop time at which it starts after the approach ramp."""
+        rep = self.command({"kind": "track", "source": src})
+        if not rep.get("ok"):
+            raise ValueError(rep.get("error"))
+        law_src = self.loop.law.src
+        return self.loop.law.src_t0 + (law_src.starts[-1] if hasattr(law_src, "starts") else 0.0)
+
     def track(self, name: str, repeat: bool = True, **options) -> tuple[float, float]:
         """Track a trajectory (the daemon's ``track``: approach ramp, then the trajectory). Returns the loop
         time at which the trajectory proper starts and its period [s]."""
@@ -252,7 +278,7 @@ class Session:
         return Recording(rows[:, P.ROW_T], rows[:, rc], rows[:, uc], rows[:, yc], rows[:, P.ROW_STATE])
 
     def status(self) -> dict:
-        self.loop._hk_status(self.clock.ns)
+        self.loop._hk_status(int(self.clock()))
         return P.decode_status(self.status_buf.read_latest(), self.cfg.axis_names)
 
     def close(self) -> None:
