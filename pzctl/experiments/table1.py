@@ -17,9 +17,10 @@ Two forms:
 - **warm-up** (per row): the same session order, but each trajectory first runs ``warmup_periods``
   periods (identification running, nothing measured), then ``periods`` measured periods.
 
-NRMSE = ‖r − y‖₂/‖r‖₂ per axis over the measured samples, as the daemon records them (a row's y is
-the position read at the start of its tick). The "Sinusoid" rows are the driven axis of ``sinusoid_x``
-(x row) and ``sinusoid_y`` (y row); the still axis of those gives the cross-talk figure (µm rms).
+NRMSE = ‖r − y‖₂/‖r‖₂ (``pzctl.metrics.nrmse_paper``) per axis over the measured samples, as the daemon
+records them (a row's y is the position read at the start of its tick). The "Sinusoid" rows are the
+driven axis of ``sinusoid_x`` (x row) and ``sinusoid_y`` (y row); the still axis of those gives the
+cross-talk figure (µm rms).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pzctl.metrics import nrmse_paper
 
 #: Table 1 of the paper: (row, axis) → (NRMSE, NRMSE_c, NRMSE_cd)
 PAPER: dict[tuple[str, str], tuple[float, float, float]] = {
@@ -91,8 +94,8 @@ def experiment_config(path: str | Path = DEFAULT_CONFIG, rate_hz: float | None =
 
 
 def _nrmse(r: np.ndarray, y: np.ndarray) -> float | None:
-    nr = float(np.linalg.norm(r))
-    return float(np.linalg.norm(r - y) / nr) if nr > 1e-9 else None
+    """The paper's NRMSE; None where the reference does not move (a still axis: see rms/mean |e|)."""
+    return nrmse_paper(r, y) if float(np.ptp(r)) > 0.0 else None
 
 
 def run_session(cfg, mode: str, names: Sequence[str] = SEQUENCE, *, periods: float = 2.0,
