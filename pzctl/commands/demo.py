@@ -72,6 +72,13 @@ def run(args) -> int:
     opts = raw.get("driver", {}).get("options", {})
     if isinstance(opts.get("stage_config"), str) and not Path(opts["stage_config"]).is_absolute():
         opts["stage_config"] = str(cfg_path.parent / opts["stage_config"])
+    ctl = raw.get("control") or {}
+    for key in ("decoupler",):  # files named relative to the given config stay where they are
+        if isinstance(ctl.get(key), str) and not Path(ctl[key]).is_absolute():
+            ctl[key] = str(cfg_path.parent / ctl[key])
+    mdl = raw.get("model") or {}
+    if isinstance(mdl.get("initial"), str) and mdl["initial"] != "linear" and not Path(mdl["initial"]).is_absolute():
+        mdl["initial"] = str(cfg_path.parent / mdl["initial"])
     demo_cfg = Path(tmp.name) / "demo.yaml"
     demo_cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     args.config = str(demo_cfg)
@@ -89,6 +96,7 @@ def run(args) -> int:
     startup = cfg.ident_startup_s if cfg.ident_enabled else 0.0
     _pzctl("start", "-c", args.config)
     lat: list[float] = []
+    last: dict = {}
     try:
         with Client.for_config(args.config) as c:
             c.record_start(rec.name)
@@ -107,8 +115,10 @@ def run(args) -> int:
                     c.track(args.trajectory)
                     tracking_since = loop_t
                     phase = f"tracking {args.trajectory}"
-                if s.get("last_swap_latency_ms") is not None:
-                    lat.append(float(s["last_swap_latency_ms"]))
+                w = s.get("weights") or {}
+                if w.get("last_swap_latency_ms") is not None:
+                    lat.append(float(w["last_swap_latency_ms"]))
+                last = s
                 el = time.monotonic() - t0
                 line = (f"t={el:5.1f}s {phase} {s['state']} mode={s.get('mode')} "
                         f"rate={s.get('rate_achieved_hz') or 0:7.1f} Hz missed={s.get('missed')} "
@@ -129,7 +139,10 @@ def run(args) -> int:
         _pzctl("stop", "-c", args.config)
     res = measure(read_recording(str(rec)), traj, args.periods, startup, cfg.approach_speed_um_s)
     res.update({"trajectory": args.trajectory, "mode": args.mode, "rate_hz": args.rate,
-                "swap_latency_ms_median": float(np.median(lat)) if lat else None})
+                "swap_latency_ms_median": float(np.median(lat)) if lat else None,
+                # a loaded machine misses ticks (held outputs, the reference jumps): say so beside the figures
+                "ticks": last.get("ticks"), "missed": last.get("missed"),
+                "rate_achieved_hz": last.get("rate_achieved_hz")})
     res["paper"] = paper_row(args.trajectory, args.mode)
     if args.json:
         print(json.dumps(res, indent=2))
