@@ -63,6 +63,8 @@ def test_bad_options_are_user_errors(capsys):
     assert "--periods" in capsys.readouterr().err
     assert main(["sim", "table1", "--latency", "nan", "--json"]) == 2
     assert "--latency" in capsys.readouterr().err
+    assert main(["sim", "table1", "--jobs", "0", "--json"]) == 2
+    assert "--jobs" in capsys.readouterr().err
 
 
 def test_a_config_without_decoupler_is_refused_by_name(tmp_path, capsys):
@@ -70,7 +72,7 @@ def test_a_config_without_decoupler_is_refused_by_name(tmp_path, capsys):
     p.write_text((ROOT / "config" / "pzctl-sim.yaml").read_text().replace(
         "decoupler: decoupler-xyz200m.yaml", "decoupler: null").replace(
         "stage_config: xyz200m-sim.yaml", f"stage_config: {ROOT / 'config' / 'xyz200m-sim.yaml'}"))
-    assert main(["sim", "table1", "--config", str(p), "--form", "sequence", "--json"]) == 2
+    assert main(["sim", "table1", "--config", str(p), "--form", "sequence", "--jobs", "1", "--json"]) == 2
     assert "control.decoupler" in capsys.readouterr().err
 
 
@@ -86,7 +88,7 @@ def test_json_of_the_cli_has_both_forms(tmp_path, monkeypatch, capsys):
                 "swaps": 0, "databases": 0, "published": 0, "ticks": 0, "seconds": 0.0}
 
     monkeypatch.setattr(t1, "run_session", fake_session)
-    assert main(["sim", "table1", "--json"]) == 0
+    assert main(["sim", "table1", "--jobs", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert len(res["sequence"]) == 10 and len(res["rows"]) == 10
     assert {"calibrated_rows", "cd_le_paper_rows", "improvement_ge_paper_rows"} <= set(res["checks"]["sequence"])

@@ -25,6 +25,8 @@ def register(simsub) -> None:
     p.add_argument("--form", choices=("both", "sequence", "warmup"), default="both")
     p.add_argument("--latency", type=float, default=None,
                    help="solve latency [s]: database complete → weights published (default: measured figure)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="sessions run in this many processes (default: the number of CPUs; 1: in this process)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write Fig. 6 and Fig. 7 as PNG into DIR")
     p.set_defaults(func=run)
@@ -37,13 +39,15 @@ def run(args) -> int:
     if args.rate < 0 or args.warmup < 0 or args.periods <= 0:
         raise ConfigError("--rate/--warmup/--periods", (args.rate, args.warmup, args.periods),
                           "rate >= 0 (0: the config's), warm-up >= 0, periods > 0")
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError("--jobs", args.jobs, "a number of processes >= 1")
     if args.latency is not None and not args.latency >= 0:
         raise ConfigError("--latency", args.latency, "a latency >= 0 s")
     forms = ("sequence", "warmup") if args.form == "both" else (args.form,)
     log = None if args.json else (lambda m: print(m, file=sys.stderr))
     res = run_table1(args.config, rate_hz=args.rate or None, seed=args.seed, periods=args.periods,
                      warmup_periods=args.warmup, forms=forms, solve_latency_s=args.latency,
-                     keep_signals=bool(args.plots), log=log)
+                     keep_signals=bool(args.plots), jobs=args.jobs, log=log)
     if args.plots:
         from pzctl.plots import table1_figures
 

@@ -25,6 +25,7 @@ cross-talk figure (µm rms).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -167,11 +168,15 @@ def _cross_talk(sessions: dict[str, dict[str, Any]]) -> dict[str, dict[str, floa
     return out
 
 
+def _warm(form: str, warmup_periods: float) -> float:
+    return 0.0 if form == "sequence" else warmup_periods
+
+
 def run_table1(config_path: str | Path = DEFAULT_CONFIG, *, rate_hz: float | None = DEFAULT_RATE_HZ,
                seed: int | None = None, periods: float = 2.0, warmup_periods: float = 3.0,
                forms: Sequence[str] = ("sequence", "warmup"), names: Sequence[str] = SEQUENCE,
                solve_latency_s: float | None = None, keep_signals: bool = False, overrides: dict | None = None,
-               log=None) -> dict[str, Any]:
+               jobs: int | None = None, log=None) -> dict[str, Any]:
     """Both forms of the table. Returns ``{"rows": warm-up form rows, "sequence": sequence form rows,
     "cross_talk_rms_um", "settings", "sessions", "seconds"}`` (a form not run is absent)."""
     from pzctl.experiments.session import SOLVE_LATENCY_S
@@ -184,15 +189,30 @@ def run_table1(config_path: str | Path = DEFAULT_CONFIG, *, rate_hz: float | Non
         raise ConfigError("control.decoupler", None, f"a decoupler file in {config_path} (column NRMSE_cd)")
     result: dict[str, Any] = {}
     sessions_all: dict[str, Any] = {}
-    for form in forms:
-        warm = 0.0 if form == "sequence" else warmup_periods
-        sessions = {}
-        for m, mode in MODES.items():
+    jobs_list = [(form, m, mode) for form in forms for m, mode in MODES.items()]
+    kw = {"periods": periods, "seed": seed, "solve_latency_s": solve_latency_s, "keep_signals": keep_signals,
+          "overrides": overrides}
+    done: dict[tuple[str, str], dict[str, Any]] = {}
+    n_jobs = max(1, min(int(jobs or os.cpu_count() or 1), len(jobs_list)))
+    if n_jobs == 1:
+        for form, m, mode in jobs_list:
             if log:
                 log(f"{form} form: session in mode {mode} …")
-            sessions[m] = run_session(cfg, mode, names, periods=periods, warmup_periods=warm, seed=seed,
-                                      solve_latency_s=solve_latency_s, keep_signals=keep_signals,
-                                      overrides=overrides)
+            done[(form, m)] = run_session(cfg, mode, names, warmup_periods=_warm(form, warmup_periods), **kw)
+    else:
+        # the six sessions are independent (each its own loop, stage, shared memory): one process each
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        if log:
+            log(f"{len(jobs_list)} sessions (2 forms × 3 modes) in {n_jobs} processes …")
+        with ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = {(form, m): ex.submit(run_session, cfg, mode, names, warmup_periods=_warm(form, warmup_periods),
+                                         **kw) for form, m, mode in jobs_list}
+            for key, f in futs.items():
+                done[key] = f.result()
+    for form in forms:
+        sessions = {m: done[(form, m)] for m in MODES}
         key = "sequence" if form == "sequence" else "rows"
         result[key] = _table(sessions, names)
         result["cross_talk_rms_um" if form == "warmup" else "sequence_cross_talk_rms_um"] = _cross_talk(sessions)
@@ -204,7 +224,8 @@ def run_table1(config_path: str | Path = DEFAULT_CONFIG, *, rate_hz: float | Non
         "ident": {"n_k": id_opts.get("n_k"), "n_t": id_opts.get("n_t"),
                   "database_s": id_opts.get("n_k", 0) / cfg.rate_hz, "startup_s": cfg.ident_startup_s,
                   "grid": cfg.model_options.get("grid")},
-        "decoupler": cfg.decoupler, "solve_latency_s": SOLVE_LATENCY_S if solve_latency_s is None else solve_latency_s,
+        "jobs": n_jobs, "decoupler": cfg.decoupler,
+        "solve_latency_s": SOLVE_LATENCY_S if solve_latency_s is None else solve_latency_s,
         "initial_model": cfg.model_initial, "stage": cfg.driver_options.get("stage_config"),
     }
     result["sessions"] = {form: {m: {k: v for k, v in s.items() if k != "trajectories"} for m, s in ss.items()}
