@@ -67,7 +67,7 @@ from typing import Any
 
 import numpy as np
 from pzctl.hw import _options as opt
-from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec
+from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec, ErrorBudget
 
 from pzctl.errors import ConfigError
 
@@ -244,23 +244,32 @@ def _first_line(exc: BaseException) -> str:
 
 
 class NiDriver(Driver):
-    """NI DAQ driver (entry point ``ni``); needs the ``ni`` extra (nidaqmx) and the NI-DAQmx runtime."""
-
-    paced = True
+    """NI DAQ driver (entry point ``ni``); needs the ``ni`` extra (nidaqmx) and the NI-DAQmx runtime.
+    Hardware-paced: ``DeviceInfo.paced`` is True (read blocks on the DAQ's sample clock)."""
 
     def __init__(self) -> None:
         super().__init__()
         # survives reset()/configure(): set by an operator's fault reset, consumed by the next activation
         self._operator_recovery = False
-        self._ai = self._ao = self._do = self._wd = None
+        # nidaqmx objects (the package ships no type stubs) and the prebuilt ctypes call of the tick
+        self._ai: Any = None
+        self._ao: Any = None
+        self._do: Any = None
+        self._wd: Any = None
+        self._reader: Any = None
+        self._writer: Any = None
+        self._en_writer: Any = None
+        self._wait_fn: Any = None
+        self._is_late: Any = None
+        self._late_ref: Any = None
+        self._ai_handle: Any = None
 
     @classmethod
-    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> NiOptions:  # type: ignore[override]
+    def check_options(cls, options: Mapping[str, Any], path: str, n_axes: int) -> NiOptions:
         return parse_options(options, path, n_axes)
 
-    def on_configure(self, spec: DriverSpec) -> None:
-        o = parse_options(spec.options, spec.config_path, spec.n_axes)
-        self.o = o
+    def on_configure(self, spec: DriverSpec, options: NiOptions) -> None:
+        o = self.o = options
         self.path = spec.config_path
         for i, ax in enumerate(spec.axes):
             if spec.v_min[i] < o.ao_min[i] or spec.v_max[i] > o.ao_max[i]:
@@ -275,6 +284,7 @@ class NiDriver(Driver):
             raise ConfigError(f"{self.path}.read_timeout_s", o.read_timeout_s,
                               f"at least two sample periods at {spec.rate_hz:g} Hz ({2.0 / spec.rate_hz:g} s)")
         self.device = o.device
+        self._rate_hz = float(spec.rate_hz)
         self._um_per_v = np.array(o.um_per_v)
         self._offset_v = np.array(o.offset_v)
         self._safe = np.array(spec.safe_volts, dtype=np.float64)
@@ -292,7 +302,8 @@ class NiDriver(Driver):
         self.product = ""
         self.late_ticks = self.late_warnings = self.late_errors = 0
         self.consecutive_late = 0
-        self.consecutive_errors = self.timeouts = 0
+        # a sample clock edge that did not come (wait/read timeout): max_consecutive_errors in a row fault
+        self._timeouts = ErrorBudget(o.max_errors, "ni", f"the sample clock of {o.device}", "wait/read timeouts")
         self.other_warnings = 0
         self.last_warning_code: int | None = None
         self.last_late_code: int | None = None
@@ -414,10 +425,11 @@ class NiDriver(Driver):
                 if o.ao_expiration is True or not (code == WATCHDOG_NOT_SUPPORTED or code is None):
                     raise
         if not covered:
-            raise DriverFault(f"ni: the {self.device} watchdog would protect nothing: the device has no AO "
-                              f"expiration states ({self.family}: the watchdog covers DIO/PFI lines) and no "
-                              f"enable line is configured; wire the amplifier's enable input to a DO line and "
-                              f"set {self.path}.enable.line (docs/ni-bringup.md, 'Wiring'), or set "
+            why = ("watchdog.ao_expiration: false" if o.ao_expiration is False
+                   else f"{self.family}: its watchdog covers DIO/PFI lines, not AO")
+            raise DriverFault(f"ni: the {self.device} watchdog would protect nothing: no AO expiration states "
+                              f"({why}) and no enable line is configured; wire the amplifier's enable input to "
+                              f"a DO line and set {self.path}.enable.line (docs/ni-bringup.md, 'Wiring'), or set "
                               f"{self.path}.watchdog.enabled: false to run without one")
         self.protection = f"watchdog {o.watchdog_timeout_s:g} s: " + ", ".join(covered)
 
@@ -450,7 +462,10 @@ class NiDriver(Driver):
             # first: the enable line driven low (amplifier disabled) while everything else is set up
             self._do = nidaqmx.Task(f"{o.prefix}_en")
             self._do.do_channels.add_do_chan(o.enable_line, "amp_enable", LineGrouping.CHAN_PER_LINE)
-            self._en_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
+            # started, not auto-started per write: a running task keeps the line reserved, so another
+            # process cannot drive the enable line while this one runs (it gets DAQmx -50103)
+            self._do.start()
+            self._en_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=False)
             self._en_writer.write_one_sample_one_line(False, timeout=o.read_timeout_s)
         self._ai = nidaqmx.Task(f"{o.prefix}_ai")
         for i, ch in enumerate(o.ai_channels):
@@ -591,10 +606,12 @@ class NiDriver(Driver):
         self._wait_fn = None
 
     def stats(self) -> dict[str, Any]:
+        if not hasattr(self, "o"):
+            return {}  # never configured
         return {"reads": self.n_reads, "writes": self.n_writes, "late_ticks": self.late_ticks,
                 "late_warnings": self.late_warnings, "late_errors": self.late_errors,
                 "consecutive_late": self.consecutive_late, "last_late_code": self.last_late_code,
-                "timeouts": self.timeouts, "consecutive_errors": self.consecutive_errors,
+                "timeouts": self._timeouts.total, "consecutive_errors": self._timeouts.consecutive,
                 "other_warnings": self.other_warnings, "last_warning_code": self.last_warning_code,
                 "watchdog": self.watchdog_state, "protection": self.protection,
                 "safe_confirmed": self.safe_confirmed, "deactivate_step_v": self.deactivate_step_v}
@@ -607,17 +624,11 @@ class NiDriver(Driver):
         if self.consecutive_late >= self.o.max_late:
             raise DriverFault(f"ni: {self.consecutive_late} late ticks in a row (DAQmx {code}, {what}: "
                               f"{LATE_ERRORS.get(-abs(code), '')}): the loop cannot keep "
-                              f"{self.spec.rate_hz:g} Hz")
+                              f"{self._rate_hz:g} Hz")
 
     def _timeout(self, code: int, what: str) -> None:
         """A clock edge that did not come: counted and the tick skipped; a run of them is a fault."""
-        self.timeouts += 1
-        self.consecutive_errors += 1
-        if self.consecutive_errors >= self.o.max_errors:
-            raise DriverFault(f"ni: {self.consecutive_errors} {what} timeouts in a row (DAQmx {code}): no sample "
-                              f"clock from {self.o.clock_source or 'the onboard clock'} within "
-                              f"{self.o.read_timeout_s:g} s")
-        raise DriverError(f"ni: {what} timed out (DAQmx {code})")
+        self._timeouts.fail(f"{what} timed out (DAQmx {code}, no clock edge within {self.o.read_timeout_s:g} s)")
 
     def _status(self, code: int, what: str) -> bool:
         """A status code from a direct C call: True if the tick's sample is usable."""
@@ -677,7 +688,7 @@ class NiDriver(Driver):
             if getattr(exc, "error_code", None) is None:
                 raise
             self._daq_exc(exc, "read")
-        self.consecutive_errors = 0
+        self._timeouts.ok()
         np.subtract(self._vbuf, self._offset_v, out=out)
         np.multiply(out, self._um_per_v, out=out)
         if not late:
@@ -706,27 +717,44 @@ def _clear_watchdog_cli(argv: list[str]) -> int:
     """``python -m pzctl.hw.ni_driver clear-watchdog DEV``: the operator's recovery after an expiry."""
     import argparse
 
-    from nidaqmx.constants import ProductCategory
-    from nidaqmx.system import Device, WatchdogTask
+    from nidaqmx.errors import DaqError, DaqFunctionNotSupportedError, DaqNotFoundError
 
     p = argparse.ArgumentParser(prog="python -m pzctl.hw.ni_driver")
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("clear-watchdog", help="clear an expired watchdog (cDAQ: reset the chassis)")
     c.add_argument("device")
     args = p.parse_args(argv)
-    wd = WatchdogTask(args.device, task_name="pzctl_wd_clear", timeout=1.0)
+    try:
+        return _clear_watchdog(args.device)
+    except DaqNotFoundError:
+        msg = "the NI-DAQmx runtime is not installed (docs/ni-bringup.md, step 1)"
+    except DaqFunctionNotSupportedError as exc:
+        msg = f"this NI-DAQmx runtime lacks a function: {exc}"
+    except DaqError as exc:
+        msg = f"DAQmx error {exc.error_code}: {_first_line(exc)}"
+        if exc.error_code == WATCHDOG_NOT_SUPPORTED:
+            msg = f"{args.device} has no watchdog timer (DAQmx {exc.error_code}): nothing to clear"
+    print(f"clear-watchdog {args.device}: error: {msg}", file=sys.stderr)
+    return 1
+
+
+def _clear_watchdog(device: str) -> int:
+    from nidaqmx.constants import ProductCategory
+    from nidaqmx.system import Device, WatchdogTask
+
+    wd = WatchdogTask(device, task_name="pzctl_wd_clear", timeout=1.0)
     try:
         if not wd.expired:
-            print(f"{args.device}: the watchdog has not expired; nothing to clear")
+            print(f"{device}: the watchdog has not expired; nothing to clear")
             return 0
-        if Device(args.device).product_category == ProductCategory.COMPACT_DAQ_CHASSIS:
+        if Device(device).product_category == ProductCategory.COMPACT_DAQ_CHASSIS:
             wd.close()
             wd = None
-            Device(args.device).reset_device()
-            print(f"{args.device}: chassis reset; outputs at their power-up states")
+            Device(device).reset_device()
+            print(f"{device}: chassis reset; outputs at their power-up states")
         else:
             wd.clear_expiration()
-            print(f"{args.device}: watchdog expiration cleared; lines unlocked at their expiration states")
+            print(f"{device}: watchdog expiration cleared; lines unlocked at their expiration states")
         return 0
     finally:
         if wd is not None:

@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 
 nidaqmx = pytest.importorskip("nidaqmx")
+from driver_conformance import DriverConformance, Harness  # noqa: E402
 from fake_daqmx import (  # noqa: E402
     FakeDAQmx,
     FakeDAQmxError,
@@ -459,6 +460,24 @@ def test_finding_reactivation_clears_old_tasks_first(rig):
     assert rig.lib.tasks == {}
 
 
+def test_a_second_driver_on_the_same_daq_is_refused_and_the_first_keeps_running(rig):
+    first = rig.driver()
+    first.activate()
+    tick(first)
+    second = rig.driver()
+    with pytest.raises(DriverFault, match=str(E_DUPLICATE_TASK)):
+        second.activate()  # same task names: DAQmx -200089
+    other = rig.driver(task_prefix="other")
+    with pytest.raises(DriverFault, match=str(E_RESOURCE_RESERVED)):
+        other.activate()  # different names, the same channels: DAQmx -50103
+    for _ in range(3):
+        tick(first, (2.0, 2.0, 2.0))
+    assert rig.ao() == [2.0, 2.0, 2.0] and rig.amplifier_enabled()  # the refusals touched nothing
+    assert not events(rig.lib, "wd_disarmed")
+    tick(first, SAFE)
+    first.shutdown()
+
+
 def test_reactivation_after_a_failed_activation(rig):
     rig.lib.inject("DAQmxStartTask", E_RESOURCE_RESERVED, task="pzctl_ai")
     d = rig.driver()
@@ -562,7 +581,7 @@ def test_a_stalled_clock_is_counted_then_faults(rig):
     tick(d)  # the clock is back: the run ends
     assert d.stats()["timeouts"] == 2 and d.stats()["consecutive_errors"] == 0
     rig.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=10)
-    with pytest.raises(DriverFault, match="3 wait for next sample clock timeouts in a row"):
+    with pytest.raises(DriverFault, match="3 wait/read timeouts in a row with the sample clock of"):
         for _ in range(3):
             try:
                 d.read(np.zeros(3))
@@ -639,6 +658,37 @@ def test_finding_usb_devices_are_refused_for_hwtsp():
         with pytest.raises(DriverFault, match=r"USB.*hardware-timed single point"):
             d.activate()
         assert lib.tasks == {}
+
+
+def test_clear_watchdog_tool_without_the_runtime_is_one_line_and_non_zero():
+    """A real subprocess, no seam: the operator's tool on a machine without NI-DAQmx."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pzctl.hw.ni_driver", "clear-watchdog", "Dev1"],
+                       capture_output=True, text=True, timeout=60)
+    if r.returncode == 0:  # pragma: no cover - a machine with NI-DAQmx and a Dev1
+        pytest.skip("an NI-DAQmx runtime is installed here")
+    assert r.returncode == 1 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [
+        "clear-watchdog Dev1: error: the NI-DAQmx runtime is not installed (docs/ni-bringup.md, step 1)"]
+
+
+def test_clear_watchdog_tool_on_a_device_without_one(capsys):
+    from pzctl.hw.ni_driver import _clear_watchdog_cli
+
+    with install(FakeDAQmx(no_watchdog_pcie())):
+        assert _clear_watchdog_cli(["clear-watchdog", "Dev1"]) == 1
+        assert "has no watchdog timer (DAQmx -200662)" in capsys.readouterr().err
+        assert _clear_watchdog_cli(["clear-watchdog", "Dev9"]) == 1
+        assert "DAQmx error -200220" in capsys.readouterr().err
+
+
+def test_an_unconfigured_driver_answers_stats_and_shuts_down():
+    d = NiDriver()
+    assert d.stats() == {}
+    d.shutdown()
+    assert d.state is DriverState.FINALIZED
 
 
 def test_without_the_ni_runtime_activation_fails_clearly():
@@ -758,7 +808,8 @@ def setup_calls():
         ("cfg_watchdog_ao_expir_states", ("wd_h", "Dev1/ao0:2", [0.0, 0.0, 1.5], [10322] * 3)),
         ("create_task", ("pzctl_en",)),
         ("create_do_chan", ("en_h", "Dev1/port0/line0", "amp_enable", LineGrouping.CHAN_PER_LINE.value)),
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),
+        ("start_task", ("en_h",)),  # reserves the enable line while the driver runs
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [False])),
         ("create_task", ("pzctl_ai",)),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai0", "pos_x", DIFF, -10.0, 10.0, VOLTS, "")),
         ("create_ai_voltage_chan", ("ai_h", "Dev1/ai1", "pos_y", DIFF, -10.0, 10.0, VOLTS, "")),
@@ -773,7 +824,7 @@ def setup_calls():
         ("start_task", ("ao_h",)),
         ("start_task", ("wd_h",)),
         ("start_task", ("ai_h",)),
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [True])),
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [True])),
         ("control_watchdog_task", ("wd_h", WDTTaskAction.RESET_TIMER.value)),
     ]
 
@@ -817,7 +868,7 @@ def test_autospec_tick_and_clean_shutdown(interp):
         ("set_timing_attribute_int32", ("ao_h", 0x1347, 10390)),  # AO to on-demand
         ("start_task", ("ao_h",)),
         ("write_analog_f64", ("ao_h", 1, False, 0.05, GBC, [0.0, 0.0, 1.5])),  # safe value, confirmed
-        ("write_digital_lines", ("en_h", 1, True, 0.05, GBC, [False])),  # amplifier disabled
+        ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [False])),  # amplifier disabled
         ("stop_task", ("wd_h",)),  # only then disarmed
         ("clear_task", ("ai_h",)),
         ("clear_task", ("ao_h",)),
@@ -838,7 +889,8 @@ def test_autospec_error_during_setup_releases_every_task_and_starts_nothing(inte
     with pytest.raises(DriverFault, match="-200077"):
         d.activate()
     names = calls(interp)
-    assert not [n for n in names if n[0] == "start_task"]
+    assert [n for n in names if n[0] == "start_task"] == [("start_task", ("en_h",))]  # only the enable line, held low
+    assert ("write_digital_lines", ("en_h", 1, False, 0.05, GBC, [True])) not in names
     assert names[-4:] == [("clear_task", ("ai_h",)), ("clear_task", ("ao_h",)), ("clear_task", ("en_h",)),
                           ("clear_task", ("wd_h",))]
     assert d.state is DriverState.FAULT
@@ -965,3 +1017,57 @@ def test_the_daemon_loop_ramps_to_safe_before_the_driver_disarms(rig):
     assert drv.late_ticks == 0 and not events(rig.lib, "wd_expired")
     assert rig.ao() == [0.0, 0.0, 0.0] and events(rig.lib, "wd_disarmed")
     assert not rig.enable or enable_pin(rig.lib, rig.enable_line) is False
+
+
+# ==== the driver conformance suite (tests/driver_conformance.py), against the fake library ==================
+
+
+class NiFakeHarness(Harness):
+    """NiDriver on a fake PCIe X Series with the enable line: breaking the device = the sample clock stops
+    (every wait times out), refusing = the device is not there (DAQmx -200220). No reconnect: a DAQ that
+    disappears is a fault."""
+
+    can_break = True
+    can_refuse = True
+    can_reconnect = False
+    make = staticmethod(x_series_pcie)
+    dev = "Dev1"
+
+    def __init__(self) -> None:
+        self.lib = FakeDAQmx(self.make(self.dev))
+        self._installed = install(self.lib)
+        self._installed.__enter__()
+
+    def options(self) -> dict:
+        return opts(self.dev)
+
+    def driver(self) -> NiDriver:
+        return NiDriver()
+
+    def measured(self) -> np.ndarray:
+        return np.array(ao_pins(self.lib, self.dev))
+
+    def break_device(self) -> None:
+        self.lib.inject("DAQmxWaitForNextSampleClock", -200474, times=10**6)
+
+    def refuse(self) -> None:
+        self.lib.devices.clear()
+
+    def wait(self, seconds: float) -> None:
+        self.lib.advance(seconds)
+
+    def close(self) -> None:
+        self._installed.__exit__(None, None, None)
+
+
+class CdaqFakeHarness(NiFakeHarness):
+    make = staticmethod(cdaq_chassis)
+    dev = "cDAQ1"
+
+
+class TestNiConformanceXSeries(DriverConformance):
+    harness_class = NiFakeHarness
+
+
+class TestNiConformanceCdaq(DriverConformance):
+    harness_class = CdaqFakeHarness

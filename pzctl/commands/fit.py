@@ -6,6 +6,7 @@ import json
 import sys
 
 from pzctl.data import read_csv, write_csv
+from pzctl.errors import DataError
 from pzctl.ident.offline import fit_record, predict_holdout
 
 
@@ -27,6 +28,9 @@ def register(sub) -> None:
                    help="end of the training part [s]; the rest is the hold-out")
     g.add_argument("--holdout", default=None, metavar="OTHER.csv", help="another recording to predict")
     p.add_argument("--max-delay", type=int, default=50, help="largest I/O delay searched [samples]")
+    p.add_argument("--per-axis", action="store_true",
+                   help="let each axis choose its own structure (default: one for all axes, as the daemon's "
+                   "compensator needs)")
     p.add_argument("--folds", type=int, default=5, help="cross-validation blocks in the training part")
     p.add_argument("--predict", default=None, metavar="OUT.csv", help="write the hold-out prediction t,y_<axis>")
     p.add_argument("--save", default=None, metavar="PARAMS.yaml", help="write the parameter set (daemon format)")
@@ -38,6 +42,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    if args.predict and args.holdout is None and args.train_until is None:
+        raise DataError("--predict writes the hold-out's prediction: give --train-until T or --holdout OTHER.csv",
+                        args.data)
     rec = read_csv(args.data, resample=args.resample or args.drop_nan,
                    nan_policy="drop" if args.drop_nan else "error")
     hold = read_csv(args.holdout, resample=args.resample) if args.holdout else None
@@ -47,7 +54,7 @@ def run(args) -> int:
             print(f"  {msg}", file=sys.stderr)
 
     model, fits = fit_record(rec, train_from=args.train_from, train_until=args.train_until, holdout=hold,
-                             max_delay=args.max_delay, folds=args.folds, progress=progress)
+                             max_delay=args.max_delay, folds=args.folds, common=not args.per_axis, progress=progress)
     if args.save:
         model.to_yaml(args.save)
     if args.predict and (hold is not None or args.train_until is not None):
@@ -91,7 +98,9 @@ def run(args) -> int:
                 print(f"{a:4s}{mark}{k:10s} {e['structure']:44s} {cv:>17s} {e['nrmse_train']:8.5f} "
                       f"{'-' if ho is None else format(ho, '9.5f')}")
             seg = f.segments
+            nf = seg.get("noise_floor_nrmse")
             print(f"     burn-in {seg['burn_in_s']:.3f} s{' (detected)' if seg['burn_in_detected'] else ''}, "
-                  f"rest {seg['rest_s']:.3f} s{'; ' + seg['note'] if seg['note'] else ''}")
+                  f"rest {seg['rest_s']:.3f} s{'' if nf is None else f' (sensor noise {nf:.5f} of the output std)'}; "
+                  f"delay from {seg['delay_from']}{'; ' + seg['note'] if seg['note'] else ''}")
         print("* chosen by blocked cross-validation inside the training part (one-standard-error rule)")
     return 0
