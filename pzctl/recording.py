@@ -19,7 +19,6 @@ Semantics (which columns an identification needs, NaN policy, resampling) are :m
 from __future__ import annotations
 
 import csv
-import io
 import os
 import stat
 from dataclasses import dataclass, field
@@ -73,34 +72,63 @@ def _read_bytes(path: str | Path) -> bytes:
         raise DataError(f"cannot read: {exc.strerror}", p) from exc
 
 
+#: characters of CSV text parsed at a time: bounds the parser's temporary memory (lists of cell strings)
+#: to a few tens of MB whatever the file's size (2 million rows: ~0.2 GB of float64 in the end)
+CHUNK_CHARS = 4 << 20
+
+
 def parse_table(text: str, *, source: str = "<string>") -> Table:
-    """Parse CSV text into a :class:`Table` (see the module's rules)."""
+    """Parse CSV text into a :class:`Table` (see the module's rules), a chunk of lines at a time."""
     cut_tail = text.startswith(RECORDING_MAGIC) and not text.endswith("\n")
-    rows = list(csv.reader(io.StringIO(text)))
     truncated = False
-    if cut_tail and rows:
-        rows = rows[:-1]
-        truncated = True
-    start = 0
-    while start < len(rows) and (not rows[start] or not "".join(rows[start]).strip()
-                                 or rows[start][0].startswith("#")):
-        start += 1
-    if start >= len(rows):
+    header: tuple[str, ...] | None = None
+    header_line = 0
+    width = 0
+    blocks: list[np.ndarray] = []
+    line_blocks: list[np.ndarray] = []
+    pos, n, line_no = 0, len(text), 0
+    while pos < n:
+        cut = text.find("\n", min(pos + CHUNK_CHARS, n - 1))
+        end = n if cut < 0 else cut + 1
+        piece = text[pos:end].split("\n")
+        pos = end
+        if piece[-1] == "":
+            piece.pop()  # the chunk ended with a newline
+        elif pos >= n and cut_tail:
+            piece.pop()  # the recorder's unterminated last line: a row cut by a kill
+            truncated = True
+        first = line_no + 1
+        line_no += len(piece)
+        rows = list(csv.reader([ln[:-1] if ln.endswith("\r") else ln for ln in piece]))
+        i0 = 0
+        if header is None:
+            while i0 < len(rows) and (not rows[i0] or not "".join(rows[i0]).strip() or rows[i0][0].startswith("#")):
+                i0 += 1
+            if i0 >= len(rows):
+                continue
+            header = tuple(h.strip() for h in rows[i0])
+            width = len(header)
+            header_line = first + i0
+            i0 += 1
+        body: list[list[str]] = []
+        lines: list[int] = []
+        for i in range(i0, len(rows)):
+            row = rows[i]
+            if not row or (len(row) == 1 and not row[0].strip()) or row[0].startswith("#"):
+                continue
+            if len(row) != width:
+                raise DataError(f"line {first + i}: {len(row)} fields, header (line {header_line}) has {width}",
+                                source)
+            body.append(row)
+            lines.append(first + i)
+        if body:
+            blocks.append(_to_float(body, width, header, lines, source))
+            line_blocks.append(np.asarray(lines, dtype=np.int64))
+    if header is None:
         raise DataError("empty file: expected a header row of column names", source)
-    header = tuple(h.strip() for h in rows[start])
-    width = len(header)
-    body: list[list[str]] = []
-    lines: list[int] = []
-    for i, row in enumerate(rows[start + 1:]):
-        line = start + 2 + i
-        if not row or (len(row) == 1 and not row[0].strip()) or row[0].startswith("#"):
-            continue
-        if len(row) != width:
-            raise DataError(f"line {line}: {len(row)} fields, header (line {start + 1}) has {width}", source)
-        body.append(row)
-        lines.append(line)
-    data = _to_float(body, width, header, lines, source)
-    return Table(header, data, np.asarray(lines, dtype=np.int64), source, start + 1, truncated)
+    data = np.concatenate(blocks) if len(blocks) > 1 else blocks[0] if blocks else np.empty((0, width))
+    lines_all = np.concatenate(line_blocks) if line_blocks else np.zeros(0, dtype=np.int64)
+    return Table(header, data, lines_all, source, header_line, truncated)
 
 
 def _to_float(body: list[list[str]], width: int, header: tuple[str, ...], lines: list[int],
@@ -220,6 +248,7 @@ def read_table(path: str | Path) -> Table:
     raw = _read_bytes(p)
     try:
         text = raw.decode()
+        del raw  # the text is all that is needed from here (a 2-million-row CSV: ~170 MB each)
     except UnicodeDecodeError as exc:
         raise DataError(f"not a text file (byte {exc.start} is not UTF-8); binary recordings end in .f64", p) from None
     return parse_table(text, source=p)
