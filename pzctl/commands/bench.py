@@ -13,6 +13,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "pzctl.commands.bench_loop",
     "pzctl.commands.bench_io",
     "pzctl.bench.analyze",
+    "pzctl.bench.solver",
 )
 
 

@@ -306,12 +306,7 @@ class Decoupler:
         keeps the compensator a model of each actuator alone, so that it does not learn the linear coupling
         as hysteresis (for a circle the coupling g·A sin ωt on y looks like a loop opening of y vs u_y) and
         compensate it a second time."""
-        Y = np.asarray(Y, dtype=float)
-        out = np.empty_like(Y)
-        st = self._meas.step
-        for k in range(Y.shape[0]):
-            st(Y[k], out[k])
-        return out
+        return self._meas.run(np.asarray(Y, dtype=float))
 
     # ---- analysis -----------------------------------------------------------------------------------------
     def closed_loop_poles(self, plant: Sequence[Sequence[TF]] | SS | None = None) -> np.ndarray:

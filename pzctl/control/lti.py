@@ -254,6 +254,21 @@ class LTIFilter:
         out[:] = self._r[: self.n_out]
         self._x[:] = self._r[self.n_out :]
 
+    def run(self, U: np.ndarray) -> np.ndarray:
+        """``step`` over a block U (N, n_in): returns Y (N, n_out), state advanced (not real time;
+        compiled when numba is there, pzctl.mpi.kernels, else the per-sample loop)."""
+        from pzctl.mpi.kernels import kernel
+
+        U = np.ascontiguousarray(U, dtype=float).reshape(-1, self.n_in)
+        out = np.empty((U.shape[0], self.n_out))
+        run = kernel("ss_run") if self.n else None
+        if run is not None:
+            run(self._M, self._z, self.n_out, U, out)
+            return out
+        for k in range(U.shape[0]):
+            self.step(U[k], out[k])
+        return out
+
     @property
     def state(self) -> np.ndarray:
         return self._x.copy()

@@ -39,6 +39,14 @@ def clamp_scan(lo: np.ndarray, hi: np.ndarray, z0: np.ndarray | None = None, blo
     n, m = lo.shape
     if n == 0:
         return np.empty((0, m))
+    from pzctl.mpi.kernels import kernel
+
+    scan = kernel("clamp_scan")
+    if scan is not None:  # the sample loop itself, compiled: O(N·m) with no per-step overhead
+        out1 = np.empty((n, m))
+        z1 = np.zeros(m) if z0 is None else np.array(z0, dtype=float).reshape(m)
+        scan(np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float), z1, out1)
+        return out1
     b = block or max(1, int(math.sqrt(n / 2.0)))
     nb = -(-n // b)
     pad = nb * b - n
@@ -138,6 +146,13 @@ def creep_bank(
             out[0, j] = z[j]
             if x.size > 1:
                 out[1:, j] = lfilter([a], [1.0, a - 1.0], x[:-1], zi=[(1 - a) * z[j]])[0]
+        return out.reshape(x.size, n_k, m)
+    from pzctl.mpi.kernels import kernel
+
+    scan = kernel("creep_scan")
+    if scan is not None:  # the same recursion compiled (bit for bit, tests/test_kernels.py)
+        z = z.copy()
+        scan(x, np.ascontiguousarray(rr), np.ascontiguousarray(alpha), z, out)
         return out.reshape(x.size, n_k, m)
     clip = np.clip
     e = np.empty_like(z)

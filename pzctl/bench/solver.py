@@ -1,0 +1,117 @@
+"""Benchmark of the solver process's work per database: what ``solver_main`` does for each completed
+database (decouple the measurement, regressor operators, database product, QP per axis, then the prepared
+weight vector for the swap), on the shipped sim config (3 axes, its grids and decoupler).
+
+The input is a slow multi-axis excitation (±2 V, 0.23–0.37 Hz, like the daemon's start-up excitation)
+through a mildly hysteretic output plus sensor noise. The compiled kernels (numba, ``pzctl.mpi.kernels``)
+and their numpy reference run the *same* stream of databases alternately in one run, so the two medians
+are measured under the same machine load; their identified models are compared too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _config(rate: float, path: str | None):
+    from pzctl import resources
+    from pzctl.daemon.config import load_yaml_lines, parse_config
+
+    base = Path(path) if path else resources.shipped(resources.SIM_CONFIG)
+    raw, lines = load_yaml_lines(base.read_text(), str(base))
+    raw.setdefault("loop", {})["rate_hz"] = rate
+    return parse_config(raw, lines, str(base), str(base.resolve().parent))
+
+
+def _stream(cfg, n_db: int, n_k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n = n_db * n_k
+    t = np.arange(n) / cfg.rate_hz
+    cols_u, cols_y = [], []
+    for i, a in enumerate(cfg.axes):
+        f = (0.23, 0.3, 0.37)[i % 3]
+        u = a.u_center + 2.0 * np.sin(2 * np.pi * f * t + i)
+        y = a.gain_um_per_v * (u - a.u_center) + 1.5 * np.tanh(u - a.u_center) + rng.normal(0, 0.02, n)
+        cols_u.append(u)
+        cols_y.append(y)
+    return np.stack(cols_u, 1), np.stack(cols_y, 1)
+
+
+def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, seed: int = 0) -> dict[str, Any]:
+    from pzctl.daemon.model import build_initial, pack_weights
+    from pzctl.daemon.solver import make_identifier
+    from pzctl.mpi import kernels
+
+    cfg = _config(rate, config)
+    plumb = build_initial(cfg)
+    runs = {"compiled": make_identifier(cfg, plumb), "reference": make_identifier(cfg, plumb)}
+    n_k = runs["compiled"].n_k
+    U, Y = _stream(cfg, n_db, n_k, seed)
+    kernels.kernel("creep_scan"), kernels.kernel("clamp_scan"), kernels.kernel("ss_run")  # compile/load
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    qp: dict[str, list[float]] = {k: [] for k in runs}
+    last: dict[str, Any] = {}
+    for k in range(n_db):
+        sl = slice(k * n_k, (k + 1) * n_k)
+        for name, ident in runs.items():
+            ctx = kernels.disabled() if name == "reference" else _nullctx()
+            with ctx:
+                t0 = time.perf_counter()
+                ups = ident.push(U[sl], Y[sl])
+                for up in ups:
+                    if up.model is not None:
+                        pack_weights(plumb, up.model, k, 0.0, up.solve_s)
+                        last[name] = up.model
+                times[name].append(time.perf_counter() - t0)
+                qp[name].append(sum(up.solve_s for up in ups))
+    warm = min(3, n_db - 1)  # the first databases include the window fill and any first-call cost
+
+    def ms(a: list[float]) -> float:
+        return float(np.median(a[warm:]) * 1e3)
+
+    out: dict[str, Any] = {"rate_hz": rate, "axes": len(cfg.axes), "n_k": n_k, "n_t": runs["compiled"].n_t,
+                           "databases": n_db, "numba": kernels.numba_enabled(),
+                           "load_1min": os.getloadavg()[0]}
+    for name in runs:
+        out[f"{name}_wall_ms_p50"] = ms(times[name])
+        out[f"{name}_qp_ms_p50"] = ms(qp[name])
+    out["ratio_reference_over_compiled"] = out["reference_wall_ms_p50"] / out["compiled_wall_ms_p50"]
+    if "compiled" in last and "reference" in last:
+        out["model_max_abs_diff"] = float(np.max(np.abs(last["compiled"].to_vector()
+                                                        - last["reference"].to_vector())))
+    return out
+
+
+class _nullctx:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def register(sub) -> None:
+    p = sub.add_parser("solver", help="solver work per database (regressor, QP, swap preparation)",
+                       description="Wall time per database of the solver process's work, compiled kernels "
+                       "beside their numpy reference, on the shipped sim config.")
+    p.add_argument("--rate", type=float, default=5000.0, help="loop rate [Hz] (n_k follows ident.database_s)")
+    p.add_argument("--databases", type=int, default=16)
+    p.add_argument("--config", default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run_cli)
+
+
+def run_cli(args) -> int:
+    r = measure(args.rate, args.databases, args.config)
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        for k, v in r.items():
+            print(f"{k:34s} {v:.4g}" if isinstance(v, float) else f"{k:34s} {v}")
+    return 0
