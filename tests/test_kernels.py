@@ -1,0 +1,136 @@
+"""The compiled sample loops (pzctl.mpi.kernels, numba) against their numpy reference paths.
+
+Bit for bit where both do the same IEEE operations in the same order (play clamps, creep blend), 1e-12
+for the state-space block filter (numpy's dot may sum in another order). Seeds: a fixed set in the
+suite plus one drawn per run (printed on failure)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pzctl.mpi import kernels
+from pzctl.mpi.operators import clamp_scan, creep_bank, play_bank
+
+pytestmark = pytest.mark.skipif(not kernels.numba_enabled(), reason="numba not installed: nothing compiled")
+
+SEEDS = [0, 1, 7, int(np.random.SeedSequence().entropy % 2**31)]
+
+
+def _signal(rng: np.random.Generator, n: int) -> np.ndarray:
+    t = np.arange(n)
+    x = 3 * np.sin(2 * np.pi * t / rng.uniform(50, 900)) + rng.normal(0, rng.uniform(0, 0.5), n)
+    x[rng.integers(0, n, 5)] = rng.uniform(-1e6, 1e6, 5)  # huge jumps
+    x[n // 3 : n // 3 + 20] = x[n // 3]  # repeated samples
+    return x
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_creep_bank_compiled_equals_reference_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    x = _signal(rng, int(rng.integers(1, 3000)))
+    r = np.array([0.0, rng.uniform(0.1, 2.0), 1e-300])
+    lam = np.array([1.0, 10.0, 1e4, 0.0])
+    z0 = rng.normal(0, 1, (r.size, lam.size))
+    got = creep_bank(x, r, lam, 1e-4, z0)
+    with kernels.disabled():
+        ref = creep_bank(x, r, lam, 1e-4, z0)
+    assert got.shape == ref.shape == (x.size, r.size, lam.size)
+    assert np.array_equal(got, ref), f"seed {seed}"
+
+
+def test_creep_bank_does_not_modify_the_callers_state():
+    z0 = np.ones((2, 2))
+    creep_bank(np.linspace(0, 5, 100), np.array([0.0, 0.5]), np.array([1.0, 100.0]), 1e-3, z0)
+    assert np.array_equal(z0, np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_clamp_scan_compiled_equals_reference_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    x = _signal(rng, int(rng.integers(1, 5000)))
+    r = np.sort(rng.uniform(0, 4, 11))
+    r[0] = 0.0
+    z0 = rng.normal(0, 1, r.size)
+    got = play_bank(x, r, z0)
+    with kernels.disabled():
+        ref = play_bank(x, r, z0)
+    assert np.array_equal(got, ref), f"seed {seed}"
+
+
+def test_clamp_scan_nan_and_inf_bounds_agree():
+    lo = np.array([[0.0, -np.inf], [np.nan, 1.0], [2.0, -np.inf], [-1.0, 0.0]])
+    hi = np.array([[1.0, np.inf], [np.nan, 2.0], [np.inf, 0.0], [-0.5, 0.5]])
+    got = clamp_scan(lo, hi, np.zeros(2))
+    with kernels.disabled():
+        ref = clamp_scan(lo, hi, np.zeros(2))
+    assert np.array_equal(got, ref, equal_nan=True)
+    assert np.isnan(got[1, 0]) and np.isnan(got[2, 0])  # NaN propagates like numpy's max/min
+    assert clamp_scan(np.empty((0, 3)), np.empty((0, 3))).shape == (0, 3)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_decoupler_block_filter_compiled_equals_reference(seed):
+    from pzctl import resources
+    from pzctl.control.decoupler import load_decoupler
+
+    path = resources.shipped(resources.SIM_CONFIG).parent / "decoupler-xyz200m.yaml"
+    rng = np.random.default_rng(seed)
+    Y = rng.normal(0, 30, (4000, 3))
+    a, b = load_decoupler(path), load_decoupler(path)
+    got = np.vstack([a.decouple(Y[:1500]), a.decouple(Y[1500:])])  # state carried across blocks
+    with kernels.disabled():
+        ref = np.vstack([b.decouple(Y[:1500]), b.decouple(Y[1500:])])
+    assert np.abs(got - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max())
+    assert np.abs(got - Y).max() > 1e-3  # it did filter something
+
+
+@pytest.mark.parametrize("decoupled", [False, True])
+def test_online_identification_unchanged_by_the_kernels(decoupled):
+    """The daemon's identifier (sim config: 3 axes, default grids) over the same stream with and without
+    the compiled kernels. Without the decoupler every step is bit for bit, so are the published models;
+    with it, the block filter's 1e-12-level summation-order differences pass through the QP (an interior
+    point method stopping at a tolerance): measured 3e-12 on weights of up to 100, so 1e-12 relative."""
+    from pzctl.bench.solver import _config, _stream
+    from pzctl.daemon.model import build_initial
+    from pzctl.daemon.solver import make_identifier
+
+    cfg = _config(1000.0, None)  # n_k = 500: a small, fast stream
+    plumb = build_initial(cfg)
+    fast, ref = make_identifier(cfg, plumb), make_identifier(cfg, plumb)
+    if not decoupled:
+        fast.decoupler = ref.decoupler = None
+    n_db = fast.n_t + 2
+    U, Y = _stream(cfg, n_db, fast.n_k, 3)
+    ups_f = fast.push(U, Y)
+    with kernels.disabled():
+        ups_r = ref.push(U, Y)
+    models = [(f.model, r.model) for f, r in zip(ups_f, ups_r, strict=True) if f.model is not None]
+    assert len(models) >= 2 and all(r is not None for _, r in models)
+    for f, r in models:
+        vf, vr = f.to_vector(), r.to_vector()
+        if decoupled:
+            assert np.abs(vf - vr).max() <= 1e-12 * np.abs(vr).max()
+        else:
+            assert np.array_equal(vf, vr)
+    assert fast.counters == ref.counters
+
+
+def test_without_numba_the_reference_runs():
+    """numba unavailable (import blocked): the kernels report None and the operators still work."""
+    code = ("import sys; sys.modules['numba'] = None\n"
+            "import numpy as np\n"
+            "from pzctl.mpi import kernels\n"
+            "from pzctl.mpi.operators import creep_bank, play_bank\n"
+            "assert kernels.kernel('creep_scan') is None and not kernels.numba_enabled()\n"
+            "z = creep_bank(np.linspace(0, 3, 50), np.array([0.0, 0.5]), np.array([1.0, 10.0]), 1e-3)\n"
+            "p = play_bank(np.linspace(0, 3, 50), np.array([0.0, 0.5]))\n"
+            "print(z.shape, p.shape)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PZCTL_NO_NUMBA": ""})
+    assert r.returncode == 0, r.stderr
+    assert "(50, 2, 2) (50, 2)" in r.stdout
