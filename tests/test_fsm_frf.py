@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pzctl.control.fit import fit_allpass, fit_error, fit_rational
 from pzctl.control.frf import frf_periodic
 from pzctl.control.fsm import FS_HZ, N_PERIOD, fsm_frf, load_fsm
+from pzctl.control.lti_fit import fit_allpass, fit_error, fit_rational
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "fsm_mimo_piezo"
 pytestmark = pytest.mark.skipif(not (DATA / "u_200mV_train.npy").exists(),

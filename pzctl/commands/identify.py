@@ -2,7 +2,7 @@
 
 Runs on the simulated stage (``--config STAGE.yaml``, under the shipped daemon config) or through any
 daemon config's driver (``--daemon-config``); the procedure (pre-identification of the mPI compensator,
-one multisine experiment per axis, FRF, fits, decoupler, pole check) is :mod:`pzctl.control.identify`,
+one multisine experiment per axis, FRF, fits, decoupler, pole check) is :mod:`pzctl.experiments.identify`,
 run through the daemon's own loop (:mod:`pzctl.experiments.session`).
 ``--fsm DIR`` instead estimates the 3 × 3 FRF of the measured FSM benchmark data (Floren et al.,
 CC BY 4.0) with the same estimator and fits.
@@ -46,7 +46,7 @@ def register(sub) -> None:
 def run(args) -> int:
     if args.fsm:
         return _fsm(args)
-    from pzctl.control.identify import identify
+    from pzctl.experiments.identify import identify
     from pzctl.experiments.table1 import DEFAULT_CONFIG, experiment_config
 
     if args.rate <= 0:

@@ -46,9 +46,9 @@ import numpy as np
 import yaml
 from scipy.signal import bessel
 
-from pzctl.control.fit import TF
-from pzctl.control.fit import prune as _prune
 from pzctl.control.lti import SS, LTIFilter, block_diag, feedback_poles
+from pzctl.control.lti_fit import TF
+from pzctl.control.lti_fit import prune as _prune
 from pzctl.errors import ConfigError, ModelError
 
 FORMAT = "pzctl-decoupler/1"

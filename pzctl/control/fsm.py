@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from pzctl.control.fit import fit_allpass, fit_error, fit_rational
 from pzctl.control.frf import FRF, frf_periodic
+from pzctl.control.lti_fit import fit_allpass, fit_error, fit_rational
 from pzctl.errors import DataError
 
 FS_HZ = 6400.0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import cont2discrete, tf2ss
 
-from pzctl.control.fit import TF
+from pzctl.control.lti_fit import TF
 
 
 def _m(a, shape=None) -> np.ndarray:

@@ -103,7 +103,8 @@ class Session:
         self.ts = 1.0 / cfg.rate_hz
         self.latency_ns = round(solve_latency_s * 1e9)
         self.realtime = bool(realtime)
-        self.clock = time.monotonic_ns if self.realtime else SimClock()
+        self.sim_clock = None if self.realtime else SimClock()
+        self.clock: Any = time.monotonic_ns if self.sim_clock is None else self.sim_clock
         self.plumb = plumb = build_initial(cfg)
         comp = Compensator(plumb.model)
         dec = load_decoupler(cfg)
@@ -161,7 +162,7 @@ class Session:
         self.run_ticks(round(seconds / self.ts))
 
     def run_ticks(self, n_ticks: int) -> None:
-        loop, clock, beats = self.loop, self.clock, self.beats.cells
+        loop, clock, sim, beats = self.loop, self.clock, self.sim_clock, self.beats.cells
         tick, idle = loop.tick, loop.idle
         if self.realtime:
             from pzctl.daemon.pacer import wait_until
@@ -172,7 +173,8 @@ class Session:
                 now = None if paced else wait_until(loop.deadline, loop.spin_ns, clock)
                 beats[0] = clock()
             else:
-                clock.ns = now = loop.deadline
+                assert sim is not None
+                sim.ns = now = loop.deadline
                 beats[0] = now
             if self._pending and self._pending[0][0] <= beats[0]:
                 self.wpub.publish(self._pending.pop(0)[1])

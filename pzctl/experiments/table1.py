@@ -190,8 +190,8 @@ def run_table1(config_path: str | Path = DEFAULT_CONFIG, *, rate_hz: float | Non
     result: dict[str, Any] = {}
     sessions_all: dict[str, Any] = {}
     jobs_list = [(form, m, mode) for form in forms for m, mode in MODES.items()]
-    kw = {"periods": periods, "seed": seed, "solve_latency_s": solve_latency_s, "keep_signals": keep_signals,
-          "overrides": overrides}
+    kw: dict[str, Any] = {"periods": periods, "seed": seed, "solve_latency_s": solve_latency_s,
+                          "keep_signals": keep_signals, "overrides": overrides}
     done: dict[tuple[str, str], dict[str, Any]] = {}
     n_jobs = max(1, min(int(jobs or os.cpu_count() or 1), len(jobs_list)))
     if n_jobs == 1:
@@ -209,12 +209,11 @@ def run_table1(config_path: str | Path = DEFAULT_CONFIG, *, rate_hz: float | Non
         with ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn")) as ex:
             futs = {(form, m): ex.submit(run_session, cfg, mode, names, warmup_periods=_warm(form, warmup_periods),
                                          **kw) for form, m, mode in jobs_list}
-            for key, f in futs.items():
-                done[key] = f.result()
+            for job, f in futs.items():
+                done[job] = f.result()
     for form in forms:
         sessions = {m: done[(form, m)] for m in MODES}
-        key = "sequence" if form == "sequence" else "rows"
-        result[key] = _table(sessions, names)
+        result["sequence" if form == "sequence" else "rows"] = _table(sessions, names)
         result["cross_talk_rms_um" if form == "warmup" else "sequence_cross_talk_rms_um"] = _cross_talk(sessions)
         sessions_all[form] = sessions
     id_opts = cfg.ident_options

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from pzctl.control.decoupler import Decoupler, DecouplerDesign, plant_ss
-from pzctl.control.fit import fit_allpass, fit_error, fit_rational
 from pzctl.control.frf import FRF, frf_periodic, multisine, multisine_bins
+from pzctl.control.lti_fit import fit_allpass, fit_error, fit_rational
 
 
 @dataclass
