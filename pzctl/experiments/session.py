@@ -13,9 +13,10 @@ is done here, in the same order, on simulated time:
   prepared compensator buffers) and published to the weight buffer ``solve_latency_s`` after the feed
   that completed its database: the loop picks it up in its idle time through the prepared-swap path.
 
-``solve_latency_s`` is the daemon's database-complete → weights-published time. The default,
-:data:`SOLVE_LATENCY_S`, is what ``pzctl demo`` measured on this project's 2-core CI machine (the
-status field ``swap_latency_s``, docs/sim-stage.md); set it to what your machine's daemon shows.
+``solve_latency_s`` is the daemon's database-complete → new-weights-in-use time. The default,
+:data:`SOLVE_LATENCY_S`, is the median the daemon showed on this project's shared 2-core machine
+(``pzctl bench loop --rate 5000 --duration 240``, 124 swaps: p50 64 ms, max 177 ms; docs/daemon.md);
+set it to what your machine's daemon shows (status ``weights.last_swap_latency_ms``).
 The clock does not advance during a tick, so a session never misses a tick: timing faults are the
 daemon's business, not the experiment's.
 """
@@ -33,8 +34,8 @@ import numpy as np
 
 from pzctl.daemon import protocol as P
 
-#: database complete → weights published by the solver process [s] (measured, see the module docstring)
-SOLVE_LATENCY_S = 0.03
+#: database complete → new weights in use in the daemon [s] (measured, see the module docstring)
+SOLVE_LATENCY_S = 0.064
 
 
 class SimClock:
