@@ -1,5 +1,6 @@
 """The one reader of recorded files: CSV tables (the shared format of :mod:`pzctl.data`) and the daemon
-recorder's ``.csv`` and ``.f64`` files, as named columns of float64.
+recorder's ``.csv``, ``.f64`` and ``.h5`` (HDF5, written by :mod:`pzctl.h5rec`) files, as named columns
+of float64.
 
 Everything that reads a recording goes through here, so the rules are the same everywhere:
 
@@ -9,6 +10,7 @@ Everything that reads a recording goes through here, so the rules are the same e
 - a daemon killed mid-write (SIGKILL) leaves a file readable up to its last complete row: the recorder
   ends every row with a newline, so in a file it wrote (first line ``# pzctl recording``) an unterminated
   last line is a cut row and is dropped (``Table.truncated``); in a ``.f64`` file a partial last row is;
+  an ``.h5`` file a killed daemon left open (SWMR) is read in SWMR mode, up to its last flushed chunk;
 - a path that is not a regular file (a directory, a FIFO that would block the reader) is refused.
 
 Semantics (which columns an identification needs, NaN policy, resampling) are :mod:`pzctl.data`'s.
@@ -17,11 +19,11 @@ Semantics (which columns an identification needs, NaN policy, resampling) are :m
 from __future__ import annotations
 
 import csv
-import io
 import os
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +31,9 @@ from pzctl.errors import DataError
 
 #: first line of every file the daemon's recorder writes
 RECORDING_MAGIC = "# pzctl recording"
+#: HDF5 recordings (written by pzctl.h5rec; layout in docs/recordings.md): format attribute, table dataset
+H5_FORMAT = "pzctl recording v1"
+H5_DATASET = "samples"
 
 
 @dataclass(frozen=True)
@@ -41,52 +46,89 @@ class Table:
     source: str
     header_line: int  # file line of the header (f64: the '# columns:' line)
     truncated: bool = False  # a cut last row was dropped
-    binary: bool = False  # .f64: ``lines`` are row numbers after the header
+    binary: bool = False  # .f64 and .h5: ``lines`` are row numbers after the header
+    meta: dict[str, Any] = field(default_factory=dict)  # HDF5 root attributes (config, stage identity, …)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {c: self.data[:, i] for i, c in enumerate(self.columns)}
 
 
-def _read_bytes(path: str | Path) -> bytes:
-    p = str(path)
+def _read_check(p: str) -> None:
     try:
         st = os.stat(p)
-        if not stat.S_ISREG(st.st_mode):
-            raise DataError("not a regular file (a recording is read from a file, not a pipe or directory)", p)
+    except OSError as exc:
+        raise DataError(f"cannot read: {exc.strerror}", p) from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise DataError("not a regular file (a recording is read from a file, not a pipe or directory)", p)
+
+
+def _read_bytes(path: str | Path) -> bytes:
+    p = str(path)
+    _read_check(p)
+    try:
         with open(p, "rb") as fh:
             return fh.read()
     except OSError as exc:
         raise DataError(f"cannot read: {exc.strerror}", p) from exc
 
 
+#: characters of CSV text parsed at a time: bounds the parser's temporary memory (lists of cell strings)
+#: to a few tens of MB whatever the file's size (2 million rows: ~0.2 GB of float64 in the end)
+CHUNK_CHARS = 4 << 20
+
+
 def parse_table(text: str, *, source: str = "<string>") -> Table:
-    """Parse CSV text into a :class:`Table` (see the module's rules)."""
+    """Parse CSV text into a :class:`Table` (see the module's rules), a chunk of lines at a time."""
     cut_tail = text.startswith(RECORDING_MAGIC) and not text.endswith("\n")
-    rows = list(csv.reader(io.StringIO(text)))
     truncated = False
-    if cut_tail and rows:
-        rows = rows[:-1]
-        truncated = True
-    start = 0
-    while start < len(rows) and (not rows[start] or not "".join(rows[start]).strip()
-                                 or rows[start][0].startswith("#")):
-        start += 1
-    if start >= len(rows):
+    header: tuple[str, ...] | None = None
+    header_line = 0
+    width = 0
+    blocks: list[np.ndarray] = []
+    line_blocks: list[np.ndarray] = []
+    pos, n, line_no = 0, len(text), 0
+    while pos < n:
+        cut = text.find("\n", min(pos + CHUNK_CHARS, n - 1))
+        end = n if cut < 0 else cut + 1
+        piece = text[pos:end].split("\n")
+        pos = end
+        if piece[-1] == "":
+            piece.pop()  # the chunk ended with a newline
+        elif pos >= n and cut_tail:
+            piece.pop()  # the recorder's unterminated last line: a row cut by a kill
+            truncated = True
+        first = line_no + 1
+        line_no += len(piece)
+        rows = list(csv.reader([ln[:-1] if ln.endswith("\r") else ln for ln in piece]))
+        i0 = 0
+        if header is None:
+            while i0 < len(rows) and (not rows[i0] or not "".join(rows[i0]).strip() or rows[i0][0].startswith("#")):
+                i0 += 1
+            if i0 >= len(rows):
+                continue
+            header = tuple(h.strip() for h in rows[i0])
+            width = len(header)
+            header_line = first + i0
+            i0 += 1
+        body: list[list[str]] = []
+        lines: list[int] = []
+        for i in range(i0, len(rows)):
+            row = rows[i]
+            if not row or (len(row) == 1 and not row[0].strip()) or row[0].startswith("#"):
+                continue
+            if len(row) != width:
+                raise DataError(f"line {first + i}: {len(row)} fields, header (line {header_line}) has {width}",
+                                source)
+            body.append(row)
+            lines.append(first + i)
+        if body:
+            blocks.append(_to_float(body, width, header, lines, source))
+            line_blocks.append(np.asarray(lines, dtype=np.int64))
+    if header is None:
         raise DataError("empty file: expected a header row of column names", source)
-    header = tuple(h.strip() for h in rows[start])
-    width = len(header)
-    body: list[list[str]] = []
-    lines: list[int] = []
-    for i, row in enumerate(rows[start + 1:]):
-        line = start + 2 + i
-        if not row or (len(row) == 1 and not row[0].strip()) or row[0].startswith("#"):
-            continue
-        if len(row) != width:
-            raise DataError(f"line {line}: {len(row)} fields, header (line {start + 1}) has {width}", source)
-        body.append(row)
-        lines.append(line)
-    data = _to_float(body, width, header, lines, source)
-    return Table(header, data, np.asarray(lines, dtype=np.int64), source, start + 1, truncated)
+    data = np.concatenate(blocks) if len(blocks) > 1 else blocks[0] if blocks else np.empty((0, width))
+    lines_all = np.concatenate(line_blocks) if line_blocks else np.zeros(0, dtype=np.int64)
+    return Table(header, data, lines_all, source, header_line, truncated)
 
 
 def _to_float(body: list[list[str]], width: int, header: tuple[str, ...], lines: list[int],
@@ -146,19 +188,72 @@ def read_f64(path: str | Path) -> Table:
     return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w, binary=True)
 
 
+def _h5_open(path: str):
+    """Open an HDF5 recording read-only; a file left open by a killed writer opens in SWMR mode."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        if "already open for write" in str(exc) or "consistency flags" in str(exc):
+            try:
+                return h5py.File(path, "r", swmr=True)
+            except OSError as exc2:
+                raise DataError(f"not a readable HDF5 file: {exc2}", path) from None
+        raise DataError(f"not a readable HDF5 file: {str(exc).split('(')[0].strip()}", path) from None
+
+
+def read_h5(path: str) -> tuple[tuple[str, ...], np.ndarray, dict[str, Any]]:
+    """(columns, data (N, n_columns) float64, root attributes) of an HDF5 recording.
+
+    Also reads a file of one 1-D dataset per column (what other tools write: ``/t``, ``/y_x`` …)."""
+    with _h5_open(path) as f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                 for k, v in f.attrs.items()}
+        if H5_DATASET in f:
+            ds = f[H5_DATASET]
+            cols_attr = ds.attrs.get("columns", attrs.get("columns"))
+            if cols_attr is None:
+                raise DataError(f"dataset /{H5_DATASET} has no 'columns' attribute", path)
+            cols = tuple(c.strip() for c in (cols_attr.decode() if isinstance(cols_attr, bytes)
+                                             else str(cols_attr)).split(","))
+            if ds.ndim != 2 or ds.shape[1] != len(cols):
+                raise DataError(f"dataset /{H5_DATASET} has shape {ds.shape}, expected (N, {len(cols)})", path)
+            return cols, np.asarray(ds[...], dtype=float), attrs
+        names = [k for k, v in f.items() if getattr(v, "ndim", None) == 1]
+        if not names:
+            raise DataError(f"no /{H5_DATASET} dataset and no 1-D column datasets", path)
+        n = min(f[k].shape[0] for k in names)  # columns written one by one: a kill may leave them uneven
+        cols = tuple(["t", *sorted(k for k in names if k != "t")] if "t" in names else sorted(names))
+        data = np.column_stack([np.asarray(f[c][:n], dtype=float) for c in cols]) if n else np.empty((0, len(cols)))
+        return cols, data, attrs
+
+
+def read_hdf5(path: str | Path) -> Table:
+    """An HDF5 recording (``.h5``/``.hdf5``); a file left open by a killed daemon reads up to its last chunk."""
+    p = str(path)
+    _read_check(p)
+    cols, data, attrs = read_h5(p)
+    return Table(cols, data, np.arange(data.shape[0], dtype=np.int64) + 1, p, 0, truncated=False, binary=True,
+                 meta=attrs)
+
+
 def read_table(path: str | Path) -> Table:
-    """Read a ``.f64`` or CSV file (by suffix) into a :class:`Table`."""
+    """Read a ``.f64``, ``.h5`` or CSV file (by suffix) into a :class:`Table`."""
     p = str(path)
     if p.endswith(".f64"):
         return read_f64(p)
+    if p.endswith((".h5", ".hdf5")):
+        return read_hdf5(p)
     raw = _read_bytes(p)
     try:
         text = raw.decode()
+        del raw  # the text is all that is needed from here (a 2-million-row CSV: ~170 MB each)
     except UnicodeDecodeError as exc:
         raise DataError(f"not a text file (byte {exc.start} is not UTF-8); binary recordings end in .f64", p) from None
     return parse_table(text, source=p)
 
 
 def read_recording(path: str | Path) -> dict[str, np.ndarray]:
-    """A recording (``.csv`` or ``.f64``) as {column name: array}; a row cut by a kill is dropped."""
+    """A recording (``.csv``, ``.f64`` or ``.h5``) as {column name: array}; a row cut by a kill is dropped."""
     return read_table(path).as_dict()

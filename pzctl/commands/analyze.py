@@ -8,6 +8,7 @@ from pathlib import Path
 
 import yaml
 
+from pzctl.commands.fit import parse_axes
 from pzctl.errors import ConfigError
 
 
@@ -36,21 +37,27 @@ def register(sub) -> None:
                    "e.g. ',t,y_x,u_x'")
     p.add_argument("--resample", action="store_true", help="interpolate irregular sampling onto a uniform grid")
     p.add_argument("--drop-nan", action="store_true", help="drop rows with empty/NaN cells (then resample)")
+    p.add_argument("--axes", default=None, metavar="x,y", type=parse_axes,
+                   help="analyse only these axes (default: every axis that moved; one that never moved is skipped "
+                   "with a note)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress indication")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from pzctl.analysis.diagnose import analyze, terminal_progress
+    from pzctl.analysis.diagnose import analyze
     from pzctl.analysis.io import load_record
+    from pzctl.progress import progress_for
 
     if not 0.1 <= args.holdout <= 0.7:
         raise ConfigError("--holdout", args.holdout, "a fraction in [0.1, 0.7]")
     rec = load_record(args.data, columns=args.columns, resample=args.resample or args.drop_nan,
-                      drop_nan=args.drop_nan)
+                      drop_nan=args.drop_nan, axes=args.axes, skip_still=True)
+    for note in rec.notes:
+        print(f"pzctl analyze: note: {note}", file=sys.stderr)
     cfg, nominal = load_analysis_config(args.config) if args.config else (None, None)
-    progress = None if args.quiet else terminal_progress()
-    res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress, nominal=nominal)
+    with progress_for(args, "analyze") as progress:
+        res = analyze(rec, cfg, holdout_frac=args.holdout, progress=progress, nominal=nominal)
     if args.write_config:
         Path(args.write_config).write_text(
             f"# pzctl analyze {Path(args.data).name}: nominal twin + {res.cause} (held-out gain {res.gain:.3f})\n"

@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pzctl import resources
 from pzctl.errors import PzctlError
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "pzctl-sim.yaml"
+DEFAULT_CONFIG = resources.shipped(resources.SIM_CONFIG)
 
 
 def register(sub) -> None:
@@ -71,7 +72,7 @@ def run(args) -> int:
     raw.setdefault("loop", {})["rate_hz"] = args.rate
     opts = raw.get("driver", {}).get("options", {})
     if isinstance(opts.get("stage_config"), str) and not Path(opts["stage_config"]).is_absolute():
-        opts["stage_config"] = str(cfg_path.parent / opts["stage_config"])
+        opts["stage_config"] = str(resources.find(opts["stage_config"], base=cfg_path.parent))
     ctl = raw.get("control") or {}
     for key in ("decoupler",):  # files named relative to the given config stay where they are
         if isinstance(ctl.get(key), str) and not Path(ctl[key]).is_absolute():

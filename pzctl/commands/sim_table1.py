@@ -44,10 +44,12 @@ def run(args) -> int:
     if args.latency is not None and not args.latency >= 0:
         raise ConfigError("--latency", args.latency, "a latency >= 0 s")
     forms = ("sequence", "warmup") if args.form == "both" else (args.form,)
-    log = None if args.json else (lambda m: print(m, file=sys.stderr))
-    res = run_table1(args.config, rate_hz=args.rate or None, seed=args.seed, periods=args.periods,
-                     warmup_periods=args.warmup, forms=forms, solve_latency_s=args.latency,
-                     keep_signals=bool(args.plots), jobs=args.jobs, log=log)
+    from pzctl.progress import progress_for
+
+    with progress_for(args, "sim table1") as log:
+        res = run_table1(args.config, rate_hz=args.rate or None, seed=args.seed, periods=args.periods,
+                         warmup_periods=args.warmup, forms=forms, solve_latency_s=args.latency,
+                         keep_signals=bool(args.plots), jobs=args.jobs, log=log if log.enabled else None)
     if args.plots:
         from pzctl.plots import table1_figures
 
