@@ -170,11 +170,11 @@ def record_from_table(
     if irregular and not resample and not dropped and "k" in header:
         # the daemon's recording: t is the nominal tick time, a gap is ticks the loop skipped under load
         # (it held its output); on the tick grid they are interpolated, and said so
-        k = data[:, header.index("k")]
-        dk = np.diff(k)
+        ticks = data[:, header.index("k")]
+        dk = np.diff(ticks)
         if (dk >= 1).all() and np.allclose(dt, dk * med, rtol=dt_tolerance, atol=1e-9):
             skipped = int((dk - 1).sum())
-            notes.append(f"{skipped} loop ticks skipped ({skipped / (skipped + k.size):.1%} of the record, "
+            notes.append(f"{skipped} loop ticks skipped ({skipped / (skipped + ticks.size):.1%} of the record, "
                          f"longest gap {int(dk.max()) - 1}): interpolated onto the tick grid")
             resample = True
     if dropped or irregular:

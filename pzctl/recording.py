@@ -188,7 +188,7 @@ def read_f64(path: str | Path) -> Table:
     return Table(cols, data, np.arange(n, dtype=np.int64) + 1, p, header_line, len(body) != n * 8 * w, binary=True)
 
 
-def _h5_open(path: str):
+def _h5_open(path: str) -> Any:
     """Open an HDF5 recording read-only; a file left open by a killed writer opens in SWMR mode."""
     import h5py
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import math
+import os
 import time
 from collections.abc import Iterator, Mapping
 from typing import Any, NamedTuple
@@ -63,6 +64,11 @@ class StreamBlock(NamedTuple):
 
 class Stage(Client):
     _target: np.ndarray | None = None
+
+    @classmethod
+    def for_config(cls, config: str | os.PathLike, timeout: float = 30.0) -> Stage:
+        """The stage of the daemon that runs with this config (its socket)."""
+        return cls(Client.for_config(config, timeout).path, timeout)
 
     # ---- moves ------------------------------------------------------------------------------------------
     def move(self, *target: float, speed: float | None = None, wait: bool = False, tolerance_um: float = 0.1,
@@ -115,7 +121,9 @@ class Stage(Client):
             time.sleep(poll_s)
 
     # ---- trajectories -------------------------------------------------------------------------------------
-    def track(self, data: Any, rate_hz: float | None = None, repeat: bool = False, **options: Any) -> dict:
+    # PIPython-like order (the rate second); a named trajectory takes ``repeat=`` by keyword
+    def track(self, data: Any, rate_hz: float | None = None, repeat: bool = False,  # type: ignore[override]
+              **options: Any) -> dict:
         """Track a trajectory.
 
         ``data``: a trajectory name (``"circle"``, with numeric ``options``: the daemon's built-ins); or
