@@ -55,6 +55,7 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
     U, Y = _stream(cfg, n_db, n_k, seed)
     kernels.kernel("creep_scan"), kernels.kernel("clamp_scan"), kernels.kernel("ss_run")  # compile/load
     times: dict[str, list[float]] = {k: [] for k in runs}
+    cpu: dict[str, list[float]] = {k: [] for k in runs}
     qp: dict[str, list[float]] = {k: [] for k in runs}
     last: dict[str, Any] = {}
     for k in range(n_db):
@@ -62,13 +63,14 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
         for name, ident in runs.items():
             ctx = kernels.disabled() if name == "reference" else _nullctx()
             with ctx:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 ups = ident.push(U[sl], Y[sl])
                 for up in ups:
                     if up.model is not None:
                         pack_weights(plumb, up.model, k, 0.0, up.solve_s)
                         last[name] = up.model
                 times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.thread_time() - c0)
                 qp[name].append(sum(up.solve_s for up in ups))
     warm = min(3, n_db - 1)  # the first databases include the window fill and any first-call cost
 
@@ -80,8 +82,10 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
                            "load_1min": os.getloadavg()[0]}
     for name in runs:
         out[f"{name}_wall_ms_p50"] = ms(times[name])
+        out[f"{name}_cpu_ms_p50"] = ms(cpu[name])  # this thread's CPU time: what a loaded machine inflates less
         out[f"{name}_qp_ms_p50"] = ms(qp[name])
     out["ratio_reference_over_compiled"] = out["reference_wall_ms_p50"] / out["compiled_wall_ms_p50"]
+    out["qp_share_of_compiled_wall"] = out["compiled_qp_ms_p50"] / out["compiled_wall_ms_p50"]
     if "compiled" in last and "reference" in last:
         out["model_max_abs_diff"] = float(np.max(np.abs(last["compiled"].to_vector()
                                                         - last["reference"].to_vector())))
@@ -101,7 +105,7 @@ def register(sub) -> None:
                        description="Wall time per database of the solver process's work, compiled kernels "
                        "beside their numpy reference, on the shipped sim config.")
     p.add_argument("--rate", type=float, default=5000.0, help="loop rate [Hz] (n_k follows ident.database_s)")
-    p.add_argument("--databases", type=int, default=16)
+    p.add_argument("--databases", type=int, default=20, help="databases (the first n_t only fill the window)")
     p.add_argument("--config", default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_cli)

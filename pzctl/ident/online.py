@@ -51,6 +51,7 @@ class _AxisIdent:
         self.ybuf = np.empty(n_k)
         self.fill = 0
         self.last_x_ptp = 0.0
+        self.dirty = False  # the window changed since this axis's last solve (coalesced databases)
         self.prior: np.ndarray | None = None  # last accepted weights: the ridge pulls towards them
 
 
@@ -95,8 +96,12 @@ class OnlineIdentifier:
     def n_k(self) -> int:
         return self._axes[0].n_k
 
-    def push(self, U: np.ndarray, Y: np.ndarray) -> list[IdentUpdate]:
-        """Feed applied inputs U (N, n_axes) [V] and measured outputs Y (N, n_axes) [µm]."""
+    def push(self, U: np.ndarray, Y: np.ndarray, *, coalesce: bool = False) -> list[IdentUpdate]:
+        """Feed applied inputs U (N, n_axes) [V] and measured outputs Y (N, n_axes) [µm].
+
+        One update per completed database. With ``coalesce``, when this block completes several databases
+        (a solver that fell behind), all of them enter the window but only the last one is solved for
+        (the others' updates say "coalesced"): the QP over the newest window is the one worth its time."""
         U = np.asarray(U, dtype=float).reshape(-1, len(self._axes))
         Y = np.asarray(Y, dtype=float).reshape(-1, len(self._axes))
         updates: list[IdentUpdate] = []
@@ -119,13 +124,17 @@ class OnlineIdentifier:
             pos += take
             self.samples += take
             if ax0.fill == ax0.n_k:
-                updates.append(self._complete())
+                more = n - pos >= ax0.n_k  # another whole database is already here
+                updates.append(self._complete(solve=not (coalesce and more)))
         return updates
 
-    def _complete(self) -> IdentUpdate:
+    def _complete(self, solve: bool = True) -> IdentUpdate:
         self.counters["databases"] += 1
         per_axis: dict[str, SolveResult | str] = {}
         model = self.model
+        # accepted axes' parameters, validated once each by the QP; the ModelSet is built once at the end
+        # (a ModelSet per accepted axis re-validated every axis: 14 validations per 3-axis database)
+        params = list(model.params)
         accepted = 0
         solve_s = 0.0
         for a, ax in zip(model.axes, self._axes, strict=True):
@@ -146,8 +155,16 @@ class OnlineIdentifier:
             if db.x_ptp < self.min_excitation * full_range:
                 self.counters["rejected_excitation"] += 1
                 per_axis[a] = f"rejected: input moved {db.x_ptp:.3g} V < {self.min_excitation:g} of range"
-                continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
-            ax.window.push(db)
+                if not (solve and ax.dirty):
+                    continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
+            else:
+                ax.window.push(db)
+                ax.dirty = True
+            if not solve:
+                self.counters["coalesced"] += 1
+                per_axis[a] = "coalesced: solved with a later database"
+                continue
+            ax.dirty = False
             res = ax.qp.solve(ax.window.total(), delay=ax.delay, prior=ax.prior)
             solve_s += res.solve_s
             self.counters["solves"] += 1
@@ -155,13 +172,13 @@ class OnlineIdentifier:
             if res.ok:
                 assert res.params is not None  # ok means solved
                 ax.prior = res.w
-                model = model.replace_axis(a, res.params, version=model.version)
+                params[model.axes.index(a)] = res.params
                 accepted += 1
             else:
                 self.counters["solve_failures"] += 1
                 self.counters[f"fail: {res.reason.split(':')[0]}"] += 1
         if accepted:
-            model = ModelSet(model.axes, model.params, self.model.version + 1, model.meta)
+            model = ModelSet(model.axes, tuple(params), self.model.version + 1, model.meta)
             self.model = model
             self.counters["updates"] += 1
             return IdentUpdate(model, True, "ok", solve_s, self.samples - 1, per_axis)

@@ -1,0 +1,89 @@
+"""Coalescing databases when the solver falls behind (OnlineIdentifier.push(coalesce=True)) and the
+solver's sample-time mapping for the identification lag."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pzctl.bench.solver import _config, _stream
+from pzctl.daemon.model import build_initial
+from pzctl.daemon.solver import _sample_time, make_identifier
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = _config(1000.0, None)  # n_k = 500
+    plumb = build_initial(cfg)
+    return cfg, plumb
+
+
+def _pair(setup):
+    cfg, plumb = setup
+    a, b = make_identifier(cfg, plumb), make_identifier(cfg, plumb)
+    a.decoupler = b.decoupler = None
+    return a, b
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_coalesced_block_solves_once_on_the_same_window(setup, seed):
+    cfg, _ = setup
+    one, coal = _pair(setup)
+    n_k, n_t = one.n_k, one.n_t
+    U, Y = _stream(cfg, n_t + 4, n_k, seed)
+    head = (n_t + 1) * n_k
+    one.push(U[:head], Y[:head])
+    coal.push(U[:head], Y[:head])
+    # three databases arrive at once: one by one they are solved three times, coalesced once
+    ups1 = one.push(U[head:], Y[head:])
+    s0 = coal.counters["solves"]
+    upsc = coal.push(U[head:], Y[head:], coalesce=True)
+    assert len(ups1) == len(upsc) == 3  # one update per database either way (status accounting)
+    assert all(u.model is None and "coalesced" in u.reason for u in upsc[:2])
+    assert upsc[-1].ok and upsc[-1].model is not None
+    assert coal.counters["solves"] - s0 == len(cfg.axes)
+    assert coal.counters["coalesced"] == 2 * len(cfg.axes)
+    for a1, ac in zip(one._axes, coal._axes, strict=True):  # the same databases in the window
+        t1, tc = a1.window.total(), ac.window.total()
+        assert np.array_equal(t1.A, tc.A) and np.array_equal(t1.b, tc.b)
+    # the newest model from the same window: close to the one-by-one answer (the ridge's prior differs)
+    v1, vc = ups1[-1].model.to_vector(), upsc[-1].model.to_vector()
+    assert np.abs(v1 - vc).max() < 0.05 * np.abs(v1).max()
+
+
+def test_coalesce_without_backlog_changes_nothing(setup):
+    cfg, _ = setup
+    one, coal = _pair(setup)
+    U, Y = _stream(cfg, one.n_t + 2, one.n_k, 1)
+    ups1, upsc = [], []
+    for k in range(0, U.shape[0], 100):  # the daemon's feed: small chunks, never a whole database behind
+        ups1 += one.push(U[k : k + 100], Y[k : k + 100])
+        upsc += coal.push(U[k : k + 100], Y[k : k + 100], coalesce=True)
+    assert coal.counters["coalesced"] == 0
+    for a, b in zip(ups1, upsc, strict=True):
+        assert (a.model is None) == (b.model is None)
+        if a.model is not None:
+            assert np.array_equal(a.model.to_vector(), b.model.to_vector())
+
+
+def test_excitation_rejected_last_database_still_solves_a_changed_window(setup):
+    cfg, _ = setup
+    _, coal = _pair(setup)
+    n_k, n_t = coal.n_k, coal.n_t
+    U, Y = _stream(cfg, n_t + 3, n_k, 2)
+    head = (n_t + 1) * n_k
+    coal.push(U[:head], Y[:head])
+    U2, Y2 = U[head:].copy(), Y[head:].copy()
+    U2[-n_k:] = U2[-n_k - 1]  # the newest database holds still: rejected for excitation
+    Y2[-n_k:] = Y2[-n_k - 1]
+    s0 = coal.counters["solves"]
+    ups = coal.push(U2, Y2, coalesce=True)
+    assert coal.counters["rejected_excitation"] >= len(cfg.axes)
+    assert coal.counters["solves"] - s0 == len(cfg.axes)  # the coalesced database was not lost
+    assert ups[-1].model is not None
+
+
+def test_sample_time_across_dropped_chunks():
+    spans = [(0, 100.0, 1e-3), (50, 100.2, 1e-3)]  # a chunk between was dropped: time jumps
+    assert _sample_time(spans, 10) == pytest.approx(100.01)
+    assert _sample_time(spans, 60) == pytest.approx(100.21)
