@@ -18,6 +18,8 @@ import queue
 import signal
 import time
 
+import numpy as np
+
 
 def make_identifier(cfg, plumb, start_model=None):
     """The daemon's online identifier for a config (also what offline sessions run, pzctl.experiments)."""
@@ -61,10 +63,10 @@ class DaemonIdentifier:
     def __getattr__(self, name):
         return getattr(self.ident, name)
 
-    def push(self, U, Y):
+    def push(self, U, Y, coalesce: bool = False):
         if self.decoupler is not None:
             Y = self.decoupler.decouple(Y)
-        ups = self.ident.push(U, Y)
+        ups = self.ident.push(U, Y, coalesce=coalesce)
         held = self.ident.counters["databases"] - len(ups)
         out = []
         for up in ups:
@@ -114,9 +116,10 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
     ppid = os.getppid()
     runs = failures = 0
     samples = 0
+    pending: list = []  # messages drained while coalescing, handled in order next
     while True:
         try:
-            msg = inq.get(timeout=1.0)
+            msg = pending.pop(0) if pending else inq.get(timeout=1.0)
         except queue.Empty:
             if os.getppid() != ppid:
                 break  # orphaned: the supervisor is gone
@@ -139,12 +142,27 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             continue
         if kind != "data":
             continue
-        _, U, Y, t_first, ts = msg
-        base = samples
-        samples += U.shape[0]
+        # behind? take every data chunk already queued (bounded by the queue's own size) and push them
+        # as one block: the identifier then solves once, for the newest database (coalesced)
+        chunks = [msg]
+        while not pending:
+            try:
+                nxt = inq.get_nowait()
+            except (queue.Empty, EOFError, OSError):
+                break
+            if nxt[0] != "data":
+                pending.append(nxt)  # a stop/load: handled after this block, in order
+                break
+            chunks.append(nxt)
+        spans = []  # (first sample index, its monotonic time, sample period) per chunk: chunks may be dropped
+        for c in chunks:
+            spans.append((samples, c[3], c[4]))
+            samples += c[1].shape[0]
+        U = chunks[0][1] if len(chunks) == 1 else np.concatenate([c[1] for c in chunks])
+        Y = chunks[0][2] if len(chunks) == 1 else np.concatenate([c[2] for c in chunks])
         t_in = time.monotonic()  # every sample of these databases is here: they are complete
         try:
-            ups = ident.push(U, Y)
+            ups = ident.push(U, Y, coalesce=True)
         except Exception as exc:
             failures += 1
             outq.put({"kind": "update", "ok": False, "reason": f"{type(exc).__name__}: {exc}", "runs": runs,
@@ -153,10 +171,13 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         for up in ups:
             runs += 1
             c = ident.counters
+            t_sample = _sample_time(spans, up.sample_index)
+            # identification lag: the database's last sample in the loop → this result (queueing + work)
+            lag = {"lag_s": time.monotonic() - t_sample, "coalesced": c["coalesced"], "chunks": len(chunks)}
             if up.model is None or not up.ok:
                 outq.put({"kind": "update", "ok": up.ok, "reason": up.reason, "solve_s": up.solve_s,
                           "runs": runs, "failures": failures + c["solve_failures"], "solves": c["solves"],
-                          "published": False})
+                          "published": False, **lag})
                 continue
             try:
                 version += 1
@@ -168,14 +189,23 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
                 continue
             t_pub = time.monotonic()
             weights.publish(buf)
-            t_sample = t_first + (up.sample_index - base) * ts
+            lag["lag_s"] = t_pub - t_sample
             outq.put({"kind": "update", "ok": True, "reason": up.reason, "solve_s": up.solve_s,
                       "wall_s": t_pub - t_in, "runs": runs, "failures": failures + c["solve_failures"],
                       "solves": c["solves"], "published": True,
-                      "version": version, "t_db": t_in, "t_sample": t_sample, "t_pub": t_pub})
+                      "version": version, "t_db": t_in, "t_sample": t_sample, "t_pub": t_pub, **lag})
     log.info("solver stopped", runs=runs, failures=failures, counters=dict(ident.counters))
     weights.close()
     return 0
+
+
+def _sample_time(spans: list[tuple[int, float, float]], index: int) -> float:
+    """CLOCK_MONOTONIC time of sample ``index`` from the chunks' (first index, first time, period)."""
+    first, t0, ts = spans[0]
+    for f, t, p in spans:
+        if f <= index:
+            first, t0, ts = f, t, p
+    return t0 + (index - first) * ts
 
 
 class _quiet:
