@@ -127,7 +127,10 @@ class Supervisor:
         self.solver = {"enabled": cfg.ident_enabled, "runs": 0, "solves": 0, "failures": 0, "published": 0,
                        "last_reason": None, "last_solve_ms": None, "last_wall_ms": None, "dropped_chunks": 0,
                        "fed_samples": 0, "state": "running" if cfg.ident_enabled else "disabled", "pid": None,
-                       "deaths": 0, "restarts": 0, "down_reason": None, "last_exit_code": None}
+                       "deaths": 0, "restarts": 0, "down_reason": None, "last_exit_code": None,
+                       # identification lag: a database's last sample → its result (ms), and how many
+                       # databases were coalesced (folded into a later solve) because the solver fell behind
+                       "lag_ms": None, "coalesced": 0}
         self.swap_log: collections.deque = collections.deque(maxlen=5000)  # solver side, per published set
         self.swap_events: collections.deque = collections.deque(maxlen=5000)  # loop side, per installed set
         self.baseline: dict = {}
@@ -420,6 +423,9 @@ class Supervisor:
                 s["last_reason"] = msg.get("reason")
                 if msg.get("solve_s") is not None:
                     s["last_solve_ms"] = msg["solve_s"] * 1e3
+                if msg.get("lag_s") is not None:
+                    s["lag_ms"] = msg["lag_s"] * 1e3
+                    s["coalesced"] = msg.get("coalesced", s["coalesced"])
                 if msg.get("published"):
                     s["published"] += 1
                     s["last_wall_ms"] = msg["wall_s"] * 1e3
