@@ -83,12 +83,49 @@ class Compensator:
         self._col0 = self._col[:, 0]  # a view: ufuncs write straight into the broadcast column
         self._zf = np.empty((A, nh, 1))
         self._zf2 = np.empty((A, nh, 1))
+        self._fast = self._rehome()
         self.model: ModelSet | None = None
         self._load(model, states_from=None)
         self._zc[:] = self._x0[:, None]  # relative creep state 0
         self._sk[:, -1] = 1.0
         self._zi[:, -1] = 1.0
         self._zi_pred[:, -1] = 1.0
+
+    #: the buffers the compiled tick reads and writes (order = the offsets table ``_idx``)
+    _KERNEL_FIELDS = ("_rsi", "_slo", "_shi", "_sk", "_wv", "_pm_rhi", "_zi", "_zi_pred", "_whi", "_pred",
+                      "_pm_rk", "_zc", "_alpha")
+
+    def _rehome(self) -> bool:
+        """With the compiled tick available (pzctl.mpi.kernels), move its buffers into one flat array, so
+        a call passes 4 arguments instead of 13 (numba's per-argument unboxing is the cost at 3 axes).
+        The attributes stay numpy views of the same shapes: every other method is unchanged."""
+        from pzctl.mpi.kernels import kernel
+
+        if kernel("comp_step") is None or kernel("comp_commit") is None:
+            return False
+        own = [f for f in self._KERNEL_FIELDS if f != "_zc"]  # _zc is a view into _sk
+        sizes = [getattr(self, f).size for f in own]
+        flat = np.zeros(sum(sizes))
+        offs, o = {}, 0
+        for f, n in zip(own, sizes, strict=True):
+            a = getattr(self, f)
+            v = flat[o : o + n].reshape(a.shape)
+            v[...] = a
+            setattr(self, f, v)
+            offs[f] = o
+            o += n
+        ns, nc, nh1 = self._ns, self._nc, self._nh + 1
+        offs["_zc"] = offs["_sk"] + ns  # row stride of _sk is ns + nc + 1: the kernel indexes _sk for it
+        # the views into the re-homed buffers
+        self._sk_s = self._sk[:, :ns]
+        self._zc = self._sk[:, ns : ns + nc]
+        self._lo = self._lohi[:, :nh1]
+        self._hi = self._lohi[:, nh1:]
+        self._flat = flat
+        self._idx = np.array([offs[f] for f in self._KERNEL_FIELDS] + [self._A, self._nh, ns, nc], dtype=np.int64)
+        self._k_step = kernel("comp_step")
+        self._k_commit = kernel("comp_commit")
+        return True
 
     # ---- parameter installation (not per tick) ---------------------------------------------------------
     def _load(self, model: ModelSet, states_from: np.ndarray | None) -> None:
@@ -144,6 +181,14 @@ class Compensator:
     # ---- real time -------------------------------------------------------------------------------------
     def step(self, y_d: np.ndarray, out: np.ndarray) -> None:
         """Unlimited command for desired positions y_d (n_axes,) [µm] into ``out`` [V]."""
+        if self._fast:
+            try:
+                self._k_step(self._flat, self._idx, y_d, out)
+            except TypeError:  # not contiguous float64 arrays (the kernel's one signature): convert
+                tmp = np.empty(self._A)
+                self._k_step(self._flat, self._idx, np.ascontiguousarray(y_d, dtype=float), tmp)
+                out[:] = tmp
+            return
         col = self._col
         self._col0[:] = y_d
         np.subtract(col, self._rsi, out=self._ds)
@@ -161,6 +206,15 @@ class Compensator:
     def commit(self, u: np.ndarray) -> None:
         """Advance the states with the voltages actually applied this tick."""
         # bytes comparison: the cheapest exact "was it applied as predicted" test (~0.2 µs)
+        if self._fast:
+            as_predicted = u.tobytes() == self._pred.tobytes()
+            if not as_predicted:
+                self._follow_applied(u)
+            try:
+                self._k_commit(self._flat, self._idx, u, as_predicted)  # (zi ← zi_pred if so), creep
+            except TypeError:
+                self._k_commit(self._flat, self._idx, np.ascontiguousarray(u, dtype=float), as_predicted)
+            return
         if u.tobytes() != self._pred.tobytes():
             self._follow_applied(u)
         else:

@@ -70,7 +70,62 @@ def ss_run_py(M: np.ndarray, z: np.ndarray, n_out: int, U: np.ndarray, out: np.n
             z[i] = r[n_out + i]
 
 
-_PY: dict[str, Callable[..., Any]] = {"creep_scan": creep_scan_py, "clamp_scan": clamp_scan_py, "ss_run": ss_run_py}
+# ---- the compensator's tick (pzctl.mpi.compensator: buffers re-homed into one flat array ``b``) --------
+# idx: offsets of _rsi _slo _shi _sk _wv _pm_rhi _zi _zi_pred _whi _pred _pm_rk _zc _alpha, then A nh ns nc.
+# The same operations as Compensator.step/commit's numpy path, in the same order; the two dot products
+# are summed left to right here (numpy's vecdot may pair them differently: equal to ~1e-15, tested 1e-12).
+
+
+def comp_step_py(b: np.ndarray, idx: np.ndarray, y_d: np.ndarray, out: np.ndarray) -> None:
+    A, nh, ns, nc = idx[13], idx[14], idx[15], idx[16]
+    nh1 = nh + 1
+    nsk = ns + nc + 1
+    for i in range(A):
+        yd = y_d[i]
+        v = 0.0
+        for j in range(ns):
+            d = yd - b[idx[0] + i * ns + j]
+            e = np.minimum(np.maximum(d, b[idx[1] + i * ns + j]), b[idx[2] + i * ns + j])
+            b[idx[3] + i * nsk + j] = e
+        for j in range(nsk):
+            v += b[idx[4] + i * nsk + j] * b[idx[3] + i * nsk + j]
+        x = 0.0
+        for j in range(nh1):
+            lo = v + b[idx[5] + i * 2 * nh1 + j]
+            hi = v + b[idx[5] + i * 2 * nh1 + nh1 + j]
+            z = np.minimum(np.maximum(b[idx[6] + i * nh1 + j], lo), hi)
+            b[idx[7] + i * nh1 + j] = z
+            x += b[idx[8] + i * nh1 + j] * z
+        out[i] = x
+        b[idx[9] + i] = x
+
+
+def comp_commit_py(b: np.ndarray, idx: np.ndarray, u: np.ndarray, as_predicted: bool) -> None:
+    A, nh, ns, nc = idx[13], idx[14], idx[15], idx[16]
+    nh1 = nh + 1
+    nsk = ns + nc + 1
+    if as_predicted:
+        for k in range(A * nh1):
+            b[idx[6] + k] = b[idx[7] + k]
+    for i in range(A):
+        ui = u[i]
+        for j in range(nc):
+            lo = ui + b[idx[10] + i * 2 * nc + j]
+            hi = ui + b[idx[10] + i * 2 * nc + nc + j]
+            zi = idx[11] + i * nsk + j
+            z = b[zi]
+            e = np.minimum(np.maximum(z, lo), hi)
+            e = e - z
+            e = e * b[idx[12] + i * nc + j]
+            b[zi] = z + e
+
+
+_PY: dict[str, Callable[..., Any]] = {"creep_scan": creep_scan_py, "clamp_scan": clamp_scan_py, "ss_run": ss_run_py,
+                                      "comp_step": comp_step_py, "comp_commit": comp_commit_py}
+#: eager signatures for the kernels a control tick calls: compiled (or loaded from the cache) when the
+#: compensator is built, never inside a tick; another argument type raises TypeError instead of compiling
+_SIG = {"comp_step": "void(f8[::1], i8[::1], f8[::1], f8[::1])",
+        "comp_commit": "void(f8[::1], i8[::1], f8[::1], b1)"}
 _compiled: dict[str, Callable[..., Any] | None] = {}
 
 
@@ -92,7 +147,8 @@ def kernel(name: str) -> Callable[..., Any] | None:
     if numba_enabled():
         from numba import njit
 
-        fn = njit(cache=True, nogil=True)(_PY[name])
+        jit = njit(_SIG[name], cache=True, nogil=True) if name in _SIG else njit(cache=True, nogil=True)
+        fn = jit(_PY[name])
     _compiled[name] = fn
     return fn
 
