@@ -93,7 +93,11 @@ class ReferenceTick:
 
 def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     model = default_model(seed=seed)
-    comp = Compensator(model)
+    from pzctl.mpi import kernels
+
+    comp = Compensator(model)  # compiled tick when numba is there (pzctl.mpi.kernels)
+    with kernels.disabled():
+        comp_np = Compensator(model)  # the numpy path: the fallback without numba
     ref = ReferenceTick(model)
     n_axes = model.n_axes
     ring = np.zeros((4096, 2 * n_axes))
@@ -111,6 +115,17 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
         r[:n_axes] = u
         r[n_axes:] = ym_tab[row]
 
+    u_np = np.empty(n_axes)
+    ring_np = np.zeros_like(ring)
+
+    def np_tick(k: int) -> None:
+        row = k & 4095
+        comp_np.step(yd_tab[row], u_np)
+        comp_np.commit(u_np)
+        r = ring_np[row]
+        r[:n_axes] = u_np
+        r[n_axes:] = ym_tab[row]
+
     yd_list = yd_tab.tolist()
     ym_list = ym_tab.tolist()
     ring_list = [[0.0] * (2 * n_axes) for _ in range(4096)]
@@ -123,8 +138,11 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     for k in range(2000):
         fast_tick(k)
         ref_tick(k)
+        np_tick(k)
         if abs(u[0] - u_ref[0]) > 1e-9 * (1 + abs(u_ref[0])):
             raise AssertionError(f"reference and fast tick disagree at tick {k}: {u_ref[0]} vs {u[0]}")
+        if np.abs(u - u_np).max() > 1e-12 * (1 + np.abs(u_np).max()):
+            raise AssertionError(f"compiled and numpy tick disagree at tick {k}: {u_np} vs {u}")
     # a fixed busy loop of about the tick's length: its tail is the machine's own jitter floor
     def busy(n: int) -> float:
         acc = 0.0
@@ -153,6 +171,7 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
         # interleaved in blocks, so both see the same machine load
         fast_ns = np.empty(n_ticks, dtype=np.int64)
         ref_ns = np.empty(n_ticks, dtype=np.int64)
+        np_ns = np.empty(n_ticks, dtype=np.int64)
         busy_ns = np.empty(n_ticks, dtype=np.int64)
         clock = time.perf_counter_ns
         block = 1000
@@ -165,6 +184,10 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
                 t0 = clock()
                 ref_tick(k)
                 ref_ns[k] = clock() - t0
+            for k in range(start, min(start + block, n_ticks)):
+                t0 = clock()
+                np_tick(k)
+                np_ns[k] = clock() - t0
             for k in range(start, min(start + block, n_ticks)):
                 t0 = clock()
                 busy(n_busy)
@@ -185,10 +208,13 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     res["reference"] = summarize_us(ref_ns)
     res["machine_floor"] = summarize_us(busy_ns)
     res["machine_floor"]["what"] = f"plain-Python busy loop of {n_busy} additions, same blocks"
+    res["numpy_tick"] = summarize_us(np_ns)
+    res["compiled"] = bool(comp._fast)
     res["ratio_p50"] = res["reference"]["p50_us"] / res["tick"]["p50_us"]
+    res["ratio_numpy_over_tick_p50"] = res["numpy_tick"]["p50_us"] / res["tick"]["p50_us"]
     p0 = model.params[0]
     res["sizes"] = {"axes": n_axes, "plays": p0.n_h, "superposition": p0.n_s,
                     "creep": f"{p0.r_k.size}x{p0.lam.size}", "weights_per_axis": p0.n_h - 1 + p0.n_s + p0.n_c + 1}
-    res["targets"] = {"p50_us": 15.0, "p99_us": 30.0,
-                      "p50_met": res["tick"]["p50_us"] <= 15.0, "p99_met": res["tick"]["p99_us"] <= 30.0}
+    res["targets"] = {"p50_us": 3.0, "p99_us": 30.0,
+                      "p50_met": res["tick"]["p50_us"] <= 3.0, "p99_met": res["tick"]["p99_us"] <= 30.0}
     return res

@@ -37,9 +37,13 @@ def run_tick(args) -> int:
     t, r = res["tick"], res["reference"]
     print(f"sizes: {res['sizes']}")
     print(f"{'':22s} {'p50 µs':>8s} {'p99 µs':>8s} {'p99.9 µs':>9s} {'max µs':>8s}")
-    for name, s in (("pzctl tick", t), ("python reference", r), ("machine floor (busy)", res["machine_floor"])):
+    rows = [("pzctl tick" + (" (compiled)" if res.get("compiled") else ""), t)]
+    if "numpy_tick" in res:
+        rows.append(("numpy path (fallback)", res["numpy_tick"]))
+    rows += [("python reference", r), ("machine floor (busy)", res["machine_floor"])]
+    for name, s in rows:
         print(f"{name:22s} {s['p50_us']:8.2f} {s['p99_us']:8.2f} {s['p99_9_us']:9.2f} {s['max_us']:8.1f}")
-    print(f"reference / pzctl (p50): {res['ratio_p50']:.2f}x   targets p50 <= 15 µs: "
+    print(f"reference / pzctl (p50): {res['ratio_p50']:.2f}x   targets p50 <= {res['targets']['p50_us']:g} µs: "
           f"{'met' if res['targets']['p50_met'] else 'MISSED'}, p99 <= 30 µs: "
           f"{'met' if res['targets']['p99_met'] else 'MISSED'}")
     return 0
