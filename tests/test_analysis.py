@@ -168,7 +168,10 @@ def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, t
     assert getattr(ext.effects, cause).enabled
 
     U = rec.U()
-    h = slice(res.ctx.split.n_fit, None)
+    # the reported figures are the report part's (data used neither to fit nor to choose), over the rows
+    # where the input stays inside the fit part's range
+    sl = res.ctx.split.report
+    h = np.arange(rec.n)[sl][res.ctx.valid[sl]]
     idx = [rec.axes.index(a) for a in res.axis]
 
     def nrmse_stage(cfg) -> float:

@@ -26,9 +26,8 @@ def _nrmse(r, y):
 
 @pytest.fixture(scope="module")
 def offline():
-    from pzctl.sim.stage import load_stage
-
     from pzctl.experiment import ExperimentSettings, run_trajectory
+    from pzctl.sim.stage import load_stage
 
     if not STAGE.exists():
         pytest.skip("config/xyz200m-sim.yaml not there")
