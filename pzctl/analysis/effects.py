@@ -439,8 +439,18 @@ def input_lines(U: np.ndarray, ts: float, n_max: int = 12) -> list[tuple[float, 
     return merged[: 4 * n_max]
 
 
+def is_periodic(U: np.ndarray, ts: float, f0: float) -> bool:
+    """The input repeats with period 1/f0 (every axis: rms change over one period ≤ 5 % of its std,
+    at least two periods in the record)."""
+    lag = round(1.0 / (f0 * ts))
+    if lag < 2 or 2 * lag > U.shape[0]:
+        return False
+    d = U[lag:] - U[:-lag]
+    return bool(np.all(np.sqrt(np.mean(d**2, axis=0)) <= 0.05 * (np.std(U, axis=0) + 1e-300)))
+
+
 def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float,
-                   order: int = 25) -> np.ndarray:
+                   order: int = 25, periodic: bool = False) -> np.ndarray:
     """Frequencies a residual line may sit at *because of the input*: harmonics and intermodulation
     products of its fundamental lines (a nonlinear plant driven at f₁, f₂ answers at |m f₁ ± n f₂|).
 
@@ -452,9 +462,9 @@ def excluded_tones(lines: list[tuple[float, float]], f_max: float, tol_hz: float
 
     fund = _fundamentals(lines, tol_hz)
     out: set[float] = set()
-    if len(fund) == 1:
-        # one fundamental (every trajectory of the paper, a triangle): the input repeats with period
-        # 1/f0, so does the whole residual — every multiple of f0 is the plant's own answer
+    if len(fund) == 1 and periodic:
+        # one fundamental and the input repeats with it (every trajectory of the paper, a triangle): so
+        # does the whole residual — every multiple of f0 is the plant's own answer
         k = np.arange(1, int(f_max / fund[0]) + 1)
         return k * fund[0]
     if len(fund) <= 4:
@@ -525,7 +535,11 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     T = nf * ctx.ts
     df = 1.0 / T
     lines = input_lines(ctx.U[: nf], ctx.ts)
-    excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df)
+    from pzctl.analysis.identifiability import _fundamentals
+
+    fund = _fundamentals(lines, 2.0 * df)
+    per = len(fund) == 1 and is_periodic(ctx.U[:nf], ctx.ts, fund[0])
+    excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df, periodic=per)
     # a harmonic grid (one fundamental) is dense: exclude ±1 bin around it, ±2 bins around sparse products
     tol = (1.0 if excl.size > 1 and np.all(np.abs(np.diff(excl) - (excl[1] - excl[0])) < 1e-9) else 2.0) * df
     f0, prom, n_bins = _periodogram_peak(r, ctx.ts, max(1.0, 5.0 / T), excl, tol)

@@ -61,8 +61,10 @@ def assess(U: np.ndarray, Yh: np.ndarray, resid: np.ndarray, ts: float, fit: sli
     warnings: list[str] = []
     exc: dict[str, Any] = {}
     tol = 2.0 / ((fit.stop - fit.start) * ts)
+    from pzctl.analysis.effects import is_periodic
+
     fund = _fundamentals(lines, tol)
-    periodic = 0 < len(fund) <= 4
+    periodic = (len(fund) == 1 and is_periodic(U[fit], ts, fund[0])) or 1 < len(fund) <= 4
     exc["fundamental_lines_hz"] = [round(f, 4) for f in fund[:8]]
     exc["periodic_like"] = periodic
     for i, a in enumerate(axes):
@@ -102,7 +104,7 @@ def assess(U: np.ndarray, Yh: np.ndarray, resid: np.ndarray, ts: float, fit: sli
             f"periodic input (fundamental lines {', '.join(f'{f:.3g}' for f in fund)} Hz): delay, rate_dependence "
             "and resonance all show as phase lag at these few frequencies and may be confused; a multisine "
             "or steps would separate them")
-        n_ex = excluded_tones(lines, 0.5 / ts, tol).size
+        n_ex = excluded_tones(lines, 0.5 / ts, tol, periodic=len(fund) == 1).size
         warnings.append(f"{n_ex} frequencies (harmonics/products of the input's lines, ±{tol:.3g} Hz) are not "
                         "taken for periodic disturbances: a tone there cannot be told from the plant's own "
                         "distortion of a periodic input")
