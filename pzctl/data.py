@@ -161,7 +161,8 @@ def record_from_table(
     dt = np.diff(t)
     if (dt <= 0).any():
         k = int(np.argmax(dt <= 0))
-        raise DataError(f"{word} {int(lines[k + 1])}: time does not increase (t={t[k + 1]!r} after {t[k]!r})", source)
+        raise DataError(f"{word} {int(lines[k + 1])}: time does not increase "
+                        f"(t={float(t[k + 1])!r} after {float(t[k])!r})", source)
     med = float(np.median(dt))
     resampled = False
     cols_by_name = {h: data[:, j] for j, h in enumerate(header)}
@@ -193,7 +194,7 @@ def record_from_table(
     y = {a: np.ascontiguousarray(cols_by_name[f"y_{a}"]) for a in axes}
     for a in list(axes):
         if np.ptp(u[a]) == 0:
-            msg = f"axis {a}: input u_{a} is constant ({u[a][0]!r}); nothing to identify"
+            msg = f"axis {a}: input u_{a} is constant ({float(u[a][0])!r}); nothing to identify"
             if not skip_still or chosen is not None or len(axes) == 1:
                 raise DataError(msg + (" (leave it out of --axes)" if chosen is not None and len(axes) > 1
                                        else ""), source)

@@ -1,0 +1,47 @@
+"""Regressions for findings of the outside (new-user / hostile-user) test round (HT)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pzctl.data import read_csv
+from pzctl.errors import PzctlError
+
+
+def test_cli_reader_gone_is_no_traceback() -> None:
+    """`pzctl ... | head`: the reader closes the pipe; pzctl exits quietly instead of a BrokenPipeError trace."""
+    r, w = os.pipe()
+    os.close(r)  # a real pipe whose reader is already gone: the first write gets EPIPE
+    try:
+        proc = subprocess.run([sys.executable, "-m", "pzctl", "config", "init", "-"], stdout=w,
+                              stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert "BrokenPipeError" not in proc.stderr, proc.stderr
+    assert proc.returncode != 0  # the output did not reach anyone: not a success
+
+
+@pytest.mark.parametrize("bad", ["repeat_t", "constant_u"])
+def test_data_errors_print_plain_numbers(tmp_path: Path, bad: str) -> None:
+    """Error messages show numbers as a user typed them, not numpy's repr (`np.float64(...)`)."""
+    rng = np.random.default_rng()
+    n = 400
+    t = np.arange(n) * 1e-3
+    u = rng.uniform(-1.0, 1.0, n) if bad == "repeat_t" else np.full(n, 2.5)
+    y = rng.normal(size=n)
+    if bad == "repeat_t":
+        t[200] = t[199]
+    path = tmp_path / "rec.csv"
+    np.savetxt(path, np.column_stack([t, u, y]), delimiter=",", header="t,u_x,y_x", comments="")
+    with pytest.raises(PzctlError) as ei:
+        read_csv(path)
+    msg = str(ei.value)
+    assert "np.float64" not in msg and "np." not in msg, msg
+    assert ("time does not increase" in msg) if bad == "repeat_t" else ("is constant (2.5)" in msg), msg
