@@ -25,95 +25,37 @@ from typing import Any
 import yaml
 
 from pzctl.errors import ConfigError
+from pzctl.validate import REQUIRED, Validator, load_yaml_lines
 
 # ---- small checked getters ---------------------------------------------------------------------------
 
 
-class _Ctx:
-    """Carries the file name so every ConfigError can say where the value came from."""
+class _Ctx(Validator):
+    """The stage file's getters, on the one validator (:mod:`pzctl.validate`): same error form, file:line.
 
-    def __init__(self, where: str | None):
-        self.where = where
+    Unlike the validator's own getters these check the default too, and accept YAML 1.1's text numbers
+    ("5e4"), as stage files have always been read.
+    """
 
-    def err(self, path: str, value: object, expected: str) -> ConfigError:
-        return ConfigError(path, value, expected, self.where)
+    def __init__(self, where: str | None, lines: Mapping[str, int] | None = None):
+        super().__init__(where, lines)
 
-    def mapping(self, d: Any, path: str, allowed: tuple[str, ...] | None = None) -> Mapping[str, Any]:
-        if d is None:
-            d = {}
-        if not isinstance(d, Mapping):
-            raise self.err(path, d, "a mapping")
-        if allowed is not None:
-            for k in d:
-                if k not in allowed:
-                    raise self.err(f"{path}.{k}" if path else str(k), d[k], "no such key (allowed: "
-                                   + ", ".join(allowed) + ")")
-        return d
-
-    def num(self, d: Mapping[str, Any], key: str, path: str, default: float, *, lo: float | None = None,
-            hi: float | None = None, lo_open: bool = False, hi_open: bool = False) -> float:
-        p = f"{path}.{key}"
-        v = d.get(key, default)
-        if isinstance(v, str):  # PyYAML (YAML 1.1) reads "5e4" or "1.0e4" as text: accept those
-            try:
-                v = float(v)
-            except ValueError:
-                raise self.err(p, v, "a number") from None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.err(p, v, "a number")
-        v = float(v)
-        if not math.isfinite(v):
-            raise self.err(p, v, "a finite number")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.err(p, v, f"a number {'>' if lo_open else '>='} {lo:g}")
-        if hi is not None and (v > hi or (hi_open and v == hi)):
-            raise self.err(p, v, f"a number {'<' if hi_open else '<='} {hi:g}")
-        return v
+    def num(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED, *,  # type: ignore[override]
+            lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+            hi_open: bool = False) -> float:
+        return float(self.check_num(d.get(key, default), f"{path}.{key}", lo=lo, hi=hi, lo_open=lo_open,
+                                    hi_open=hi_open, yaml_text=True))
 
     def int_(self, d: Mapping[str, Any], key: str, path: str, default: int, *, lo: int = 0,
              hi: int | None = None) -> int:
-        p = f"{path}.{key}"
-        v = d.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            if isinstance(v, float) and v.is_integer():
-                v = int(v)
-            else:
-                raise self.err(p, v, "an integer")
-        if v < lo or (hi is not None and v > hi):
-            raise self.err(p, v, f"an integer in [{lo}, {hi if hi is not None else '∞'}]")
-        return v
+        return int(self.integer({key: d.get(key, default)}, key, path, lo=lo, hi=hi, whole_floats=True))
 
     def bool_(self, d: Mapping[str, Any], key: str, path: str, default: bool) -> bool:
-        v = d.get(key, default)
-        if not isinstance(v, bool):
-            raise self.err(f"{path}.{key}", v, "true or false")
-        return v
+        return bool(self.boolean({key: d.get(key, default)}, key, path))
 
     def str_(self, d: Mapping[str, Any], key: str, path: str, default: str,
              choices: tuple[str, ...] | None = None) -> str:
-        v = d.get(key, default)
-        if not isinstance(v, str) or (choices is not None and v not in choices):
-            raise self.err(f"{path}.{key}", v, "one of " + ", ".join(choices) if choices else "a string")
-        return v
-
-    def numlist(self, d: Mapping[str, Any], key: str, path: str, default: Any, *, lo: float | None = None,
-                min_len: int = 1) -> tuple[float, ...]:
-        p = f"{path}.{key}"
-        v = d.get(key, default)
-        if v is None:
-            raise self.err(p, v, "a list of numbers")
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            v = [v]
-        if not isinstance(v, (list, tuple)) or len(v) < min_len:
-            raise self.err(p, v, f"a list of at least {min_len} numbers")
-        out = []
-        for i, e in enumerate(v):
-            if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(float(e)):
-                raise self.err(f"{p}[{i}]", e, "a finite number")
-            if lo is not None and e < lo:
-                raise self.err(f"{p}[{i}]", e, f"a number >= {lo:g}")
-            out.append(float(e))
-        return tuple(out)
+        return str(self.string({key: d.get(key, default)}, key, path, choices=choices, allow_empty=True))
 
     def axes_list(self, d: Mapping[str, Any], key: str, path: str, default: tuple[str, ...],
                   axes: tuple[str, ...]) -> tuple[str, ...]:
@@ -617,8 +559,8 @@ class StageConfig(_Plain):
         raise KeyError(name)
 
     @classmethod
-    def from_dict(cls, d: Any, where: str | None = None) -> StageConfig:
-        c = _Ctx(where)
+    def from_dict(cls, d: Any, where: str | None = None, lines: Mapping[str, int] | None = None) -> StageConfig:
+        c = _Ctx(where, lines)
         d = c.mapping(d, "", ("stage", "axes", "coupling", "effects"))
         st = c.mapping(d.get("stage"), "stage", ("name", "sample_rate_hz", "description"))
         name = c.str_(st, "name", "stage", "sim-stage")
@@ -671,11 +613,10 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> StageConfig:
     path = Path(path)
     try:
-        raw = yaml.safe_load(path.read_text())
+        text = path.read_text()
     except OSError as exc:
         raise ConfigError("<file>", str(path), f"a readable stage file ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError("<file>", str(path), f"valid YAML ({exc})") from exc
+    raw, lines = load_yaml_lines(text, str(path))  # the one validator's YAML: errors name file:line
     if overrides:
         raw = merge(raw or {}, overrides)
-    return StageConfig.from_dict(raw, where=str(path))
+    return StageConfig.from_dict(raw, where=str(path), lines=lines)

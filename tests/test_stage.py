@@ -401,7 +401,8 @@ def test_bad_yaml_file_names_the_file(tmp_path):
     p.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError) as exc:
         load_stage(p)
-    assert exc.value.path == "axes.x.hysteresis.width" and exc.value.where == str(p)
+    line = next(i for i, ln in enumerate(p.read_text().splitlines(), 1) if "width: -0.2" in ln)
+    assert exc.value.path == "axes.x.hysteresis.width" and exc.value.where == f"{p}:{line}"  # file and line
 
 
 def test_resonance_above_nyquist_rejected():
