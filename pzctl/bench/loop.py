@@ -177,6 +177,22 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
                                     "wall_p50": float(np.median(wall)), "wall_max": float(wall.max())}
         out["swap_latency_minus_solver_ticks"] = {"p50": float(np.median(over_a)), "max": float(over_a.max())}
         out["swap_install_us_max"] = max(ev["install_us"] for ev in s["swap_log"])
+    # identification keeping up: swaps per database, over all databases and over those after the window
+    # filled (the solver publishes nothing before n_t databases), and the lag (a database's last sample →
+    # its model published), with the databases coalesced into a later solve because the solver fell behind
+    sv = s["status"]["solver"]
+    n_db = sv.get("runs") or 0
+    n_t = sv.get("n_t")
+    out["swaps_per_database"] = out["swaps"] / n_db if n_db else None
+    if n_t and n_db > n_t - 1:
+        out["swaps_per_database_after_fill"] = out["swaps"] / (n_db - (n_t - 1))
+    lags = [m["lag_s"] * 1e3 for m in s["solver_log"] if m.get("published") and m.get("lag_s") is not None]
+    if lags:
+        import numpy as np
+
+        out["identification_lag_ms"] = {"n": len(lags), "p50": float(np.median(lags)), "max": float(max(lags))}
+    out["databases_coalesced"] = sv.get("coalesced")
+    out["identification_lag_ms_last"] = sv.get("lag_ms")
     if rss:
         out["rss_kb"] = rss
     return out
