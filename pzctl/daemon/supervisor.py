@@ -269,7 +269,7 @@ class Supervisor:
                 proc.join(3.0)
             return msg.get("error", "solver process failed to start")
         self.solver_in, self.solver_out, self.solver_proc = solver_in, solver_out, proc
-        self.solver.update(pid=msg["pid"], state="running", down_reason=None)
+        self.solver.update(pid=msg["pid"], state="running", down_reason=None, n_k=msg.get("n_k"), n_t=msg.get("n_t"))
         return None
 
     def solver_alive(self) -> bool:
