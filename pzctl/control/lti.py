@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import cont2discrete, tf2ss
 
-from pzctl.control.fit import TF
+from pzctl.control.lti_fit import TF
 
 
 def _m(a: Any, shape: tuple[int, int] | None = None) -> np.ndarray:
