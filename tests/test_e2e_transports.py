@@ -366,6 +366,8 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     name = f"e2e{tag}{os.getpid()}"
     raw.update({"name": name, "runtime_dir": str(tmp_path / "rt"), "state_dir": str(tmp_path / "state")})
     raw["loop"].update({"rate_hz": rate, "max_missed_ms": 3.6e6, "cpu": None})
+    # (the shipped decoupler is designed for the shipped 5 kHz; this test runs the compensator at its own rate)
+    raw.setdefault("control", {}).update({"mode": "comp", "decoupler": None})
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
     raw["driver"] = driver

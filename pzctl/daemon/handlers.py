@@ -82,6 +82,9 @@ class Handlers:
             return {"ok": False, "error": str(exc)}
         except FileAccessError as exc:
             return {"ok": False, "error": str(exc)}
+        finally:
+            if kind not in FAST:  # a request that may change state: the next status is fresh, not shared
+                self.sup.invalidate_status()
 
     def on_close(self, session: dict) -> None:
         up = session.pop("upload", None)

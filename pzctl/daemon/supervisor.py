@@ -531,6 +531,9 @@ class Supervisor:
             c = self._window_cache = (now, self.stats.window())
         return c[1]
 
+    def invalidate_status(self) -> None:
+        self._status_cache = None
+
     STATUS_CACHE_S = 0.02  # many pollers at once share one snapshot (the loop publishes every few ticks)
 
     def status(self) -> dict:
