@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import cont2discrete, tf2ss
 
-from pzctl.control.fit import TF
+from pzctl.control.lti_fit import TF
 
 
 def _m(a: Any, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -253,6 +253,21 @@ class LTIFilter:
         np.dot(self._M, self._z, out=self._r)
         out[:] = self._r[: self.n_out]
         self._x[:] = self._r[self.n_out :]
+
+    def run(self, U: np.ndarray) -> np.ndarray:
+        """``step`` over a block U (N, n_in): returns Y (N, n_out), state advanced (not real time;
+        compiled when numba is there, pzctl.mpi.kernels, else the per-sample loop)."""
+        from pzctl.mpi.kernels import kernel
+
+        U = np.ascontiguousarray(U, dtype=float).reshape(-1, self.n_in)
+        out = np.empty((U.shape[0], self.n_out))
+        run = kernel("ss_run") if self.n else None
+        if run is not None:
+            run(self._M, self._z, self.n_out, U, out)
+            return out
+        for k in range(U.shape[0]):
+            self.step(U[k], out[k])
+        return out
 
     @property
     def state(self) -> np.ndarray:

@@ -1,0 +1,167 @@
+"""Compiled sample loops (numba), with the interpreted code as the documented fallback.
+
+The recursions that cannot be vectorised over samples (the creep element's state feeds its own dead
+zone) are written here once, as plain scalar Python. With numba installed (``pip install pzctl[fast]``,
+included in ``[dev]``) they are compiled on first use and the machine code is cached on disk
+(``cache=True``: next to this file, or numba's user-wide cache when the package directory is read-only),
+so a later start loads them in milliseconds instead of compiling. Without numba, or with
+``PZCTL_NO_NUMBA=1``, :func:`kernel` returns None and callers run their numpy reference, which
+``tests/test_kernels.py`` checks equal to the compiled code (bit for bit for the min/max/blend
+recursions; to 1e-12 for the state-space filter, whose dot products numpy may sum in another order).
+
+The scalar code keeps numpy's operation order (clip as min(max(·)), then subtract, multiply, add) and
+numba compiles without fastmath, so no operation is fused or reordered.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def creep_scan_py(x: np.ndarray, rr: np.ndarray, alpha: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """out[k, j] = z_j used at sample k; z_j ← z_j + α_j (e − clip(e, −r_j, r_j)), e = x[k] − z_j.
+
+    ``z`` (m,) is advanced in place to the state after the last sample."""
+    n = x.shape[0]
+    m = z.shape[0]
+    for k in range(n):
+        xk = x[k]
+        for j in range(m):
+            zj = z[j]
+            out[k, j] = zj
+            e = xk - zj
+            c = np.minimum(np.maximum(e, -rr[j]), rr[j])
+            z[j] = zj + (e - c) * alpha[j]
+
+
+def clamp_scan_py(lo: np.ndarray, hi: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """out[k] = z ← clip(z, lo[k], hi[k]) (the play recursion), z (m,) advanced in place."""
+    n = lo.shape[0]
+    m = z.shape[0]
+    for k in range(n):
+        for j in range(m):
+            zj = np.minimum(np.maximum(z[j], lo[k, j]), hi[k, j])
+            z[j] = zj
+            out[k, j] = zj
+
+
+def ss_run_py(M: np.ndarray, z: np.ndarray, n_out: int, U: np.ndarray, out: np.ndarray) -> None:
+    """A state-space filter over a block: per sample r = M [x; u], y = r[:n_out], x ← r[n_out:].
+
+    ``z`` = [x; u] (n + n_in,) is the filter's own buffer, left as after the last sample."""
+    n_x = M.shape[0] - n_out
+    n_in = U.shape[1]
+    r = np.empty(M.shape[0])
+    for k in range(U.shape[0]):
+        for i in range(n_in):
+            z[n_x + i] = U[k, i]
+        for i in range(M.shape[0]):
+            acc = 0.0
+            for j in range(M.shape[1]):
+                acc += M[i, j] * z[j]
+            r[i] = acc
+        for i in range(n_out):
+            out[k, i] = r[i]
+        for i in range(n_x):
+            z[i] = r[n_out + i]
+
+
+# ---- the compensator's tick (pzctl.mpi.compensator: buffers re-homed into one flat array ``b``) --------
+# idx: offsets of _rsi _slo _shi _sk _wv _pm_rhi _zi _zi_pred _whi _pred _pm_rk _zc _alpha, then A nh ns nc.
+# The same operations as Compensator.step/commit's numpy path, in the same order; the two dot products
+# are summed left to right here (numpy's vecdot may pair them differently: equal to ~1e-15, tested 1e-12).
+
+
+def comp_step_py(b: np.ndarray, idx: np.ndarray, y_d: np.ndarray, out: np.ndarray) -> None:
+    A, nh, ns, nc = idx[13], idx[14], idx[15], idx[16]
+    nh1 = nh + 1
+    nsk = ns + nc + 1
+    for i in range(A):
+        yd = y_d[i]
+        v = 0.0
+        for j in range(ns):
+            d = yd - b[idx[0] + i * ns + j]
+            e = np.minimum(np.maximum(d, b[idx[1] + i * ns + j]), b[idx[2] + i * ns + j])
+            b[idx[3] + i * nsk + j] = e
+        for j in range(nsk):
+            v += b[idx[4] + i * nsk + j] * b[idx[3] + i * nsk + j]
+        x = 0.0
+        for j in range(nh1):
+            lo = v + b[idx[5] + i * 2 * nh1 + j]
+            hi = v + b[idx[5] + i * 2 * nh1 + nh1 + j]
+            z = np.minimum(np.maximum(b[idx[6] + i * nh1 + j], lo), hi)
+            b[idx[7] + i * nh1 + j] = z
+            x += b[idx[8] + i * nh1 + j] * z
+        out[i] = x
+        b[idx[9] + i] = x
+
+
+def comp_commit_py(b: np.ndarray, idx: np.ndarray, u: np.ndarray, as_predicted: bool) -> None:
+    A, nh, ns, nc = idx[13], idx[14], idx[15], idx[16]
+    nh1 = nh + 1
+    nsk = ns + nc + 1
+    if as_predicted:
+        for k in range(A * nh1):
+            b[idx[6] + k] = b[idx[7] + k]
+    for i in range(A):
+        ui = u[i]
+        for j in range(nc):
+            lo = ui + b[idx[10] + i * 2 * nc + j]
+            hi = ui + b[idx[10] + i * 2 * nc + nc + j]
+            zi = idx[11] + i * nsk + j
+            z = b[zi]
+            e = np.minimum(np.maximum(z, lo), hi)
+            e = e - z
+            e = e * b[idx[12] + i * nc + j]
+            b[zi] = z + e
+
+
+_PY: dict[str, Callable[..., Any]] = {"creep_scan": creep_scan_py, "clamp_scan": clamp_scan_py, "ss_run": ss_run_py,
+                                      "comp_step": comp_step_py, "comp_commit": comp_commit_py}
+#: eager signatures for the kernels a control tick calls: compiled (or loaded from the cache) when the
+#: compensator is built, never inside a tick; another argument type raises TypeError instead of compiling
+_SIG = {"comp_step": "void(f8[::1], i8[::1], f8[::1], f8[::1])",
+        "comp_commit": "void(f8[::1], i8[::1], f8[::1], b1)"}
+_compiled: dict[str, Callable[..., Any] | None] = {}
+
+
+def numba_enabled() -> bool:
+    if os.environ.get("PZCTL_NO_NUMBA", "").strip() not in ("", "0"):
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def kernel(name: str) -> Callable[..., Any] | None:
+    """The compiled kernel ``name``, or None (numba missing or disabled): the caller's numpy path runs."""
+    if name in _compiled:
+        return _compiled[name]
+    fn = None
+    if numba_enabled():
+        from numba import njit
+
+        jit = njit(_SIG[name], cache=True, nogil=True) if name in _SIG else njit(cache=True, nogil=True)
+        fn = jit(_PY[name])
+    _compiled[name] = fn
+    return fn
+
+
+class disabled:
+    """``with disabled():`` the numpy reference paths run (benchmarks side by side, tests)."""
+
+    def __enter__(self) -> disabled:
+        self._saved = dict(_compiled)
+        for name in _PY:
+            _compiled[name] = None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        _compiled.clear()
+        _compiled.update(self._saved)
