@@ -10,83 +10,25 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from pzctl.errors import ConfigError
+from pzctl.validate import REQUIRED, Validator, load_yaml_lines
 
 MODES = ("open", "comp", "comp+dec")
 #: ident.options keys that are numbers of the identifier's QP settings (pzctl.ident.qp.QPSettings)
 QP_OPTION_KEYS = ("ridge", "eps_sup")
 PACING = ("auto", "software", "hardware")
-MAX_NODES = 100_000
 MAX_CONFIG_BYTES = 4 * 2**20
 FAULT_ACTIONS = ("hold", "ramp")
 RATE_CHECKS = ("refuse", "warn", "off")
 
 
 # ---- YAML with line numbers -------------------------------------------------------------------------
-def load_yaml_lines(text: str, source: str) -> tuple[Any, dict[str, int]]:
-    """Parse YAML; return (data, {key path: 1-based line})."""
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{source}:{mark.line + 1}" if mark else source
-        raise ConfigError("<file>", "(unparsable)", f"valid YAML ({getattr(exc, 'problem', exc)})", where) from None
-    except RecursionError:
-        raise ConfigError("<file>", "(unparsable)", "YAML nested less deeply", source) from None
-    lines: dict[str, int] = {}
-    if node is None:
-        return {}, lines
-    loader = yaml.SafeLoader("")
-    budget = [MAX_NODES]
-    active: set[int] = set()
-
-    def at(n: yaml.Node) -> str:
-        return f"{source}:{n.start_mark.line + 1}"
-
-    def conv(n: yaml.Node, path: str) -> Any:
-        lines[path] = n.start_mark.line + 1
-        budget[0] -= 1
-        if budget[0] < 0:  # an alias "bomb" expands to more nodes than any config has
-            raise ConfigError(path or "<top>", "(alias expansion)", f"at most {MAX_NODES} YAML nodes", at(n))
-        if id(n) in active:
-            raise ConfigError(path or "<top>", "(recursive alias)", "YAML without a recursive alias", at(n))
-        if isinstance(n, (yaml.MappingNode, yaml.SequenceNode)):
-            active.add(id(n))
-        try:
-            if isinstance(n, yaml.MappingNode):
-                out = {}
-                for k, v in n.value:
-                    if not isinstance(k, yaml.ScalarNode):
-                        raise ConfigError(path or "<top>", "(complex key)", "plain scalar keys", at(k))
-                    key = loader.construct_object(k, deep=True)
-                    sub = f"{path}.{key}" if path else str(key)
-                    if key in out:
-                        raise ConfigError(sub, key, f"each key once (also at line {lines[sub]})", at(k))
-                    lines[sub] = k.start_mark.line + 1
-                    out[key] = conv(v, sub)
-                    lines[sub] = k.start_mark.line + 1
-                return out
-            if isinstance(n, yaml.SequenceNode):
-                return [conv(v, f"{path}[{i}]") for i, v in enumerate(n.value)]
-            try:
-                return loader.construct_object(n, deep=True)
-            except yaml.YAMLError as exc:
-                raise ConfigError(path or "<top>", n.value, f"a valid YAML value ({getattr(exc, 'problem', exc)})",
-                                  at(n)) from None
-        finally:
-            active.discard(id(n))
-
-    try:
-        return conv(node, ""), lines
-    except RecursionError:
-        raise ConfigError("<top>", "(too deep)", "YAML nested less deeply", source) from None
-
+# load_yaml_lines: pzctl.validate's (imported above; duplicate keys, alias bombs ... refused there)
 
 # ---- the validated config ---------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -194,96 +136,35 @@ def default_runtime_dir() -> Path:
     return Path(f"/tmp/pzctl-{os.getuid()}")
 
 
-class _V:
-    """Small validation helper carrying the file name and the line map."""
+class _V(Validator):
+    """The daemon config's getters, on the one validator (:mod:`pzctl.validate`): same error form,
+    ``file:line`` from the YAML line map. A null value takes the default where one is given."""
 
     def __init__(self, source: str, lines: dict[str, int]):
-        self.source = source
-        self.lines = lines
+        super().__init__(source, lines)
 
     def where(self, path: str) -> str:
-        p = path
-        while p and p not in self.lines:
-            p = p.rsplit(".", 1)[0] if "." in p else ""
-        line = self.lines.get(p)
-        return f"{self.source}:{line}" if line else self.source
+        return super().where(path) or self.source or "<config>"
 
-    def err(self, path: str, value: Any, expected: str) -> ConfigError:
-        return ConfigError(path, value, expected, self.where(path))
-
-    def section(self, d: Any, key: str, path: str, allowed: set[str], required: bool = False) -> dict:
-        sub = f"{path}.{key}" if path else key
-        if key not in d:
-            if required:
-                raise self.err(sub, None, "a mapping (section is required)")
-            return {}
-        v = d[key]
-        if v is None:
-            return {}
-        if not isinstance(v, dict):
-            raise self.err(sub, v, "a mapping")
-        self.no_unknown(v, sub, allowed)
-        return v
-
-    def no_unknown(self, d: dict, path: str, allowed: set[str]) -> None:
-        for k in d:
-            if k not in allowed:
-                sub = f"{path}.{k}" if path else str(k)
-                raise self.err(sub, d[k], "one of the known keys: " + ", ".join(sorted(allowed)))
-
-    def num(self, d: dict, key: str, path: str, default: Any = ..., lo: float | None = None,
-            hi: float | None = None, lo_open: bool = False, integer: bool = False,
+    def num(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED,  # type: ignore[override]
+            lo: float | None = None, hi: float | None = None, lo_open: bool = False, integer: bool = False,
             allow_none: bool = False) -> Any:
-        sub = f"{path}.{key}" if path else key
-        if key not in d or (d[key] is None and not allow_none and default is not ...):
-            if default is ...:
-                raise self.err(sub, None, "a number (key is required)")
+        if key in d and d[key] is None and not allow_none and default is not REQUIRED:
             return default
-        v = d[key]
-        if v is None and allow_none:
-            return None
-        kind = "an integer" if integer else "a number"
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
-            raise self.err(sub, v, kind)
-        if not math.isfinite(v):
-            raise self.err(sub, v, f"a finite {kind[2:] if integer else 'number'}")
-        rng = ""
-        if lo is not None:
-            rng += f" {'>' if lo_open else '>='} {lo}"
-        if hi is not None:
-            rng += f"{' and' if rng else ''} <= {hi}"
-        if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
-            raise self.err(sub, v, kind + rng)
-        return int(v) if integer else float(v)
+        if integer:
+            if lo_open and lo is not None:
+                lo = math.floor(lo) + 1
+            return self.integer(d, key, path, default, lo=None if lo is None else int(lo),
+                                hi=None if hi is None else int(hi), allow_none=allow_none)
+        return super().num(d, key, path, default, lo=lo, hi=hi, lo_open=lo_open, allow_none=allow_none)
 
-    def choice(self, d: dict, key: str, path: str, choices: tuple[str, ...], default: str) -> str:
-        sub = f"{path}.{key}" if path else key
+    def choice(self, d: Mapping[str, Any], key: str, path: str, choices: tuple[str, ...], default: str) -> str:
         v = d.get(key, default)
-        if v is None:
-            v = default
-        if v not in choices:
-            raise self.err(sub, v, "one of " + ", ".join(choices))
-        return v
+        return str(Validator.string(self, {key: default if v is None else v}, key, path, choices=choices))
 
-    def string(self, d: dict, key: str, path: str, default: Any = ..., allow_none: bool = False) -> Any:
-        sub = f"{path}.{key}" if path else key
-        if key not in d:
-            if default is ...:
-                raise self.err(sub, None, "a string (key is required)")
-            return default
-        v = d[key]
-        if v is None and allow_none:
-            return None
-        if not isinstance(v, str) or not v:
-            raise self.err(sub, v, "a non-empty string")
-        return v
-
-    def boolean(self, d: dict, key: str, path: str, default: bool) -> bool:
-        sub = f"{path}.{key}" if path else key
-        v = d.get(key, default)
-        if not isinstance(v, bool):
-            raise self.err(sub, v, "true or false")
-        return v
+    def string(self, d: Mapping[str, Any], key: str, path: str, default: Any = REQUIRED,  # type: ignore[override]
+               allow_none: bool = False) -> Any:
+        return super().string(d, key, path, default, allow_none=allow_none)
 
 
 TOP_KEYS = {"name", "runtime_dir", "state_dir", "loop", "axes", "control", "model", "ident", "reference",
