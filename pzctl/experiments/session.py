@@ -13,9 +13,10 @@ is done here, in the same order, on simulated time:
   prepared compensator buffers) and published to the weight buffer ``solve_latency_s`` after the feed
   that completed its database: the loop picks it up in its idle time through the prepared-swap path.
 
-``solve_latency_s`` is the daemon's database-complete → weights-published time. The default,
-:data:`SOLVE_LATENCY_S`, is what ``pzctl demo`` measured on this project's 2-core CI machine (the
-status field ``swap_latency_s``, docs/sim-stage.md); set it to what your machine's daemon shows.
+``solve_latency_s`` is the daemon's database-complete → new-weights-in-use time. The default,
+:data:`SOLVE_LATENCY_S`, is the median the daemon showed on this project's shared 2-core machine
+(``pzctl bench loop --rate 5000 --duration 240``, 124 swaps: p50 64 ms, max 177 ms; docs/daemon.md);
+set it to what your machine's daemon shows (status ``weights.last_swap_latency_ms``).
 The clock does not advance during a tick, so a session never misses a tick: timing faults are the
 daemon's business, not the experiment's.
 """
@@ -33,8 +34,8 @@ import numpy as np
 
 from pzctl.daemon import protocol as P
 
-#: database complete → weights published by the solver process [s] (measured, see the module docstring)
-SOLVE_LATENCY_S = 0.03
+#: database complete → new weights in use in the daemon [s] (measured, see the module docstring)
+SOLVE_LATENCY_S = 0.064
 
 
 class SimClock:
@@ -103,7 +104,8 @@ class Session:
         self.ts = 1.0 / cfg.rate_hz
         self.latency_ns = round(solve_latency_s * 1e9)
         self.realtime = bool(realtime)
-        self.clock = time.monotonic_ns if self.realtime else SimClock()
+        self.sim_clock = None if self.realtime else SimClock()
+        self.clock: Any = time.monotonic_ns if self.sim_clock is None else self.sim_clock
         self.plumb = plumb = build_initial(cfg)
         comp = Compensator(plumb.model)
         dec = load_decoupler(cfg)
@@ -161,7 +163,7 @@ class Session:
         self.run_ticks(round(seconds / self.ts))
 
     def run_ticks(self, n_ticks: int) -> None:
-        loop, clock, beats = self.loop, self.clock, self.beats.cells
+        loop, clock, sim, beats = self.loop, self.clock, self.sim_clock, self.beats.cells
         tick, idle = loop.tick, loop.idle
         if self.realtime:
             from pzctl.daemon.pacer import wait_until
@@ -172,7 +174,8 @@ class Session:
                 now = None if paced else wait_until(loop.deadline, loop.spin_ns, clock)
                 beats[0] = clock()
             else:
-                clock.ns = now = loop.deadline
+                assert sim is not None
+                sim.ns = now = loop.deadline
                 beats[0] = now
             if self._pending and self._pending[0][0] <= beats[0]:
                 self.wpub.publish(self._pending.pop(0)[1])
