@@ -28,7 +28,6 @@ from the operating point (default 0: the paper's waveform from t = 0).
 from __future__ import annotations
 
 import bisect
-import csv
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pzctl.errors import ConfigError, DataError
+from pzctl.recording import read_table
 
 __all__ = [
     "TRAJECTORIES",
@@ -430,32 +430,22 @@ def from_csv(path: str | Path, n_axes: int = 3) -> Tabulated:
     '#' lines are comments; other columns are ignored; a missing r_z is 0.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise DataError(f"cannot read: {exc.strerror}", str(path)) from exc
-    rows = [r for r in csv.reader(text.splitlines()) if r and not r[0].lstrip().startswith("#")]
-    if not rows:
-        raise DataError("empty file: expected a header t,r_x,r_y[,r_z]", str(path))
-    header = [h.strip() for h in rows[0]]
+    table = read_table(path)  # the one recording reader: DataError with file:line, a FIFO refused
+    header = list(table.columns)
     for col in ("t", "r_x", "r_y"):
         if col not in header:
-            raise DataError(f"header has no '{col}' column: {header}", str(path))
+            raise DataError(f"header (line {table.header_line}) has no '{col}' column: {header}", str(path))
+    if table.data.shape[0] == 0:
+        raise DataError("no rows after the header t,r_x,r_y[,r_z]", str(path))
+    cols = table.as_dict()
     names = ["r_x", "r_y", "r_z"][:n_axes]
-    idx = [header.index(c) if c in header else None for c in names]
-    ti = header.index("t")
-    ts, rs = [], []
-    for line, row in enumerate(rows[1:], start=2):
-        try:
-            ts.append(float(row[ti]))
-            rs.append([float(row[j]) if j is not None else 0.0 for j in idx])
-        except (ValueError, IndexError):
-            raise DataError(f"line {line}: not a number in {row}", str(path)) from None
-    r = np.asarray(rs, dtype=float)
-    if not np.isfinite(r).all() or not np.isfinite(ts).all():
-        raise DataError("non-finite value", str(path))
+    ts = cols["t"]
+    r = np.column_stack([cols[c] if c in cols else np.zeros_like(ts) for c in names])
+    bad = ~(np.isfinite(ts) & np.isfinite(r).all(axis=1))
+    if bad.any():
+        raise DataError(f"line {int(table.lines[np.argmax(bad)])}: empty or non-finite value", str(path))
     try:
-        return Tabulated(ts, r, name=f"csv:{path.name}")
+        return Tabulated(ts.tolist(), r, name=f"csv:{path.name}")
     except DataError as exc:
         raise DataError(str(exc), str(path)) from None
 
