@@ -123,8 +123,10 @@ class Compensator:
         self._hi = self._lohi[:, nh1:]
         self._flat = flat
         self._idx = np.array([offs[f] for f in self._KERNEL_FIELDS] + [self._A, self._nh, ns, nc], dtype=np.int64)
-        self._k_step = kernel("comp_step")
-        self._k_commit = kernel("comp_commit")
+        k_step, k_commit = kernel("comp_step"), kernel("comp_commit")
+        assert k_step is not None and k_commit is not None  # both checked above
+        self._k_step: Callable[..., None] = k_step
+        self._k_commit: Callable[..., None] = k_commit
         return True
 
     # ---- parameter installation (not per tick) ---------------------------------------------------------
