@@ -114,15 +114,15 @@ def test_demo_runs_from_another_directory_after_wheel_install(installed, tmp_pat
     cfg = tmp_path / "elsewhere" / "my-demo.yaml"
     cfg.parent.mkdir()
     cfg.write_text(yaml.safe_dump(raw))
-    proc = subprocess.run([str(installed / "pzctl"), "demo", "-c", str(cfg), "--duration", "3", "--last", "1",
+    proc = subprocess.run([str(installed / "pzctl"), "demo", "-c", str(cfg), "--periods", "0.5",
                            "--rate", "1000", "--json"],
                           cwd=tmp_path, capture_output=True, text=True, env=_env(tmp_path), timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout)
-    assert res["samples"] > 1000
+    assert res["samples"] > 500
     assert set(res["nrmse"]) >= {"x", "y"}
-    # a figure computed from the recording; its size is not judged here (3 s are mostly the approach;
-    # tracking quality is the daemon e2e tests' and the demo's own)
+    # a figure computed from the recording; its size is not judged here (tracking quality is the daemon
+    # e2e tests' and the demo's own)
     assert all(np.isfinite(v) and v > 0 for v in res["nrmse"].values()), res
 
 

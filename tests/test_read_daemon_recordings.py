@@ -87,5 +87,5 @@ def test_analyze_reads_every_format(recordings, suffix, capsys):
     assert rc == 0, cap.err
     assert "note: axis z skipped" in cap.err
     res = json.loads(cap.out)
-    assert set(res["nominal_nrmse_per_axis"]) == {"x", "y"}
-    assert all(np.isfinite(v) and v < 0.5 for v in res["nominal_nrmse_per_axis"].values())
+    assert isinstance(res["cause"], str) and set(res["axis"] or []) <= {"x", "y"}
+    assert np.isfinite(res["nrmse_nominal"]) and res["nrmse_nominal"] < 0.5

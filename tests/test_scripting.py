@@ -4,6 +4,7 @@ notebook example in docs/scripting.md run as written."""
 
 from __future__ import annotations
 
+import itertools
 import re
 from pathlib import Path
 
@@ -89,8 +90,11 @@ def test_stream_blocks_join_seamlessly_and_follow_the_reference(stage):
     assert tt.size > 100
     dk = np.round(np.diff(tt) * RATE).astype(int)
     assert (dk > 0).all()  # strictly increasing across blocks: no sample twice
-    # every 4th sample: 4 ticks apart, more where the loop skipped ticks under load (a sample is a tick run)
-    assert (dk >= 4).all() and np.median(dk) == 4
+    # every 4th sample by the tap's counter: at least 4 ticks apart (more where the loop skipped ticks under
+    # load), and each block holds exactly the multiples of 4 between the counters of consecutive polls
+    assert (dk >= 4).all()
+    for prev, b in itertools.pairwise(blocks):
+        assert b.t.size == -(-b.seq // 4) + (prev.seq // -4)  # ceil(seq/4) - ceil(prev/4)
     assert sum(b.lost for b in blocks) == 0
     y = np.concatenate([b.y for b in blocks])
     rr = np.concatenate([b.r for b in blocks])
