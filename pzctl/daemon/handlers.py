@@ -333,14 +333,25 @@ class Handlers:
         sup = self.sup
         name = req.get("name")
         raw = self.weights.read_bytes(name, MAX_WEIGHTS_BYTES)
+        from pzctl.daemon.model import check_model_for
+        from pzctl.errors import ModelError
+
         try:
-            model = ModelSet.from_dict(yaml.safe_load(raw.decode("utf-8")), str(name))
+            data = yaml.safe_load(raw.decode("utf-8"))
         except Exception as exc:  # never echo the file's contents: the type (and line) only
             mark = getattr(exc, "problem_mark", None)
             where = f" at line {mark.line + 1}" if mark is not None else ""
             raise Bad(f"weights_load: {name}: not a usable pzctl parameter set ({type(exc).__name__}{where})") \
                 from None
-        if model.axes != sup.plumb.model.axes or model.to_vector().size != sup.plumb.n_model:
+        try:
+            model = ModelSet.from_dict(data, str(name))
+            # against the running configuration, before anything reaches the solver or the loop
+            check_model_for(sup.cfg, model, sup.plumb.model)
+        except ModelError as exc:  # names the key and the violated bound, not the file's text
+            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set: {exc}") from None
+        except Exception as exc:
+            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set ({type(exc).__name__})") from None
+        if model.to_vector().size != sup.plumb.n_model:
             raise Bad(f"weights_load: {name}: axes/grid sizes do not match the running model")
         if sup.cfg.ident_enabled:
             if not sup.solver_alive():

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pzctl.daemon.config import DaemonConfig
+from pzctl.errors import ModelError
 from pzctl.mpi.params import ModelSet
 
 W_HDR = 5
@@ -77,6 +78,12 @@ def build_initial(cfg: DaemonConfig) -> ModelPlumbing:
             raise ConfigError("model.initial", cfg.model_initial,
                               f"a model of the configured axes {list(cfg.axis_names)} (it has {list(model.axes)})")
         grids = build_grids(cfg, model)
+    try:
+        check_model_for(cfg, model)
+    except ModelError as exc:
+        from pzctl.errors import ConfigError
+
+        raise ConfigError("model.initial", cfg.model_initial, f"a parameter set this config can run ({exc})") from None
     comp = Compensator(model)
     return ModelPlumbing(grids, model, model.to_vector().size, prepared_size(comp))
 
@@ -98,3 +105,58 @@ def unpack_model(plumb: ModelPlumbing, buf: np.ndarray):
 
     version = int(buf[0])
     return ModelSet.from_vector(plumb.model, buf[W_HDR : W_HDR + plumb.n_model], version)
+
+
+#: how far a loaded parameter set may reach beyond the running axis' own scales (stroke, voltage range,
+#: gain) before it is refused: generous for any fit of a real stage, small enough that no buffer sized
+#: from a parameter (the solver's delay line) and no output computed from one can blow up
+SCALE_MARGIN = 100.0
+
+
+def check_model_for(cfg: DaemonConfig, model: ModelSet, running: ModelSet | None = None) -> None:
+    """Refuse (ModelError naming axis and key) a parameter set the running configuration cannot use:
+    ``ts`` other than the loop's sample time, a ``delay`` longer than the identification database
+    (``ident.n_k`` samples: the solver's delay line and the x(k−d)↔y(k) pairing live inside one
+    database), grid sizes other than the running compensator's, and numbers outside bounds derived from
+    the axis' stroke and voltage range. The one check for ``weights load`` and ``model.initial``."""
+    if tuple(model.axes) != tuple(cfg.axis_names):
+        raise ModelError(f"axes {list(model.axes)} are not the configured axes {list(cfg.axis_names)}")
+    ts = 1.0 / cfg.rate_hz
+    max_delay = int(cfg.ident_options.get("n_k", 500))
+    for i, (a, p) in enumerate(zip(cfg.axes, model.params, strict=True)):
+        def bad(key: str, msg: str, a=a) -> None:
+            raise ModelError(f"axes.{a.name}.{key}: {msg}")
+
+        if abs(p.ts - ts) > 1e-9 * ts:
+            bad("ts", f"{p.ts:g} s is not the loop's sample time 1/loop.rate_hz = {ts:g} s")
+        if not 0 <= p.delay <= max_delay:
+            bad("delay", f"{p.delay} samples is outside 0..{max_delay} (ident.n_k, the identification database)")
+        if running is not None:
+            q = running.params[i]
+            for key, n, m in (("hysteresis.r", p.n_h, q.n_h), ("superposition.r", p.n_s, q.n_s),
+                              ("creep.r", p.r_k.size, q.r_k.size), ("creep.lam", p.lam.size, q.lam.size)):
+                if n != m:
+                    bad(key, f"{n} values, the running compensator's grid has {m}")
+        span_v = a.v_max - a.v_min
+        span_um = max(a.stroke_um[1] - a.stroke_um[0], abs(a.gain_um_per_v) * span_v)
+        gain = span_um / span_v  # µm/V scale of this axis
+        lim_v, lim_um, lim_w = SCALE_MARGIN * span_v, SCALE_MARGIN * span_um, SCALE_MARGIN
+        checks = (
+            ("x0", np.array([p.x0]), a.v_min, a.v_max, "V (the axis' voltage range)"),
+            ("hysteresis.r", p.r_h, 0.0, lim_v, "V"),
+            ("hysteresis.w", p.w_h, -lim_w, lim_w, "(dimensionless)"),
+            ("creep.r", p.r_k, 0.0, lim_v, "V"),
+            ("creep.w", p.w_k, -lim_w, lim_w, "(dimensionless)"),
+            ("creep.lam", p.lam, 0.0, SCALE_MARGIN / ts, "1/s"),
+            ("offset", np.array([p.offset]), -lim_v, lim_v, "V"),
+            ("superposition.r", p.r_s, -lim_v, lim_v, "V"),
+            ("superposition.w", p.w_s, -SCALE_MARGIN * gain, SCALE_MARGIN * gain, "µm/V"),
+            ("y0", np.array([p.y0]), -lim_um, lim_um, "µm"),
+        )
+        for key, arr, lo, hi, unit in checks:
+            arr = np.asarray(arr, dtype=float)
+            if not np.isfinite(arr).all():
+                bad(key, "non-finite value")
+            if arr.size and (arr.min() < lo or arr.max() > hi):
+                v = arr.min() if arr.min() < lo else arr.max()
+                bad(key, f"{v:g} is outside {lo:g}..{hi:g} {unit}")

@@ -155,8 +155,11 @@ class AxisParams:
         for name in ("r_h", "w_h", "r_s", "w_s", "r_k", "lam"):
             if not np.isfinite(getattr(self, name)).all():
                 bad(f"{name} has non-finite values")
-        if not np.isfinite(self.w_k).all() or not np.isfinite([self.offset, self.x0, self.y0, self.ts]).all():
-            bad("w_k/offset/x0/ts has non-finite values")
+        if not np.isfinite(self.w_k).all():
+            bad("w_k has non-finite values")
+        for name in ("offset", "x0", "y0", "ts"):
+            if not np.isfinite(getattr(self, name)):
+                bad(f"{name} is not finite")
         if self.ts <= 0:
             bad(f"ts must be > 0, got {self.ts}")
         if self.delay < 0:
@@ -208,17 +211,41 @@ class AxisParams:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "") -> AxisParams:
+        def num(v: Any, key: str) -> np.ndarray:
+            # each value converted where its key is known: the error names the key, never the value's text
+            if isinstance(v, (str, bytes, bool)) or v is None:
+                raise ModelError(f"{where}.{key}: expected numbers, got a {type(v).__name__}")
+            try:
+                arr = np.array(v, dtype=float)
+            except (TypeError, ValueError):
+                raise ModelError(f"{where}.{key}: expected a number or a list of numbers") from None
+            if arr.dtype != float or any(isinstance(x, (str, bool)) for x in np.ravel(np.array(v, dtype=object))):
+                raise ModelError(f"{where}.{key}: expected a number or a list of numbers")
+            return arr
+
+        if not isinstance(d, Mapping):
+            raise ModelError(f"{where}: expected a mapping of axis parameters")
         try:
             cr = d.get("creep") or {"r": [0.0], "lam": [1.0], "w": [[0.0]]}
+            delay = num(d.get("delay", 0), "delay")
+            if delay.ndim or delay != np.round(delay):
+                raise ModelError(f"{where}.delay: expected a whole number of samples")
+            if not np.isfinite(delay) or abs(delay) > 2**31:
+                raise ModelError(f"{where}.delay: not a usable number of samples")
             return cls(
-                r_h=d["hysteresis"]["r"], w_h=d["hysteresis"]["w"],
-                r_s=d["superposition"]["r"], w_s=d["superposition"]["w"],
-                r_k=cr["r"], lam=cr["lam"], w_k=cr["w"],
-                ts=d["ts"], offset=d.get("offset", 0.0), x0=d.get("x0", 0.0), delay=d.get("delay", 0),
-                y0=d.get("y0", 0.0),
+                r_h=num(d["hysteresis"]["r"], "hysteresis.r"), w_h=num(d["hysteresis"]["w"], "hysteresis.w"),
+                r_s=num(d["superposition"]["r"], "superposition.r"),
+                w_s=num(d["superposition"]["w"], "superposition.w"),
+                r_k=num(cr["r"], "creep.r"), lam=num(cr["lam"], "creep.lam"), w_k=num(cr["w"], "creep.w"),
+                ts=float(num(d["ts"], "ts")), offset=float(num(d.get("offset", 0.0), "offset")),
+                x0=float(num(d.get("x0", 0.0), "x0")), delay=int(delay), y0=float(num(d.get("y0", 0.0), "y0")),
             )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ModelError(f"{where}: malformed axis parameters ({type(exc).__name__}: {exc})") from exc
+        except ModelError:
+            raise
+        except KeyError as exc:
+            raise ModelError(f"{where}: missing key {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"{where}: malformed axis parameters ({type(exc).__name__})") from None
 
     def vector(self) -> np.ndarray:
         return np.concatenate(
@@ -309,8 +336,10 @@ class ModelSet:
     def from_dict(cls, d: Mapping[str, Any], where: str = "<dict>") -> ModelSet:
         if not isinstance(d, Mapping) or "axes" not in d:
             raise ModelError(f"{where}: not a pzctl model (no 'axes' mapping)")
-        axes = tuple(d["axes"])
-        params = tuple(AxisParams.from_dict(d["axes"][a], f"{where}: axes.{a}") for a in axes)
+        if not isinstance(d["axes"], Mapping):
+            raise ModelError(f"{where}: axes: expected a mapping of axis name to parameters")
+        axes = tuple(str(a) for a in d["axes"])
+        params = tuple(AxisParams.from_dict(d["axes"][a], f"{where}: axes.{a}") for a in d["axes"])
         return cls(axes, params, int(d.get("version", 0)), dict(d.get("meta") or {}))
 
     @classmethod

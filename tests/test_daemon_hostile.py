@@ -1,0 +1,110 @@
+"""Findings of a hostile-user test (issue 9 follow-up): parameter sets the running configuration cannot
+use, error messages that must name keys and never echo files, referenced files that are not regular
+files, a stopped loop that must not read as running."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import yaml
+from daemon_helpers import DaemonProc, config_text
+
+from pzctl.daemon.config import load_config
+from pzctl.daemon.model import build_initial, check_model_for
+from pzctl.errors import ModelError
+from pzctl.mpi.params import ModelSet
+
+LIN = "daemon_helpers:LinearDriver"
+
+
+def _setup(tmp_path, **kw):
+    p = tmp_path / "c.yaml"
+    p.write_text(config_text(runtime_dir=tmp_path / "rt", rate=1000, **kw))
+    cfg = load_config(p, check_driver=False)
+    return cfg, build_initial(cfg).model
+
+
+# (key path in the axis dict, hostile value, word the error must contain)
+HOSTILE = [
+    (("delay",), 1_000_000_000, "delay"),
+    (("x0",), 1e9, "x0"),
+    (("offset",), 1e6, "offset"),
+    (("superposition", "w", 3), 1e12, "superposition.w"),
+    (("ts",), 0.5, "ts"),
+    (("hysteresis", "w", 0), float("nan"), "w_h"),
+    (("hysteresis", "w", 0), -1.0, "w_h"),
+    (("hysteresis", "w", 0), 1e-300, "w_h"),
+    (("delay",), "3", "delay"),
+    (("delay",), 2.5, "delay"),
+    (("hysteresis", "r"), [0.0, 1.0], "r_h"),
+    (("hysteresis",), {"r": [0.0, 1.0], "w": [1.0, 0.0]}, "hysteresis.r"),  # valid, another grid size
+    (("y0",), float("inf"), "y0"),
+]
+
+
+def _poke(d, path, value):
+    for k in path[:-1]:
+        d = d[k]
+    d[path[-1]] = value
+
+
+@pytest.mark.parametrize("path,value,word", HOSTILE, ids=[f"{'.'.join(map(str, h[0]))}={h[1]!r}"[:40]
+                                                          for h in HOSTILE])
+def test_a_hostile_parameter_set_is_refused_naming_the_key(tmp_path, path, value, word):
+    cfg, running = _setup(tmp_path)
+    good = running.to_dict()
+    check_model_for(cfg, ModelSet.from_dict(good, "w.yaml"), running)  # the running model itself passes
+    bad = copy.deepcopy(good)
+    _poke(bad["axes"]["y"], path, value)
+    with pytest.raises(ModelError) as ei:
+        check_model_for(cfg, ModelSet.from_dict(yaml.safe_load(yaml.safe_dump(bad)), "w.yaml"), running)
+    msg = str(ei.value)
+    assert word in msg and "y" in msg, msg
+    assert "\n" not in msg
+
+
+def test_a_fitted_random_model_within_the_stroke_passes(tmp_path):
+    """Bounds are not so tight that a plausible identified set (random positive weights on the running
+    grid, seeds drawn) is refused."""
+    cfg, running = _setup(tmp_path)
+    for seed in (1, 2, 3):
+        rng = np.random.default_rng(seed)
+        d = running.to_dict()
+        for ax in d["axes"].values():
+            ax["hysteresis"]["w"] = list(rng.uniform(0.01, 1.0, len(ax["hysteresis"]["w"])))
+            ax["offset"] = float(rng.uniform(-1, 1))
+            ax["delay"] = int(rng.integers(0, 10))
+        check_model_for(cfg, ModelSet.from_dict(d, "w.yaml"), running)
+
+
+def test_model_initial_is_checked_at_start(tmp_path):
+    from pzctl.errors import ConfigError
+
+    cfg, running = _setup(tmp_path)
+    d = running.to_dict()
+    d["axes"]["x"]["delay"] = 10**9
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(d))
+    p = tmp_path / "c2.yaml"
+    text = config_text(runtime_dir=tmp_path / "rt", rate=1000)
+    p.write_text(text.replace("control:", f"model: {{initial: {tmp_path / 'm.yaml'}}}\ncontrol:"))
+    cfg2 = load_config(p, check_driver=False)
+    with pytest.raises(ConfigError, match=r"model\.initial.*axes\.x\.delay"):
+        build_initial(cfg2)
+
+
+def test_weights_load_refuses_hostile_sets_with_the_reason(tmp_path):
+    text = config_text(runtime_dir=tmp_path / "rt", rate=1000, driver=LIN)
+    wdir = tmp_path / "state" / "weights"
+    with DaemonProc(tmp_path, text) as d, d.client() as c:
+        assert c.weights_save("good.yaml")["ok"]
+        good = yaml.safe_load((wdir / "good.yaml").read_text())
+        for i, (path, value, word) in enumerate(HOSTILE):
+            bad = copy.deepcopy(good)
+            _poke(bad["axes"]["x"], path, value)
+            (wdir / f"bad{i}.yaml").write_text(yaml.safe_dump(bad))
+            rep = c.request("weights_load", name=f"bad{i}.yaml")
+            assert rep["ok"] is False and word in rep["error"] and "(ModelError)" not in rep["error"], rep
+        assert c.weights_load("good.yaml")["ok"]
+        assert c.status()["state"] == "running"
