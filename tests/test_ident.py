@@ -270,6 +270,8 @@ def test_daemon_continues_identification_on_a_fitted_models_grid(tmp_path):
     model.to_yaml(path)
     conf = Path(__file__).resolve().parents[1] / "config"
     text = (conf / "pzctl-sim.yaml").read_text().replace("initial: linear", f"initial: {path}")
+    # the model was identified at TS: a loop at another rate cannot run it (model.initial is checked)
+    text = text.replace("rate_hz: 5000", f"rate_hz: {1 / TS:g}")
     for ref in ("decoupler-xyz200m.yaml", "xyz200m-sim.yaml"):  # files named relative to the config
         text = text.replace(f": {ref}", f": {conf / ref}")
     cfg_path = tmp_path / "d.yaml"
