@@ -108,3 +108,31 @@ def test_weights_load_refuses_hostile_sets_with_the_reason(tmp_path):
             assert rep["ok"] is False and word in rep["error"] and "(ModelError)" not in rep["error"], rep
         assert c.weights_load("good.yaml")["ok"]
         assert c.status()["state"] == "running"
+
+
+def test_a_stopped_loop_reads_as_stalled_and_the_fault_log_says_what_hold_does(tmp_path):
+    import os
+    import signal
+    import time
+
+    from daemon_helpers import wait_for
+
+    text = config_text(runtime_dir=tmp_path / "rt", rate=1000, driver=LIN).replace(
+        "max_missed_ms: 3600000", "max_missed_ms: 300\n  fault_action: hold")
+    with DaemonProc(tmp_path, text) as d, d.client() as c:
+        s = wait_for(lambda: (lambda s: s if s["state"] == "running" else None)(c.status()), timeout=60)
+        assert "stalled_s" not in s
+        pid = s["pids"]["loop"]
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            s = wait_for(lambda: (lambda s: s if s["state"] == "stalled" else None)(c.status()), timeout=30)
+            assert s["stalled_s"] > 0.3
+            time.sleep(0.5)  # a stall of > max_missed_ms in the loop's own clock: a missed-deadline fault
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        s = wait_for(lambda: (lambda s: s if s["state"] != "stalled" else None)(c.status()), timeout=30)
+        # resumed, the loop sees its own stall (> max_missed_ms in its clock) and latches the fault
+        assert s["state"] == "fault" and "stalled" in s["fault"] and "stalled_s" not in s, s
+        wait_for(lambda: "fault latched" in d.log_text(), timeout=30)
+        line = next(t for t in d.log_text().splitlines() if "fault latched" in t)
+        assert "held at their last value" in line and "ramping" not in line, line

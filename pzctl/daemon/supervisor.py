@@ -337,7 +337,10 @@ class Supervisor:
                     slot[0].set()
             elif ev == "fault":
                 self.fault_text = msg.get("cause")
-                self.log.error("fault latched: outputs ramping to the safe value", cause=self.fault_text)
+                what = ("outputs held at their last value" if self.cfg.fault_action == "hold"
+                        else "outputs ramping to the safe value at the slew limit")
+                self.log.error(f"fault latched: {what} (loop.fault_action {self.cfg.fault_action})",
+                               cause=self.fault_text)
                 self.notifier.status(f"FAULT: {self.fault_text}")
             elif ev == "swap":
                 self.swap_events.append(msg)
@@ -439,6 +442,7 @@ class Supervisor:
 
     def _beat(self) -> None:
         last_hb = int(self.beats.cells[1])
+        self.hb_seen = (last_hb, time.monotonic())
         last_wd = time.monotonic()
         wd = self.notifier.watchdog_s
         prev = None
@@ -448,6 +452,8 @@ class Supervisor:
             now = time.monotonic()
             self.beats.cells[0] = time.monotonic_ns()
             hb = int(self.beats.cells[1])
+            if hb != self.hb_seen[0]:
+                self.hb_seen = (hb, now)  # status: a loop whose heartbeat stops advancing is "stalled"
             serving = self.server is not None and self.server.healthy()
             if wd and hb != last_hb and serving and now - last_wd >= wd / 2:
                 self.notifier.watchdog()  # only while the loop's heartbeat advances and the socket is served
@@ -571,8 +577,18 @@ class Supervisor:
                                           ("error_um", "e"))}
         from pzctl.daemon import reference as refs
 
+        state = d["state"]
+        hb, seen = getattr(self, "hb_seen", (None, None))
+        if seen is not None and state != "stopped":
+            # a loop that is stopped (SIGSTOP, a debugger, swapped out) writes no new status row: the last
+            # one would say "running" forever. The beat thread samples the heartbeat every 50 ms, hence the
+            # floor of 0.2 s under loop.max_missed_ms
+            stall_s = time.monotonic() - seen
+            if stall_s > max(cfg.max_missed_ms * 1e-3, 0.2):
+                state = "stalled"
+                out["stalled_s"] = round(stall_s, 3)
         out.update({
-            "state": d["state"],
+            "state": state,
             "fault": self.fault_text if int(g["fault"]) else None,
             "mode": d["mode"],
             "reference": refs.KIND_NAMES.get(int(g["ref_kind"]), "?"),
