@@ -14,6 +14,19 @@ class PzctlError(Exception):
     exit_code = 1
 
 
+#: the longest got-value an error message shows
+MAX_SHOWN = 80
+
+
+def shown(value: object) -> str:
+    """``repr(value)`` for an error message, cut to one line of at most MAX_SHOWN characters: a value
+    read from a wrong file (a whole /etc/passwd as one YAML scalar) must never be echoed."""
+    if isinstance(value, str) and ("\n" in value or len(value) > MAX_SHOWN):
+        return f"a text of {len(value)} characters (not shown)"
+    r = repr(value)
+    return r if len(r) <= MAX_SHOWN and "\n" not in r else r[: MAX_SHOWN - 1].split("\n")[0] + "…"
+
+
 class ConfigError(PzctlError, ValueError):
     """A configuration value is missing, of the wrong type or out of range.
 
@@ -29,7 +42,7 @@ class ConfigError(PzctlError, ValueError):
         self.expected = expected
         self.where = where
         loc = f"{where}: " if where else ""
-        super().__init__(f"{loc}{path}: got {value!r}, expected {expected}")
+        super().__init__(f"{loc}{path}: got {shown(value)}, expected {expected}")
 
 
 class DataError(PzctlError, ValueError):

@@ -16,6 +16,7 @@ mandatory.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
@@ -297,3 +298,44 @@ class Validator:
 
 #: a validator with no file: for checks run on plain mappings (driver options before the daemon adds file:line)
 PLAIN = Validator()
+
+
+#: the largest file a config may reference (stage description, decoupler, initial model): far above any
+#: real one, small enough that a wrong path (a log, a disk image) fails at once instead of filling memory
+MAX_REFERENCED_BYTES = 16 * 1024 * 1024
+
+
+def read_referenced(path: str | os.PathLike[str], key: str, limit: int = MAX_REFERENCED_BYTES) -> str:
+    """The text of a file a config names (under ``key``), opened as a regular file only (a FIFO, a
+    device such as /dev/zero, a directory are refused before any read) and at most ``limit`` bytes. The
+    one reader for referenced files: stage files, decouplers, initial models."""
+    import stat
+
+    p = os.fspath(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)  # O_NONBLOCK: a FIFO must not block
+    except OSError as exc:
+        raise ConfigError(key, p, f"a readable regular file ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(key, p, "a regular file (not a device, FIFO or directory)")
+        if st.st_size > limit:
+            raise ConfigError(key, p, f"a file of at most {limit} bytes (it has {st.st_size})")
+        chunks, n = [], 0
+        while n <= limit:
+            b = os.read(fd, min(1 << 20, limit + 1 - n))
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+        if n > limit:
+            raise ConfigError(key, p, f"a file of at most {limit} bytes")
+    except OSError as exc:
+        raise ConfigError(key, p, f"a readable regular file ({exc.strerror})") from None
+    finally:
+        os.close(fd)
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(key, p, f"a UTF-8 text file (byte {exc.start} is not)") from None

@@ -24,8 +24,7 @@ from typing import Any
 
 import yaml
 
-from pzctl.errors import ConfigError
-from pzctl.validate import REQUIRED, Validator, load_yaml_lines
+from pzctl.validate import REQUIRED, Validator, load_yaml_lines, read_referenced
 
 # ---- small checked getters ---------------------------------------------------------------------------
 
@@ -612,10 +611,7 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 
 def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> StageConfig:
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError("<file>", str(path), f"a readable stage file ({exc.strerror})") from exc
+    text = read_referenced(path, "stage file")  # a regular file, size-capped
     raw, lines = load_yaml_lines(text, str(path))  # the one validator's YAML: errors name file:line
     if overrides:
         raw = merge(raw or {}, overrides)

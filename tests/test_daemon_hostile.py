@@ -136,3 +136,55 @@ def test_a_stopped_loop_reads_as_stalled_and_the_fault_log_says_what_hold_does(t
         wait_for(lambda: "fault latched" in d.log_text(), timeout=30)
         line = next(t for t in d.log_text().splitlines() if "fault latched" in t)
         assert "held at their last value" in line and "ramping" not in line, line
+
+
+def _config_check(tmp_path, text):
+    import subprocess
+    import sys
+
+    from daemon_helpers import daemon_env
+
+    p = tmp_path / "chk.yaml"
+    p.write_text(text)
+    return subprocess.run([sys.executable, "-m", "pzctl", "config", "check", str(p)], capture_output=True,
+                          text=True, timeout=120, env=daemon_env())
+
+
+def test_config_check_loads_the_decoupler_and_never_echoes_a_file(tmp_path):
+    secret = tmp_path / "passwd"
+    secret.write_text("root:x:0:0:root:/root:/bin/bash\n" + "daemon:x:1:1::/usr/sbin:/nologin\n" * 50)
+    text = config_text(runtime_dir=tmp_path / "rt", rate=1000).replace(
+        "control: {mode: comp}", f"control: {{mode: comp, decoupler: {secret}}}")
+    r = _config_check(tmp_path, text)
+    assert r.returncode != 0 and str(secret) in r.stderr, r.stderr
+    assert "root:x" not in r.stderr + r.stdout and "nologin" not in r.stderr + r.stdout, r.stderr
+    assert len(r.stderr.strip().splitlines()[-1]) < 400
+
+
+@pytest.mark.parametrize("target", ["/dev/zero", "fifo", "dir"])
+def test_a_referenced_file_that_is_not_a_regular_file_is_refused_before_reading(tmp_path, target):
+    import os
+
+    if target == "fifo":
+        target = str(tmp_path / "stage.fifo")
+        os.mkfifo(target)
+    elif target == "dir":
+        target = str(tmp_path)
+    text = config_text(runtime_dir=tmp_path / "rt", rate=1000, options={"stage_config": target})
+    r = _config_check(tmp_path, text)  # bounded by the subprocess timeout: /dev/zero must not be read
+    assert r.returncode != 0 and "regular file" in r.stderr and target in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_read_referenced_caps_the_size_and_shown_values_are_short(tmp_path):
+    from pzctl.errors import ConfigError
+    from pzctl.validate import read_referenced
+
+    big = tmp_path / "big.yaml"
+    big.write_bytes(b"a: 1\n" * 1000)
+    assert read_referenced(big, "k").startswith("a: 1")
+    with pytest.raises(ConfigError, match="at most 100 bytes"):
+        read_referenced(big, "k", limit=100)
+    e = ConfigError("format", "root:x:0:0\n" * 1000, "a mapping")
+    assert "root" not in str(e) and len(str(e)) < 200
+    assert "'abc'" in str(ConfigError("k", "abc", "x"))

@@ -27,9 +27,24 @@ def cmd_check(args) -> int:
     for w in preflight(cfg, _lines(args.file)):
         print(f"warning: {w}", file=sys.stderr)
     build_initial(cfg)  # grids and the initial model must be buildable too
+    _load_referenced(cfg)
     print(f"{args.file}: ok ({cfg.n_axes} axes {','.join(cfg.axis_names)}, {cfg.rate_hz:g} Hz, driver "
           f"{cfg.driver_name}, mode {cfg.mode}, socket {cfg.socket_path()})")
     return 0
+
+
+def _load_referenced(cfg) -> None:
+    """Load the files the running daemon would load, the way it loads them: the decoupler (as the loop
+    does) and the simulated stage's description (as the sim driver's activation does)."""
+    from pzctl.daemon.loop import load_decoupler
+
+    load_decoupler(cfg)
+    if cfg.driver_name == "sim":
+        from pzctl.hw.sim_driver import SimDriver
+        from pzctl.sim.stage import load_stage
+
+        o = SimDriver.check_options(cfg.driver_options, "driver.options", cfg.n_axes)
+        load_stage(o.stage_config, seed=o.seed, ts=1.0 / cfg.rate_hz, overrides=o.overrides)
 
 
 def _lines(path: str) -> dict[str, int]:

@@ -393,10 +393,15 @@ class Decoupler:
 
     @classmethod
     def from_yaml(cls, path: str | Path, *, axes: Sequence[str] | None = None, ts: float | None = None) -> Decoupler:
+        from pzctl.validate import read_referenced
+
+        text = read_referenced(path, "control.decoupler")  # a regular file, size-capped
         try:
-            d = yaml.safe_load(Path(path).read_text())
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError("decoupler", str(path), f"a readable decoupler YAML file ({exc})") from exc
+            d = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)  # the line, never the file's text
+            at = f" (YAML error at line {mark.line + 1})" if mark is not None else ""
+            raise ConfigError("control.decoupler", str(path), f"a decoupler YAML file{at}") from None
         return cls.from_dict(d, where=str(path), axes=axes, ts=ts)
 
 
