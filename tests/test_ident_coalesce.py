@@ -87,3 +87,63 @@ def test_sample_time_across_dropped_chunks():
     spans = [(0, 100.0, 1e-3), (50, 100.2, 1e-3)]  # a chunk between was dropped: time jumps
     assert _sample_time(spans, 10) == pytest.approx(100.01)
     assert _sample_time(spans, 60) == pytest.approx(100.21)
+
+
+def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
+    """The real solver process (spawned, real queues and shared memory), handed a backlog of data chunks
+    at once (as when it fell behind): they are pushed as one block, the newest database is solved and
+    published, the others are reported coalesced, and every update carries the identification lag."""
+    import multiprocessing as mp
+    import queue as _queue
+    import time
+
+    from pzctl.daemon.model import W_HDR
+    from pzctl.daemon.shm import SeqBuffer
+    from pzctl.daemon.solver import solver_main
+
+    cfg, plumb = setup
+    n_k = cfg.ident_options.get("n_k", 500)
+    ctx = mp.get_context("spawn")
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    inq, outq = ctx.Queue(maxsize=256), ctx.Queue()
+    proc = ctx.Process(target=solver_main, args=(cfg, weights.name, weights.n, inq, outq, None))
+    proc.start()
+    try:
+        ready = outq.get(timeout=120)
+        assert ready["kind"] == "ready", ready
+        n_t = ready["n_t"]
+        n_db = n_t + 3
+        U, Y = _stream(cfg, n_db, n_k, 4)
+        ts = 1.0 / cfg.rate_hz
+        t0 = time.monotonic() - U.shape[0] * ts  # as if these samples were just measured
+        chunk = 100
+        for k in range(0, U.shape[0], chunk):  # all queued before the solver can take the first
+            inq.put(("data", U[k : k + chunk], Y[k : k + chunk], t0 + k * ts, ts))
+        ups = []
+        deadline = time.monotonic() + 240
+        while len(ups) < n_db and time.monotonic() < deadline:
+            try:
+                m = outq.get(timeout=5)
+            except _queue.Empty:
+                continue
+            if m.get("kind") == "update":
+                ups.append(m)
+        assert len(ups) == n_db, [u.get("reason") for u in ups]
+        assert all(u["lag_s"] >= 0 for u in ups)
+        last = ups[-1]
+        assert last["coalesced"] > 0  # the backlog was folded into fewer solves
+        assert last["solves"] < n_db * len(cfg.axes)
+        assert any("coalesced" in (u["reason"] or "") for u in ups)
+        pub = [u for u in ups if u.get("published")]
+        assert pub and pub[-1] is last  # the newest database's model is the one published
+        assert last["t_sample"] == pytest.approx(t0 + (n_db * n_k - 1) * ts)
+        buf = weights.read_latest()
+        assert buf is not None and int(buf[0]) == last["version"] and buf.size >= W_HDR
+        inq.put(("stop",))
+        proc.join(60)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join(10)
+        weights.close()
