@@ -101,7 +101,8 @@ class Compensator:
         The attributes stay numpy views of the same shapes: every other method is unchanged."""
         from pzctl.mpi.kernels import kernel
 
-        if kernel("comp_step") is None or kernel("comp_commit") is None:
+        k_step, k_commit = kernel("comp_step"), kernel("comp_commit")
+        if k_step is None or k_commit is None:
             return False
         own = [f for f in self._KERNEL_FIELDS if f != "_zc"]  # _zc is a view into _sk
         sizes = [getattr(self, f).size for f in own]
@@ -123,8 +124,8 @@ class Compensator:
         self._hi = self._lohi[:, nh1:]
         self._flat = flat
         self._idx = np.array([offs[f] for f in self._KERNEL_FIELDS] + [self._A, self._nh, ns, nc], dtype=np.int64)
-        self._k_step = kernel("comp_step")
-        self._k_commit = kernel("comp_commit")
+        self._k_step: Callable[..., None] = k_step
+        self._k_commit: Callable[..., None] = k_commit
         return True
 
     # ---- parameter installation (not per tick) ---------------------------------------------------------
