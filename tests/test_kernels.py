@@ -129,6 +129,10 @@ def test_without_numba_the_reference_runs():
             "assert kernels.kernel('creep_scan') is None and not kernels.numba_enabled()\n"
             "z = creep_bank(np.linspace(0, 3, 50), np.array([0.0, 0.5]), np.array([1.0, 10.0]), 1e-3)\n"
             "p = play_bank(np.linspace(0, 3, 50), np.array([0.0, 0.5]))\n"
+            "from pzctl.bench.tick import default_model\n"
+            "from pzctl.mpi.compensator import Compensator\n"
+            "c = Compensator(default_model()); u = np.empty(3); c.step(np.zeros(3), u); c.commit(u)\n"
+            "assert not c._fast and np.isfinite(u).all()\n"
             "print(z.shape, p.shape)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PZCTL_NO_NUMBA": ""})
