@@ -6,23 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from memory_transport import SimClock
-from pzctl.hw.base import (
-    DeviceInfo,
-    Driver,
-    DriverError,
-    DriverFault,
-    DriverSpec,
-    DriverState,
-    ErrorBudget,
-    Reconnect,
-    ReconnectOptions,
-)
+from pzctl.hw import base
+from pzctl.hw.base import DeviceInfo, Driver, DriverError, DriverFault, DriverSpec, DriverState
 
 from pzctl.errors import PzctlError
 
 
 def test_error_budget_counts_runs_and_faults_at_the_limit():
-    b = ErrorBudget(3, "dev", "port0", "late ticks")
+    b = base.ErrorBudget(3, "dev", "port0", "late ticks")
     for _ in range(2):
         with pytest.raises(DriverError) as ei:
             b.fail("late")
@@ -42,7 +33,7 @@ def test_error_budget_counts_runs_and_faults_at_the_limit():
 
 def test_reconnect_backs_off_linearly_and_gives_up_after_the_attempts():
     clock = SimClock()
-    r = Reconnect(ReconnectOptions(attempts=3, interval_s=1.0), "dev", "device at p", clock)
+    r = base.Reconnect(base.ReconnectOptions(attempts=3, interval_s=1.0), "dev", "device at p", clock)
     tries: list[float] = []
 
     def connect():
@@ -73,7 +64,7 @@ def test_reconnect_backs_off_linearly_and_gives_up_after_the_attempts():
 
 def test_reconnect_succeeds_and_a_later_outage_counts_again():
     clock = SimClock()
-    r = Reconnect(ReconnectOptions(attempts=2, interval_s=0.5), "dev", "p", clock)
+    r = base.Reconnect(base.ReconnectOptions(attempts=2, interval_s=0.5), "dev", "p", clock)
     with pytest.raises(DriverError):
         r.lost("x")
     clock.advance(0.5)
@@ -82,7 +73,7 @@ def test_reconnect_succeeds_and_a_later_outage_counts_again():
     with pytest.raises(DriverError):
         r.lost("y")
     assert r.disconnects == 2
-    off = Reconnect(ReconnectOptions(attempts=0), "dev", "p", clock)
+    off = base.Reconnect(base.ReconnectOptions(attempts=0), "dev", "p", clock)
     with pytest.raises(DriverFault, match="reconnect disabled"):
         off.lost("z")
 
