@@ -76,10 +76,10 @@ def run(args) -> int:
     ctl = raw.get("control") or {}
     for key in ("decoupler",):  # files named relative to the given config stay where they are
         if isinstance(ctl.get(key), str) and not Path(ctl[key]).is_absolute():
-            ctl[key] = str(cfg_path.parent / ctl[key])
+            ctl[key] = str(resources.find(ctl[key], base=cfg_path.parent))  # beside it, else shipped
     mdl = raw.get("model") or {}
     if isinstance(mdl.get("initial"), str) and mdl["initial"] != "linear" and not Path(mdl["initial"]).is_absolute():
-        mdl["initial"] = str(cfg_path.parent / mdl["initial"])
+        mdl["initial"] = str(resources.find(mdl["initial"], base=cfg_path.parent))
     demo_cfg = Path(tmp.name) / "demo.yaml"
     demo_cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     args.config = str(demo_cfg)
