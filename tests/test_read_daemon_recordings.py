@@ -41,6 +41,8 @@ def recordings(tmp_path_factory):
                 if suffix != ".csv":
                     c.record_stop()
                 out[suffix] = tmp / name
+            # the kill comes once the CSV on disk holds rows (flushed chunks), not just the recorder's count
+            wait_for(lambda: read_table(out[".csv"]).data.shape[0] >= 0.5 * SECONDS * RATE, timeout=120)
         d.kill()  # SIGKILL while the CSV is being written
     return out
 
