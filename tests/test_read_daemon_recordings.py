@@ -20,6 +20,13 @@ SECONDS = 5.0
 RATE = 500
 
 
+def _rows(c, name: str) -> int:
+    """Rows of recording ``name`` per status (status is a snapshot: right after record_start it may still
+    show no recording, or the previous one)."""
+    rec = c.status()["recording"]
+    return int(rec["rows"]) if rec is not None and rec.get("file") == name else 0
+
+
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("daemon-recordings")
@@ -37,7 +44,7 @@ def recordings(tmp_path_factory):
             for suffix in (".f64", ".h5", ".csv"):
                 name = f"circle{suffix}"
                 c.record_start(name)
-                wait_for(lambda: c.status()["recording"]["rows"] >= SECONDS * RATE, timeout=120)
+                wait_for(lambda name=name: _rows(c, name) >= SECONDS * RATE, timeout=120)
                 if suffix != ".csv":
                     c.record_stop()
                 out[suffix] = tmp / name
