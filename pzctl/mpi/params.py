@@ -243,7 +243,7 @@ class AxisParams:
         except ModelError:
             raise
         except KeyError as exc:
-            raise ModelError(f"{where}: missing key {exc}") from None
+            raise ModelError(f"{where}: malformed axis parameters (missing key {exc})") from None
         except (TypeError, ValueError) as exc:
             raise ModelError(f"{where}: malformed axis parameters ({type(exc).__name__})") from None
 
