@@ -47,7 +47,7 @@ class H5Recorder(Recorder):
                  config_source: str = "", meta: Mapping[str, Any] | None = None):
         import h5py
 
-        from pzctl.daemon.loop import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STATE, ROW_T
+        from pzctl.daemon.recorder import file_layout
 
         self.path = str(name)
         self.axes = axes
@@ -55,9 +55,7 @@ class H5Recorder(Recorder):
         self.n = n
         self.binary = True
         self.chunk_rows = max(1, int(chunk_s * rate_hz))
-        self.columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
-                        + ["k", "late_us", "state", "flags"])
-        self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
+        self.columns, self.src_cols = file_layout(axes)
         self.fd = fd
         self.rows = 0
         self.t0: float | None = None

@@ -34,6 +34,15 @@ from pzctl.daemon.protocol import ROW_FIXED, ROW_FLAGS, ROW_K, ROW_LATE, ROW_STA
 from pzctl.recording import read_recording as read_recording  # the one reader (re-exported for old callers)
 
 
+def file_layout(axes: tuple[str, ...]) -> tuple[list[str], list[int]]:
+    """A recording's columns, and for each the ring-row index it is taken from (every format writes these)."""
+    n = len(axes)
+    columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
+               + ["k", "late_us", "state", "flags"])
+    src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
+    return columns, src_cols
+
+
 class Recorder:
     """Writes to ``fd``, a new regular file the caller opened (see :class:`pzctl.daemon.files.FileArea`:
     the recorder never opens a path itself); ``name`` is for status and logs (its extension picks the
@@ -55,10 +64,7 @@ class Recorder:
         self.n = n
         self.binary = self.path.endswith(".f64")
         self.chunk_rows = max(1, int(chunk_s * rate_hz))
-        self.columns = (["t"] + [f"r_{a}" for a in axes] + [f"u_{a}" for a in axes] + [f"y_{a}" for a in axes]
-                        + ["k", "late_us", "state", "flags"])
-        # ring row -> file column order
-        self.src_cols = [ROW_T, *range(ROW_FIXED, ROW_FIXED + 3 * n), ROW_K, ROW_LATE, ROW_STATE, ROW_FLAGS]
+        self.columns, self.src_cols = file_layout(axes)
         self.fd = fd
         self.rows = 0
         self.t0: float | None = None
