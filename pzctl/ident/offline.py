@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -102,7 +103,7 @@ class CVScore:
     se: float
     folds: tuple[float, ...]
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"nrmse_mean": self.mean, "nrmse_se": self.se, "folds": list(self.folds)}
 
 
@@ -122,7 +123,7 @@ class Segments:
     taus: tuple[float, ...] | None = None  # creep lags for mpi+creep (None: those this axis excites)
     noise_floor: float | None = None  # sensor noise from the rest segments, over the training output's std
 
-    def to_dict(self, ts: float) -> dict:
+    def to_dict(self, ts: float) -> dict[str, Any]:
         sl = slice(self.lo, self.hi)
         return {"burn_in_s": (self.b0 - self.lo) * ts, "burn_in_detected": self.burn_in_detected,
                 "rest_s": float(self.rest[sl].sum() * ts), "folds": len(self.folds), "note": self.note,
@@ -152,9 +153,9 @@ class AxisFit:
     nrmse_train: float
     nrmse_holdout: float | None
     rmse_holdout_um: float | None
-    segments: dict = field(default_factory=dict)
-    per_kind: dict[str, dict] = field(default_factory=dict)
-    candidates: list[dict] = field(default_factory=list)
+    segments: dict[str, Any] = field(default_factory=dict)
+    per_kind: dict[str, dict[str, Any]] = field(default_factory=dict)
+    candidates: list[dict[str, Any]] = field(default_factory=list)
 
 
 # ---- the record's segments -------------------------------------------------------------------------------
@@ -475,7 +476,7 @@ def select_structure(
 
     def best_delay(base: Structure, lo: int, hi: int, step: int) -> int:
         ds = {d: score(base.with_delay(d)).mean for d in range(lo, hi + 1, step)}
-        return min(ds, key=ds.get)
+        return min(ds, key=ds.__getitem__)
 
     d_tp, turns = turning_point_latency(u, y, seg.b0, seg.hi, max_delay)
     if d_tp is not None:
@@ -603,19 +604,19 @@ def fit_record(
         u, y = rec.u[a], rec.y[a]
         seg = segs[a]
         chosen, scored = selected[a]
-        per_kind: dict[str, dict] = {}
-        candidates = []
+        per_kind: dict[str, dict[str, Any]] = {}
+        candidates: list[dict[str, Any]] = []
         final: dict[Structure, AxisParams | None] = {}
-        for k in KINDS:
-            ks = [s for s in scored if s.kind == k and s.delay == chosen.delay]
-            ks = ks or [s for s in scored if s.kind == k]
+        for kind in KINDS:
+            ks = [s for s in scored if s.kind == kind and s.delay == chosen.delay]
+            ks = ks or [s for s in scored if s.kind == kind]
             if not ks:
                 continue
             sk = min(ks, key=lambda s: scored[s][0].mean)
             p = _refit(sk, scored, final)
             if p is None:
                 continue
-            per_kind[k] = _entry(sk, scored[sk][0], p, rec, a, seg, hi, holdout)
+            per_kind[kind] = _entry(sk, scored[sk][0], p, rec, a, seg, hi, holdout)
         for s, (sc, _) in scored.items():
             candidates.append({"structure": s.label(), **sc.to_dict()})
         p = _refit(chosen, scored, final)
@@ -630,7 +631,8 @@ def fit_record(
     return model, fits
 
 
-def _refit(s: Structure, scored: dict, final: dict) -> AxisParams | None:
+def _refit(s: Structure, scored: dict[Structure, tuple[CVScore, Design]],
+           final: dict[Structure, AxisParams | None]) -> AxisParams | None:
     """The structure fitted on every usable sample (once per structure)."""
     if s not in final:
         final[s] = scored[s][1].fit()
@@ -638,10 +640,10 @@ def _refit(s: Structure, scored: dict, final: dict) -> AxisParams | None:
 
 
 def _entry(s: Structure, sc: CVScore, p: AxisParams, rec: Record, a: str, seg: Segments, hi: int,
-           holdout: Record | None) -> dict:
+           holdout: Record | None) -> dict[str, Any]:
     u, y = rec.u[a], rec.y[a]
     y_hat = simulate(p, u[:hi])
-    out = {"structure": s.label(), "cv": sc.to_dict(),
+    out: dict[str, Any] = {"structure": s.label(), "cv": sc.to_dict(),
            "nrmse_train": nrmse_centred(y[seg.b0 : hi], y_hat[seg.b0 : hi])}
     ho = _holdout_eval(p, rec, a, hi, holdout)
     if ho is not None:
@@ -649,7 +651,8 @@ def _entry(s: Structure, sc: CVScore, p: AxisParams, rec: Record, a: str, seg: S
     return out
 
 
-def _holdout_eval(p: AxisParams, rec: Record, a: str, hi: int, holdout: Record | None):
+def _holdout_eval(p: AxisParams, rec: Record, a: str, hi: int,
+                  holdout: Record | None) -> tuple[float, float] | None:
     if holdout is not None:
         if a not in holdout.u:
             return None
@@ -663,9 +666,12 @@ def _holdout_eval(p: AxisParams, rec: Record, a: str, hi: int, holdout: Record |
     return nrmse_centred(y, y_hat), float(np.sqrt(np.mean((y - y_hat) ** 2)))
 
 
-def predict_holdout(model: ModelSet, rec: Record, hi_t: float | None, holdout: Record | None):
+def predict_holdout(model: ModelSet, rec: Record, hi_t: float | None,
+                    holdout: Record | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(t, {axis: ŷ}) over the hold-out."""
     if holdout is not None:
         return holdout.t, {a: simulate(model[a], holdout.u[a]) for a in model.axes if a in holdout.u}
+    if hi_t is None:
+        raise ValueError("predict_holdout: no hold-out (neither a holdout record nor hi_t)")
     hi = int(np.searchsorted(rec.t, hi_t))
     return rec.t[hi:], {a: simulate(model[a], rec.u[a])[hi:] for a in model.axes}
