@@ -46,14 +46,14 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
 from scipy.signal import bessel
 
 from pzctl.control.lti import SS, LTIFilter, block_diag, feedback_poles
-from pzctl.control.lti_fit import TF
+from pzctl.control.lti_fit import TF, unit_dc_poly
 from pzctl.control.lti_fit import prune as _prune
 from pzctl.errors import ConfigError, ModelError
 
@@ -113,12 +113,19 @@ class DecouplerDesign:
     def subset(self, axes: Sequence[str]) -> DecouplerDesign:
         idx = [self.axes.index(a) for a in axes]
 
-        def pick(m):
-            return None if m is None else tuple(tuple(m[i][j] for j in idx) for i in idx)
-
-        return DecouplerDesign(tuple(axes), pick(self.plant), self.ts, self.filter_order, self.cutoff_hz,
-                               self.method, self.prune_hz, dict(self.meta), pick(self.coupling), self.unit_dc,
+        plant = _pick(self.plant, idx)
+        coupling = None if self.coupling is None else _pick(self.coupling, idx)
+        return DecouplerDesign(tuple(axes), plant, self.ts, self.filter_order, self.cutoff_hz,
+                               self.method, self.prune_hz, dict(self.meta), coupling, self.unit_dc,
                                self.ts_design)
+
+
+_E = TypeVar("_E")
+
+
+def _pick(m: tuple[tuple[_E, ...], ...], idx: Sequence[int]) -> tuple[tuple[_E, ...], ...]:
+    """The sub-matrix of rows and columns ``idx``."""
+    return tuple(tuple(m[i][j] for j in idx) for i in idx)
 
 
 # ---- building blocks (continuous) ------------------------------------------------------------------------
@@ -130,7 +137,7 @@ def _tf_ratio(a: TF, b: TF) -> TF:
     den = np.polymul(a.den[::-1], b.num[::-1])[::-1]
     r = TF(a.k / b.k, num / num[0], den / den[0], 0.0, "ratio")
     # cancel coinciding pole/zero pairs (e.g. the structural mode common to G_ij and G_ii)
-    z, p = list(r.zeros), list(r.poles)
+    z, p = list(r.zeros), list(r.poles)  # lists: pairs are removed as they cancel
     for zz in list(z):
         if p:
             d = [abs(zz - pp) for pp in p]
@@ -138,19 +145,12 @@ def _tf_ratio(a: TF, b: TF) -> TF:
             if d[k] <= 1e-6 * max(abs(zz), 1.0):
                 z.remove(zz)
                 p.pop(k)
-    r = TF(r.k, _unit_dc(np.array(z)), _unit_dc(np.array(p)), 0.0, "ratio")
+    r = TF(r.k, unit_dc_poly(np.array(z)), unit_dc_poly(np.array(p)), 0.0, "ratio")
     if r.num.size > r.den.size:
-        z = r.zeros
-        z = z[np.argsort(np.abs(z))][: r.den.size - 1]
-        r = TF(r.k, _unit_dc(z), r.den, 0.0, "ratio-proper")
+        zs = r.zeros
+        zs = zs[np.argsort(np.abs(zs))][: r.den.size - 1]
+        r = TF(r.k, unit_dc_poly(zs), r.den, 0.0, "ratio-proper")
     return r
-
-
-def _unit_dc(roots: np.ndarray) -> np.ndarray:
-    if roots.size == 0:
-        return np.ones(1)
-    p = np.real(np.poly(roots))[::-1]
-    return p / p[0]
 
 
 def _prune_proper(tf: TF, w_max: float) -> TF:
@@ -160,12 +160,12 @@ def _prune_proper(tf: TF, w_max: float) -> TF:
     if r.num.size > r.den.size:
         z = r.zeros
         z = z[np.argsort(np.abs(z))][: r.den.size - 1]
-        r = TF(r.k, _unit_dc(z), r.den, r.delay, r.kind)
+        r = TF(r.k, unit_dc_poly(z), r.den, r.delay, r.kind)
     return r
 
 
 def _pade1(delta: float) -> TF:
-    return TF(1.0, [1.0, -delta / 2], [1.0, delta / 2], 0.0, "pade1")
+    return TF(1.0, np.array([1.0, -delta / 2]), np.array([1.0, delta / 2]), 0.0, "pade1")
 
 
 def bessel_lowpass(order: int, cutoff_hz: float, ts: float | None = None) -> SS:
@@ -175,7 +175,7 @@ def bessel_lowpass(order: int, cutoff_hz: float, ts: float | None = None) -> SS:
         wc = 2.0 / ts * np.tan(wc * ts / 2.0)
     b, a = bessel(order, wc, btype="low", analog=True, norm="mag")
     b = np.atleast_1d(b)
-    return SS.from_tf(TF(float(b[-1] / a[-1]), [1.0], (a / a[-1])[::-1], 0.0, "bessel"))
+    return SS.from_tf(TF(float(b[-1] / a[-1]), np.ones(1), (a / a[-1])[::-1], 0.0, "bessel"))
 
 
 def plant_ss(plant: Sequence[Sequence[TF]], ts: float) -> SS:
@@ -214,23 +214,24 @@ def design_blocks(d: DecouplerDesign) -> DecouplerBlocks:
     mp: list[list[TF]] = []
     tau = np.zeros((n, n))
     for i in range(n):
-        row = []
+        mp_row = []
         for j in range(n):
             m, t = d.plant[i][j].minimum_phase()
-            row.append(_prune_proper(m, w_max))
+            mp_row.append(_prune_proper(m, w_max))
             tau[i, j] = t
-        mp.append(row)
+        mp.append(mp_row)
     # M̃ (continuous), zero diagonal
     zero = SS.static([[0.0]])
     elems: list[list[SS]] = []
     for i in range(n):
-        row = []
+        row: list[SS] = []
         for j in range(n):
             if i == j:
                 row.append(zero)
                 continue
-            if d.coupling is not None and d.coupling[i][j] is not None:
-                r, dl = d.coupling[i][j].minimum_phase()
+            cij = None if d.coupling is None else d.coupling[i][j]
+            if cij is not None:
+                r, dl = cij.minimum_phase()
                 r = _prune_proper(r, w_max)
             else:
                 r = _prune_proper(_tf_ratio(mp[i][j], mp[i][i]), w_max)
@@ -256,7 +257,7 @@ def design_blocks(d: DecouplerDesign) -> DecouplerBlocks:
         k = 1.0 if d.unit_dc else g.k
         inv = TF(1.0 / k, g.den, g.num, 0.0, "inverse")
         if inv.num.size > inv.den.size or np.any(inv.poles.real >= 0):
-            inv = TF(1.0 / k, [1.0], [1.0], 0.0, "dc-inverse")
+            inv = TF(1.0 / k, np.ones(1), np.ones(1), 0.0, "dc-inverse")
             notes.append(f"G_d^-1[{d.axes[i]}]: improper or unstable, DC inverse 1/k used" +
                          (" (k normalised to 1)" if d.unit_dc else f" (k = {g.k:.4g})"))
         dinv.append(SS.from_tf(inv))
@@ -382,8 +383,8 @@ class Decoupler:
             "unit_dc": bool(d.unit_dc),
             "plant": {a: {b: d.plant[i][j].to_dict() for j, b in enumerate(d.axes)} for i, a in enumerate(d.axes)},
             "coupling": None if d.coupling is None else
-            {a: {b: d.coupling[i][j].to_dict() for j, b in enumerate(d.axes) if d.coupling[i][j] is not None}
-             for i, a in enumerate(d.axes)},
+            {a: {b: m.to_dict() for b, m in zip(d.axes, row, strict=True) if m is not None}
+             for a, row in zip(d.axes, d.coupling, strict=True)},
             "check": self.summary(),
             "meta": _plain(d.meta),
         }

@@ -60,7 +60,7 @@ class TF:
         rhp = z.real > 0
         tau = self.delay + float(np.sum(2.0 * z[rhp].real / np.abs(z[rhp]) ** 2))
         zz = np.where(rhp, -z.conj(), z)
-        num = _poly_from_roots_unit_dc(zz)
+        num = unit_dc_poly(zz)
         return TF(self.k, num, self.den, 0.0, "minimum-phase"), tau
 
     def to_dict(self) -> dict[str, Any]:
@@ -82,22 +82,24 @@ class TF:
         return f"{self.kind}(" + " ".join(parts) + ")"
 
 
-def _poly_from_roots_unit_dc(r: np.ndarray) -> np.ndarray:
+def unit_dc_poly(r: np.ndarray) -> np.ndarray:
     """Ascending real polynomial with the given roots and value 1 at s = 0."""
     if r.size == 0:
         return np.ones(1)
-    p = np.real(np.poly(r))[::-1]  # ascending
-    return p / p[0]
+    p: np.ndarray = np.real(np.poly(r))[::-1]  # ascending
+    out: np.ndarray = p / p[0]
+    return out
 
 
 def fit_error(H: np.ndarray, G: np.ndarray) -> float:
     """Relative RMS error ‖H − G‖₂/‖H‖₂."""
-    return float(np.linalg.norm(H - G) / max(np.linalg.norm(H), 1e-300))
+    return float(np.linalg.norm(H - G)) / max(float(np.linalg.norm(H)), 1e-300)
 
 
 def _weights(H: np.ndarray, floor_rel: float) -> np.ndarray:
     mag = np.abs(H)
-    return 1.0 / np.maximum(mag, floor_rel * np.median(mag))
+    w: np.ndarray = 1.0 / np.maximum(mag, floor_rel * float(np.median(mag)))
+    return w
 
 
 def fit_allpass(freqs: np.ndarray, H: np.ndarray, *, floor_rel: float = 0.1) -> TF:
@@ -113,24 +115,25 @@ def fit_allpass(freqs: np.ndarray, H: np.ndarray, *, floor_rel: float = 0.1) -> 
     tau = -np.polyfit(w[: max(2, f.size // 2)], ph[: max(2, f.size // 2)], 1)[0]
     a0 = 2.0 / tau if tau > 1e-9 else 10.0 * w.max()
 
-    def res(p):
+    def res(p: np.ndarray) -> np.ndarray:
         k, la = p
         a = np.exp(la)
         G = k * (a - 1j * w) / (a + 1j * w)
         r = (H - G) * wt
         return np.concatenate([r.real, r.imag])
 
-    best = None
+    best: Any = None
     for a_start in (a0, 0.3 * a0, 3 * a0):
         sol = least_squares(res, [k0, np.log(a_start)], method="lm")
         if best is None or sol.cost < best.cost:
             best = sol
     k, la = best.x
     a = float(np.exp(la))
-    return TF(float(k), [1.0, -1.0 / a], [1.0, 1.0 / a], 0.0, "allpass1")
+    return TF(float(k), np.array([1.0, -1.0 / a]), np.array([1.0, 1.0 / a]), 0.0, "allpass1")
 
 
-def _sk(s: np.ndarray, H: np.ndarray, wt: np.ndarray, nb: int, na: int, iters: int = 8):
+def _sk(s: np.ndarray, H: np.ndarray, wt: np.ndarray, nb: int, na: int,
+        iters: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Sanathanan–Koerner: b(s)/a(s) with a(0)=1 (ascending coefficients), s scaled by the caller."""
     a = np.ones(na + 1)
     a[1:] = 0.0
@@ -165,7 +168,7 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
 
     n_q, n_l = divmod(n_den, 2)  # denominator = Π quadratics (1 + e^θ1 s + e^θ2 s²) × (1 + e^θ s): stable
 
-    def den_of(th):
+    def den_of(th: np.ndarray) -> np.ndarray:
         a = np.ones(1)
         for q in range(n_q):
             a = np.convolve(a, [1.0, np.exp(th[2 * q]), np.exp(th[2 * q + 1])])
@@ -173,20 +176,20 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
             a = np.convolve(a, [1.0, np.exp(th[-1])])
         return a
 
-    def th_of(a):
+    def th_of(a: np.ndarray) -> np.ndarray:
         """Stable sections from an ascending denominator (unstable roots reflected)."""
         r = np.roots(np.asarray(a, dtype=float)[::-1]) if len(a) > 1 else np.zeros(0)
         r = np.where(r.real > 0, -r.conj(), r)
         r = np.where(np.abs(r.real) < 1e-9, -1e-9 + 1j * r.imag, r)
         cplx = sorted([z for z in r if z.imag > 1e-12], key=abs)
         real = sorted([z.real for z in r if abs(z.imag) <= 1e-12])
-        secs = []
+        secs: list[tuple[float, float]] = []
         for z in cplx:
             secs.append((-2 * z.real / abs(z) ** 2, 1 / abs(z) ** 2))
         while len(real) >= 2:
             r1, r2 = real.pop(0), real.pop(0)
             secs.append((-1 / r1 - 1 / r2, 1 / (r1 * r2)))
-        th = []
+        th: list[float] = []
         for c1, c2 in secs[:n_q]:
             th += [np.log(max(c1, 1e-9)), np.log(max(c2, 1e-9))]
         while len(th) < 2 * n_q:
@@ -195,19 +198,19 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
             th.append(np.log(max(-1 / real[0], 1e-9)) if real else np.log(1e-3))
         return np.array(th)
 
-    def unpack(p):
+    def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         b = p[: n_num + 1]
         a = den_of(p[n_num + 1 : n_num + 1 + n_den])
-        T = p[-1] if delay else 0.0
+        T = float(p[-1]) if delay else 0.0
         return b, a, T
 
-    def res(p):
+    def res(p: np.ndarray) -> np.ndarray:
         b, a, T = unpack(p)
         G = np.polyval(b[::-1], s) / np.polyval(a[::-1], s) * np.exp(-1j * w * T)
         r = (H - G) * wt
         return np.concatenate([r.real, r.imag])
 
-    def pack(b, a, T):
+    def pack(b: np.ndarray, a: np.ndarray, T: float) -> np.ndarray:
         bb = np.zeros(n_num + 1)
         bb[: min(b.size, n_num + 1)] = b[: n_num + 1]
         aa = np.zeros(n_den + 1)
@@ -233,7 +236,7 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
         hi[n_num + 1 : n_num + 1 + n_den] = np.log(1e9)
     if delay:
         lo[-1], hi[-1] = 0.0, max_delay
-    sol = None
+    sol: Any = None
     for i in order:
         p0 = np.where(np.isfinite(cands[i]), cands[i], 0.0)
         p0 = np.minimum(np.maximum(p0, lo + 1e-9), hi - 1e-9)
@@ -243,6 +246,8 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
             continue
         if sol is None or si.cost < sol.cost:
             sol = si
+    if sol is None:  # every start made least_squares refuse its bounds
+        raise ValueError("rational fit: no start could be polished")
     b, a, T = unpack(sol.x)
     # back to unscaled s, normalise to k·N/D with N(0) = D(0) = 1, reflect unstable poles
     scale = w0 ** -np.arange(max(n_num, n_den) + 1)
@@ -257,10 +262,10 @@ def fit_rational(freqs: np.ndarray, H: np.ndarray, *, n_num: int = 1, n_den: int
 
 def prune(tf: TF, w_max: float) -> TF:
     """Drop zeros/poles with |root| > w_max (their factor is ≈ 1 where the model is used); DC gain kept."""
-    def keep(poly):
+    def keep(poly: np.ndarray) -> np.ndarray:
         r = np.roots(np.asarray(poly)[::-1]) if len(poly) > 1 else np.zeros(0)
         r = r[np.abs(r) <= w_max]
-        return _poly_from_roots_unit_dc(r)
+        return unit_dc_poly(r)
     return TF(tf.k, keep(tf.num), keep(tf.den), tf.delay, tf.kind)
 
 

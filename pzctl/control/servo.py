@@ -58,7 +58,9 @@ import numpy as np
 import yaml
 from scipy.signal import bilinear
 
-from pzctl.control.lti import SS, feedback_poles
+from pzctl.control.decoupler import Decoupler, plant_ss
+from pzctl.control.frf import FRF
+from pzctl.control.lti import SS, block_diag, feedback_poles
 from pzctl.control.lti_fit import TF
 from pzctl.errors import ConfigError, ModelError
 
@@ -112,7 +114,7 @@ class AxisServo:
         if notch is not None and not isinstance(notch, Mapping):
             raise ConfigError(f"{where}.notch", notch, "a mapping with freq_hz, zeta_zero, zeta_pole (or null)")
 
-        def num(m, k, path, default=None):
+        def num(m: Mapping[str, Any], k: str, path: str, default: float | None = None) -> float:
             v = m.get(k, default)
             if v is None or isinstance(v, bool) or not isinstance(v, int | float):
                 raise ConfigError(f"{path}.{k}", v, "a number")
@@ -230,7 +232,8 @@ def _pm(ph: np.ndarray) -> np.ndarray:
     """Phase margin [°] from the loop phase [rad] at crossover: 180° + φ wrapped to (−360°, 0°]."""
     d = np.degrees(ph)
     d = (d + 360.0) % 360.0 - 360.0  # in [−360, 0)
-    return 180.0 + d
+    pm: np.ndarray = 180.0 + d
+    return pm
 
 
 def margins(p: AxisServo, g: TF, ts: float, n_freq: int = 3000) -> dict[str, float]:
@@ -332,8 +335,9 @@ def tune(g: TF, ts: float, *, pm_min_deg: float = PM_MIN_DEG, gm_min_db: float =
                      f"{gm_min_db:g} dB with a stable closed loop on the identified model ({g.describe()})")
 
 
-def design(axes: Sequence[str], plant_diag: Sequence[TF], ts: float, *, frf=None,
-           pm_min_deg: float = PM_MIN_DEG, gm_min_db: float = GM_MIN_DB, meta: dict | None = None) -> ServoDesign:
+def design(axes: Sequence[str], plant_diag: Sequence[TF], ts: float, *, frf: FRF | None = None,
+           pm_min_deg: float = PM_MIN_DEG, gm_min_db: float = GM_MIN_DB,
+           meta: dict[str, Any] | None = None) -> ServoDesign:
     """Tune every axis from its identified diagonal model; ``frf`` (pzctl.control.frf.FRF of the same
     plant): the margins are also computed on its measured lines and recorded."""
     params, checks = [], {}
@@ -514,13 +518,10 @@ class Servo:
                                                                    strict=True)}
 
 
-def poles_with_decoupler(servo: Servo, dec) -> np.ndarray:
+def poles_with_decoupler(servo: Servo, dec: Decoupler) -> np.ndarray:
     """Closed-loop poles of mode comp+dec+servo: both feedbacks on the measured position at once,
     y_d = C(G_a r − G_f y) + S(r − y), y = G y_d, with the decoupler's MIMO plant model (the servo's axes
     must be the decoupler's). All |z| < 1 ⇔ the combined nominal loop is stable."""
-    from pzctl.control.decoupler import plant_ss
-    from pzctl.control.lti import block_diag
-
     if tuple(servo.axes) != tuple(dec.axes) or abs(servo.ts - dec.ts) > 1e-12:
         raise ConfigError("control.servo", list(servo.axes), f"the decoupler's axes {list(dec.axes)} at its rate")
     S = block_diag(*[controller_ss(p, servo.ts) for p in servo.design.params])
