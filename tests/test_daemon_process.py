@@ -332,6 +332,25 @@ def test_the_server_serves_many_clients_refuses_beyond_its_cap_in_json_and_times
             s.close()
 
 
+def test_record_start_refuses_a_name_whose_extension_picks_no_format(tmp_path):
+    """The extension picks the format (.csv, .f64, .h5/.hdf5): any other is refused before a file exists,
+    and the reply names the extensions; the loop keeps running and a good name still records."""
+    area = tmp_path / "state" / "recordings"
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        for bad in ("x.txt", "x", "sub.csv/x.dat", "x.csv.bak"):
+            rep = c.request("record_start", name=bad)
+            assert not rep["ok"] and ".csv, .f64, .h5, .hdf5" in rep["error"], (bad, rep)
+        assert sorted(p.name for p in area.iterdir()) == []
+        assert c.status()["state"] == "running" and not c.status()["recording"]
+        assert c.request("record_start", name="X.CSV")["ok"]  # the extension's case does not matter
+        t = c.status()["ticks"]
+        wait_for(lambda: c.status()["ticks"] > t + 50, timeout=10)
+        rows = c.record_stop()["rows"]
+        c.stop()
+        assert d.wait(60) == 0
+    assert rows > 0 and read_recording(area / "X.CSV")["t"].size == rows
+
+
 def test_a_fifo_never_blocks_the_drain_or_stop(tmp_path):
     with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
         os.mkfifo(tmp_path / "state" / "recordings" / "f.f64")
@@ -502,7 +521,7 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
                 rep = c.request("track_data", rows=rows)
                 assert rep["ok"] == (n >= 2 and not bad), rep
 
-            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", ""]))
+            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", "", "c.txt"]))
             def record(self, name):
                 if c.status()["recording"]:
                     rep = c.request("record_stop")

@@ -100,12 +100,13 @@ def register(sub) -> None:
         q.add_argument("file", help="a name relative to the daemon's weights.directory")
         q.set_defaults(func=lambda a, n=name: _do(a, f"weights_{n}", name=a.file))
 
-    p = sub.add_parser("record", help="record every sample (t, r, u, y per axis) to a file (.csv or .f64)")
+    p = sub.add_parser("record", help="record every sample (t, r, u, y per axis) to a file (.csv, .f64 or .h5)")
     rsub = p.add_subparsers(dest="record_command", metavar="start|stop")
     rsub.required = True
     q = rsub.add_parser("start", help="start recording")
     add_target(q)
-    q.add_argument("file", help="a name relative to the daemon's recorder.directory (.csv or .f64)")
+    q.add_argument("file", help="a name relative to the daemon's recorder.directory; its extension picks "
+                   "the format: .csv, .f64, .h5 or .hdf5 (any other is refused)")
     q.set_defaults(func=lambda a: _do(a, "record_start", name=a.file))
     q = rsub.add_parser("stop", help="stop recording (flushes)")
     add_target(q)

@@ -43,6 +43,20 @@ def file_layout(axes: tuple[str, ...]) -> tuple[list[str], list[int]]:
     return columns, src_cols
 
 
+#: a recording's format, by its name's extension (one table: the recorder and record_start read it)
+FORMATS = {".csv": "csv", ".f64": "f64", ".h5": "hdf5", ".hdf5": "hdf5"}
+
+
+def format_of(name: str) -> str:
+    """The format a recording named ``name`` is written in, by its extension; ValueError for any other
+    name (a ``.txt`` would otherwise hold CSV under a name no reader expects)."""
+    ext = os.path.splitext(str(name))[1].lower()
+    if ext not in FORMATS:
+        raise ValueError(f"{name!r}: a recording's name ends with one of {', '.join(FORMATS)} "
+                         f"(it picks the format), not {ext or 'no extension'!r}")
+    return FORMATS[ext]
+
+
 class Recorder:
     """Writes to ``fd``, a new regular file the caller opened (see :class:`pzctl.daemon.files.FileArea`:
     the recorder never opens a path itself); ``name`` is for status and logs (its extension picks the
@@ -50,7 +64,7 @@ class Recorder:
 
     def __new__(cls, fd: int, name: str, *args, **kwargs):
         # a name ending .h5 selects the HDF5 writer (pzctl.h5rec: same interface, layout there)
-        if cls is Recorder and str(name).endswith((".h5", ".hdf5")):
+        if cls is Recorder and format_of(name) == "hdf5":
             from pzctl.h5rec import H5Recorder
 
             return super().__new__(H5Recorder)
@@ -59,7 +73,7 @@ class Recorder:
     def __init__(self, fd: int, name: str, axes: tuple[str, ...], rate_hz: float, chunk_s: float = 0.25,
                  config_source: str = "", meta: dict | None = None):
         self._start(fd, name, axes, rate_hz, chunk_s)
-        self.binary = self.path.endswith(".f64")
+        self.binary = format_of(self.path) == "f64"
         now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
         head = [
             "# pzctl recording v1",
