@@ -56,6 +56,24 @@ def test_config_errors_name_key_value_expectation_and_line(tmp_path, old, new, p
     assert e.expected
 
 
+@pytest.mark.parametrize("value,ok", [(1e12, False), (1e6 * 1.01, False), (1e-300, False), (0, False), (-5, False),
+                                      (".inf", False), (1e6, True), (1e-3, True), (200, True)])
+def test_approach_speed_is_bounded_by_what_a_stage_can_do(tmp_path, value, ok):
+    """reference.approach_speed_um_s in [1 nm/s, 1 m/s] (1e12 passed the check before): the error names the
+    key path and its line; the bounds are the ones a move's speed has."""
+    text = config_text(rate=2000) + f"reference: {{approach_speed_um_s: {value}}}\n"
+    p = _write(tmp_path, text)
+    if ok:
+        assert load_config(p).approach_speed_um_s == float(value)
+        return
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert ei.value.path == "reference.approach_speed_um_s", str(ei.value)
+    assert ei.value.where == f"{p}:{_line_of(text, 'approach_speed_um_s')}"
+    msg = str(ei.value)
+    assert "\n" not in msg and ("a number >= 0.001 and <= 1e+06" in msg or "a finite number" in msg), msg
+
+
 def test_config_check_command_exits_2_with_a_one_line_error(tmp_path):
     text = config_text(rate=2000).replace("v_max: 12.0", "v_max: -7.0", 1)
     p = _write(tmp_path, text)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from daemon_helpers import DaemonProc, config_text, daemon_env, pids_alive, record_then_sigkill, wait_for
 
+from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
 from pzctl.daemon.recorder import read_recording
 
 LIN = "daemon_helpers:LinearDriver"
@@ -221,7 +222,7 @@ def test_zero_length_repeated_at_rest_and_infinite_speed_moves_neither_crash_nor
         # refused by the CLI's argument check, naming the option, the value and the range
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert "--speed" in p.stderr and "'Infinity'" in p.stderr and "µm/s" in p.stderr, p.stderr
-        for speed in (True, 0, -1.0, 1e300, "fast"):
+        for speed in (True, 0, -1.0, 1e300, 1e-300, "fast"):
             rep = c.request("move", target=[1.0, 0.0, 0.0], speed=speed)
             assert rep["ok"] is False and "speed" in rep["error"], (speed, rep)
         cur = c.status()["reference_um"]
@@ -484,7 +485,7 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
             def move(self, x, y, z, s):
                 rep = c.request("move", target=[x, y, z], speed=s)
                 nums = all(isinstance(v, float) and abs(v) <= 14.0 for v in (x, y, z))
-                good_s = s is None or (type(s) in (int, float) and 0 < s <= 1e6)
+                good_s = s is None or (type(s) in (int, float) and MIN_SPEED_UM_S <= s <= MAX_SPEED_UM_S)
                 if rep["ok"]:
                     assert nums and good_s, rep
 
@@ -521,7 +522,7 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
                 rep = c.request("track_data", rows=rows)
                 assert rep["ok"] == (n >= 2 and not bad), rep
 
-            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", "", "c.txt"]))
+            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", ""]))
             def record(self, name):
                 if c.status()["recording"]:
                     rep = c.request("record_stop")

@@ -9,11 +9,9 @@ import os
 import re
 
 from pzctl.commands.daemon import add_target, client_for
+from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
 from pzctl.errors import ConfigError
 
-#: slowest --speed the CLI sends [µm/s]: a 300 µm stroke then takes 3.5 days; below it a move never
-#: visibly starts (1e-300 was accepted and the reference sat still)
-MIN_SPEED_UM_S = 1e-3
 #: argparse's own pattern takes "-1e9" for an option; this one also knows the exponent form
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
@@ -30,9 +28,7 @@ def coordinate(text: str) -> float:
 
 
 def speed(text: str) -> float:
-    """A move speed [µm/s] in [MIN_SPEED_UM_S, the daemon's MAX_SPEED_UM_S]."""
-    from pzctl.daemon.handlers import MAX_SPEED_UM_S
-
+    """A move speed [µm/s] in the daemon's [MIN_SPEED_UM_S, MAX_SPEED_UM_S]."""
     try:
         v = float(text)
     except ValueError:

@@ -18,6 +18,13 @@ from typing import Any
 from pzctl.errors import ConfigError
 from pzctl.validate import REQUIRED, Validator, load_yaml_lines
 
+#: reference speeds [µm/s] (reference.approach_speed_um_s, a move's speed): from 1 nm/s to 1 m/s. A piezo stage
+#: of 100 µm stroke driven at its first resonance (≈ 1 kHz) moves at most 2π·1 kHz·50 µm ≈ 0.3 m/s; anything
+#: faster is a slew-limited step, anything slower never visibly starts (1e-300 was accepted: the reference sat
+#: still; at 1 nm/s a 100 µm approach takes 28 hours)
+MIN_SPEED_UM_S = 1e-3
+MAX_SPEED_UM_S = 1e6
+
 MODES = ("open", "comp", "comp+dec", "servo", "comp+servo", "comp+dec+servo")
 #: ident.options keys that are numbers of the identifier's QP settings (pzctl.ident.qp.QPSettings)
 QP_OPTION_KEYS = ("ridge", "eps_sup")
@@ -293,7 +300,7 @@ def parse_config(data: Any, lines: dict[str, int], source: str = "<config>", bas
     feed = v.num(ident, "feed_period_s", "ident", 0.01, lo=0.001, hi=10.0)
 
     ref = v.section(data, "reference", "", {"approach_speed_um_s", "max_track_rows"})
-    approach = v.num(ref, "approach_speed_um_s", "reference", 200.0, lo=0.0, lo_open=True)
+    approach = v.num(ref, "approach_speed_um_s", "reference", 200.0, lo=MIN_SPEED_UM_S, hi=MAX_SPEED_UM_S)
     max_track_rows = v.num(ref, "max_track_rows", "reference", 2_000_000, lo=2, hi=50_000_000, integer=True)
 
     drv = v.section(data, "driver", "", {"name", "options"}, required=True)

@@ -1,7 +1,7 @@
 """The control socket's request handlers: validate every request, then act through the supervisor.
 
 Every field is checked here, before anything reaches the loop: types (a JSON ``true`` is not a number),
-finiteness, ranges (a move target inside the axis range, a speed in (0, MAX_SPEED]). Files are named
+finiteness, ranges (a move target inside the axis range, a speed in [MIN_SPEED, MAX_SPEED]). Files are named
 relative to the configured directories and opened through :mod:`pzctl.daemon.files` (never a path the
 client chose, never a symlink, never a FIFO; errors do not echo file contents). Trajectories come as data:
 a client reads its own file and sends the knots (``track_data``, in chunks under the request-size limit).
@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 
 from pzctl.daemon import protocol as P
+from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
 from pzctl.daemon.files import FileAccessError, FileArea
 from pzctl.errors import PzctlError
 
-MAX_SPEED_UM_S = 1e6  # 1 m/s: beyond any piezo stage; faster moves are slew-limited steps anyway
 MAX_WEIGHTS_BYTES = 16 * 2**20
 FAST = frozenset({"ping", "status", "stats", "stats_reset", "stop"})  # answered in the server's event loop
 
@@ -153,7 +153,7 @@ class Handlers:
         for i, a in enumerate(self.cfg.axes):
             if not lo[i] <= vals[i] <= hi[i]:
                 raise Bad(f"move: axis {a.name}: {vals[i]:g} µm outside the axis range {lo[i]:g}..{hi[i]:g} µm")
-        speed = number(req, "speed", "move", lo=0.0, lo_open=True, hi=MAX_SPEED_UM_S, default=None)
+        speed = number(req, "speed", "move", lo=MIN_SPEED_UM_S, hi=MAX_SPEED_UM_S, default=None)
         return self.sup.loop_call({"kind": "move", "target": vals, "speed": speed})
 
     def cmd_mode(self, req, session):
