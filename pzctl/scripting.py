@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from pzctl.daemon.client import Client
+from pzctl.daemon.config import MAX_TRACK_RATE_HZ, MAX_TRACK_S
 from pzctl.errors import DaemonError
 
 __all__ = ["OnTargetTimeout", "Stage", "StreamBlock", "TrajectoryError"]
@@ -167,11 +168,19 @@ class Stage(Client):
             k = int(np.argmax(~np.isfinite(r).all(axis=1)))
             raise TrajectoryError(f"track: row {k} is not finite")
         if t is None:
-            if rate_hz is None or not (rate_hz > 0 and math.isfinite(rate_hz)):
+            if rate_hz is None:
                 raise TrajectoryError("track: rate_hz > 0 is required for an array without a 't' column")
+            lo = (r.shape[0] - 1) / MAX_TRACK_S  # the knots span at most MAX_TRACK_S
+            if (isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float | np.floating | np.integer)
+                    or not lo <= rate_hz <= MAX_TRACK_RATE_HZ):
+                raise TrajectoryError(f"track: rate_hz = {rate_hz!r}: a sample rate in [{lo:g}, "
+                                      f"{MAX_TRACK_RATE_HZ:g}] Hz for {r.shape[0]} knots (at most "
+                                      f"{MAX_TRACK_S:g} s long)")
             t = np.arange(r.shape[0]) / float(rate_hz)
         elif not (np.isfinite(t).all() and (np.diff(t) > 0).all() and t[0] >= 0):
             raise TrajectoryError("track: 't' must be finite, >= 0 and strictly increasing")
+        elif t[-1] > MAX_TRACK_S:
+            raise TrajectoryError(f"track: 't' ends at {t[-1]:g} s, beyond {MAX_TRACK_S:g} s")
         return t, r
 
     # ---- the live stream ----------------------------------------------------------------------------------

@@ -123,6 +123,17 @@ def test_bad_requests_are_typed_one_line_errors(stage):
         stage.track(np.zeros((5, 7)), rate_hz=10)
     with pytest.raises(TrajectoryError, match="rate_hz"):
         stage.track(np.zeros((5, 3)))
+    # a rate that puts the knots beyond 10⁶ s (1e-300 was accepted: the stage sat still), or finer than 10 MHz
+    for bad in (1e-300, 0, -5.0, float("nan"), float("inf"), 1e300, 1e8, True, "5000"):
+        with pytest.raises(TrajectoryError, match=r"rate_hz = .*a sample rate in \[4e-06, 1e\+07\] Hz for 5 knots"):
+            stage.track(np.zeros((5, 3)), rate_hz=bad)
+    with pytest.raises(TrajectoryError, match="beyond 1e\\+06 s"):
+        stage.track({"t": [0, 1e300], "x": [0, 1]})
+    # the daemon holds the same bound for any client's knots, and names it
+    rep = stage.request("track_data", rows=[[0.0, 0.0, 0.0, 0.0], [2e6, 1.0, 0.0, 0.0]])
+    assert not rep["ok"] and "[0, 1e+06] s" in rep["error"], rep
+    assert stage.track(np.zeros((2, 3)), rate_hz=1e-6)["ok"]  # 10⁶ s between two knots: the longest allowed
+    stage.hold()
     with pytest.raises(TrajectoryError, match="columns"):
         stage.track({"a": [1, 2]})
     with pytest.raises(TrajectoryError, match="strictly"):

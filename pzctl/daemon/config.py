@@ -24,6 +24,11 @@ from pzctl.validate import REQUIRED, Validator, load_yaml_lines
 #: still; at 1 nm/s a 100 µm approach takes 28 hours)
 MIN_SPEED_UM_S = 1e-3
 MAX_SPEED_UM_S = 1e6
+#: a tracked trajectory's knots (track_data, scripting's Stage.track): times in [0, MAX_TRACK_S] (≈ 11.6 days,
+#: beyond any creep test: rate_hz = 1e-300 put the second knot at 1e300 s and the stage sat still), a sample
+#: rate of at most MAX_TRACK_RATE_HZ (1000 × a 10 kHz loop: finer knots fall between ticks, never seen)
+MAX_TRACK_S = 1e6
+MAX_TRACK_RATE_HZ = 1e7
 
 MODES = ("open", "comp", "comp+dec", "servo", "comp+servo", "comp+dec+servo")
 #: ident.options keys that are numbers of the identifier's QP settings (pzctl.ident.qp.QPSettings)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from pzctl.daemon import protocol as P
-from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
+from pzctl.daemon.config import MAX_SPEED_UM_S, MAX_TRACK_S, MIN_SPEED_UM_S
 from pzctl.daemon.files import FileAccessError, FileArea
 from pzctl.errors import PzctlError
 
@@ -261,6 +261,9 @@ class Handlers:
             if t[0] <= up["t_last"] or (np.diff(t) <= 0).any():
                 self._drop_upload(session)
                 raise Bad("track_data: knot times must increase strictly (across chunks too)")
+            if t[0] < 0 or t[-1] > MAX_TRACK_S:
+                self._drop_upload(session)
+                raise Bad(f"track_data: knot times must lie in [0, {MAX_TRACK_S:g}] s, not up to {t[-1]:g} s")
             up["parts"].append(arr)
             up["n"] += arr.shape[0]
             self.upload_rows += arr.shape[0]
