@@ -352,6 +352,30 @@ def test_record_start_refuses_a_name_whose_extension_picks_no_format(tmp_path):
     assert rows > 0 and read_recording(area / "X.CSV")["t"].size == rows
 
 
+def test_a_sigkilled_daemons_shared_memory_is_removed_at_the_next_start(tmp_path):
+    """Blocks are named pzctl_<creator pid>_…: a daemon killed with SIGKILL (its process group, resource
+    tracker included) leaves them in /dev/shm; the next daemon's start removes those whose creator is dead,
+    and a clean stop leaves none of its own."""
+    def blocks(pid):
+        return sorted(n for n in os.listdir("/dev/shm") if n.startswith(f"pzctl_{pid}_"))
+
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        pid = c.status()["pids"]["supervisor"]
+        left = blocks(pid)
+        assert len(left) >= 4, left  # sample ring, status, heartbeats, weights
+        d.kill()
+    wait_for(lambda: not pids_alive([pid]), timeout=30)
+    assert blocks(pid) == left  # the leak this guards against: nothing else removes them
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        assert blocks(pid) == []
+        pid2 = c.status()["pids"]["supervisor"]
+        assert len(blocks(pid2)) >= 4
+        assert "removed stale shared memory" in d.log_text()
+        c.stop()
+        assert d.wait(60) == 0
+    assert blocks(pid2) == []
+
+
 def test_a_fifo_never_blocks_the_drain_or_stop(tmp_path):
     with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
         os.mkfifo(tmp_path / "state" / "recordings" / "f.f64")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 
 import numpy as np
 
@@ -77,3 +78,25 @@ def test_ring_drains_in_order_across_the_wrap_and_counts_lost_rows():
         assert r.drain().shape == (0, 2)
     finally:
         r.close()
+
+
+def test_unlink_stale_removes_only_pzctl_blocks_whose_creator_is_dead(tmp_path):
+    import subprocess
+
+    from pzctl.daemon.shm import creator_pid, unlink_stale
+
+    p = subprocess.Popen(["true"])
+    p.wait()  # a pid that was ours and is now dead
+    names = [f"pzctl_{p.pid}_0a1b2c", f"pzctl_{os.getpid()}_0a1b2c", "psm_0a1b2c", f"pzctl_{p.pid}", "pzctl_x_1"]
+    for n in names:
+        (tmp_path / n).write_bytes(b"")
+    assert unlink_stale(str(tmp_path)) == [f"pzctl_{p.pid}_0a1b2c"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(names[1:])
+    b = SeqBuffer(3, create=True)  # a real block of this (live) process: named by its pid, kept
+    try:
+        assert creator_pid(b.name) == os.getpid()
+        assert b.name not in unlink_stale()
+        assert os.path.exists(f"/dev/shm/{b.name}")
+    finally:
+        b.close()
+    assert not os.path.exists(f"/dev/shm/{b.name}")

@@ -15,16 +15,69 @@ Ordering relies on x86-64 total store order (stores become visible in program or
 not reordering across bytecodes; the supported platforms are x86-64 Linux. Each block is a
 ``multiprocessing.shared_memory.SharedMemory`` whose name is passed to the child processes; only the
 creating process unlinks it.
+
+Names are ``pzctl_<creator pid>_<random>`` (not Python's anonymous ``psm_…``): a daemon killed with SIGKILL
+takes its resource tracker with it (same process group) and leaves its blocks in ``/dev/shm``;
+:func:`unlink_stale`, run at every daemon start, removes those whose creator is no longer alive.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import secrets
 from multiprocessing import shared_memory
 
 import numpy as np
 
 _HDR = 8  # int64 header cells per block
+PREFIX = "pzctl_"
+SHM_DIR = "/dev/shm"  # where Linux keeps POSIX shared memory (shm_open names)
+
+
+def new_name() -> str:
+    """A block name that says who created it: ``pzctl_<pid>_<12 hex digits>``."""
+    return f"{PREFIX}{os.getpid()}_{secrets.token_hex(6)}"
+
+
+def creator_pid(name: str) -> int | None:
+    """The creating process's pid in a :func:`new_name` name, else None."""
+    if not name.startswith(PREFIX):
+        return None
+    pid, _, tail = name[len(PREFIX):].partition("_")
+    return int(pid) if pid.isdigit() and tail else None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def unlink_stale(directory: str = SHM_DIR) -> list[str]:
+    """Remove this user's pzctl blocks whose creator is dead (a SIGKILLed daemon's); their names. A block
+    whose pid is alive is kept (its daemon runs, or the pid was reused: kept on the safe side)."""
+    removed: list[str] = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return removed
+    uid = os.geteuid()
+    for name in names:
+        pid = creator_pid(name)
+        if pid is None or _alive(pid):
+            continue
+        path = os.path.join(directory, name)
+        with contextlib.suppress(OSError):
+            st = os.lstat(path)
+            if st.st_uid == uid:
+                os.unlink(path)  # shm_unlink(3) on Linux is unlink in /dev/shm
+                removed.append(name)
+    return removed
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -37,7 +90,7 @@ def _attach(name: str) -> shared_memory.SharedMemory:
 class _Block:
     def __init__(self, nbytes: int, name: str | None, create: bool):
         if create:
-            self.shm = shared_memory.SharedMemory(name=name, create=True, size=max(nbytes, 8))
+            self.shm = shared_memory.SharedMemory(name=name or new_name(), create=True, size=max(nbytes, 8))
             buf = self.shm.buf
             assert buf is not None  # None only after close()
             buf[:nbytes] = bytes(nbytes)

@@ -35,6 +35,7 @@ from pzctl.daemon.config import DaemonConfig
 from pzctl.daemon.locks import InstanceLock, stage_lock
 from pzctl.daemon.logs import Throttle, get_logger
 from pzctl.daemon.notify import Notifier
+from pzctl.daemon.shm import unlink_stale
 from pzctl.errors import StartError
 
 if TYPE_CHECKING:
@@ -181,6 +182,9 @@ class Supervisor:
                     os.sched_setaffinity(0, others)
         n = self.n
         cap = int(max(16384, cfg.rate_hz * 4))
+        stale = unlink_stale()  # blocks of daemons killed with SIGKILL (their creator's pid is dead)
+        if stale:
+            self.log.info("removed stale shared memory", blocks=len(stale), names=",".join(sorted(stale)[:8]))
         bufs = P.LoopBuffers.create(n, cap, self.plumb.buffer_size)
         self.bufs = bufs
         assert bufs.weights is not None  # (created here; only an attaching process may go without)
