@@ -9,6 +9,8 @@ Seeds: a fixed set plus one drawn per run (in the test id)."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -216,3 +218,269 @@ def test_chunked_feed_equals_whole_databases(sim, seed):
     for ax_c, ax_w in zip(chunked.ident._axes, whole.ident._axes, strict=True):
         assert np.array_equal(ax_c.state.z_h, ax_w.state.z_h) and np.array_equal(ax_c.state.z_k, ax_w.state.z_k)
         assert np.isfinite(ax_c.state.z_h).all()  # the bad samples did not poison the operator states
+
+
+# ---- the QP wrapper before it was rewritten for fewer numpy calls (frozen copy, round 3's code) ----------
+# IdentQP.solve/_polish now write into preallocated column-major buffers and skip redundant conversions;
+# the arithmetic must stay the same operations in the same order. This is the earlier code, verbatim,
+# as the reference the new one is compared with bit for bit.
+import time  # noqa: E402
+
+import piqp  # noqa: E402
+
+from pzctl.errors import ModelError  # noqa: E402
+from pzctl.ident.qp import QPSettings, SolveResult, params_from_weights  # noqa: E402
+
+
+class _FrozenQP(IdentQP):
+    def _setup(self, P: np.ndarray, c: np.ndarray, d: np.ndarray) -> None:
+        s = piqp.DenseSolver()
+        st = self.settings
+        s.settings.eps_abs = st.eps_abs
+        s.settings.eps_rel = st.eps_rel
+        s.settings.max_iter = st.max_iter
+        s.settings.verbose = False
+        s.settings.preconditioner_reuse_on_update = True  # we rescale every problem to unit diagonal
+        Gs = np.asfortranarray(self._G * d)
+        s.setup(np.asfortranarray(P), c, None, None, Gs, self._h, np.full(self._h.size, np.inf),
+                self._x_l / d, self._x_u / d)
+        self._solver = s
+        self._d = d
+
+    def _polish(self, P: np.ndarray, c: np.ndarray, x: np.ndarray, lb: np.ndarray, Gs: np.ndarray) -> np.ndarray:
+        """Refine the interior-point answer on its active set with one direct KKT solve (as OSQP's
+        polish does): exact to rounding when the active set is right; kept only if feasible and no worse.
+        ``lb``, ``Gs``: the scaled lower bounds and constraint matrix of this solve."""
+        h = self._h
+        tol = 1e-7 * max(1.0, float(np.abs(x).max()))
+        at_bound = np.isfinite(lb) & (x - lb <= tol)
+        gx = Gs @ x
+        act = (gx - h) <= tol
+        free = ~at_bound
+        nf = int(free.sum())
+        xb = np.where(at_bound, lb, x)
+        fi = np.flatnonzero(free)
+        bi = np.flatnonzero(at_bound)
+        Ga_full = Gs[act]
+        Ga = Ga_full[:, fi]
+        k = Ga.shape[0]
+        kkt = np.zeros((nf + k, nf + k))
+        kkt[:nf, :nf] = P[fi[:, None], fi]
+        kkt[:nf, nf:] = Ga.T
+        kkt[nf:, :nf] = Ga
+        rhs_all = np.empty(nf + k)
+        xbb = xb[bi]
+        rhs_all[:nf] = -(c[fi] + P[fi[:, None], bi] @ xbb)
+        rhs_all[nf:] = h[act] - Ga_full[:, bi] @ xbb
+        try:
+            sol = np.linalg.solve(kkt, rhs_all)
+        except np.linalg.LinAlgError:
+            return x
+        # an ill-conditioned KKT system gives garbage: keep the polish only if it really solves it
+        if np.linalg.norm(kkt @ sol - rhs_all) > 1e-9 * max(1.0, float(np.linalg.norm(rhs_all))):
+            return x
+        xp = xb.copy()
+        xp[fi] = sol[:nf]
+        feasible = (xp - lb >= -tol).all() and (Gs @ xp - h >= -tol).all()
+        if k and (sol[nf:] > tol).any():  # a multiplier of the wrong sign: wrong active set
+            feasible = False
+        if not feasible or not np.isfinite(xp).all():
+            return x
+        cp = float(0.5 * xp @ P @ xp + c @ xp)
+        cx = float(0.5 * x @ P @ x + c @ x)
+        return xp if cp <= cx + 1e-12 * (1 + abs(cx)) else x
+
+    def solve(self, db: Database, *, delay: int = 0, validate: bool = True,
+              prior: np.ndarray | None = None, ridge: float | np.ndarray | None = None) -> SolveResult:
+        """Solve over one (summed) database. ``prior``: weights the ridge pulls towards (default 0), so
+        directions the data do not excite keep their earlier values instead of collapsing. ``ridge``:
+        per-column relative ridge (default ``settings.ridge``): ½ r_j A_jj (w_j − prior_j)², i.e. a
+        fraction of that column's own data energy, so it means the same for every unit and record."""
+        t0 = time.perf_counter()
+        A, bvec = db.A, db.b
+        if A.shape[0] != self._G.shape[1]:
+            raise ValueError(f"database has {A.shape[0]} columns, this QP {self._G.shape[1]} "
+                             f"({self.g.n_params} mPI + {self.n_extra} extra)")
+        if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
+            return SolveResult(False, "non-finite database (bad samples)", None, None, time.perf_counter() - t0)
+        diag = np.diag(A).copy()
+        diag[diag <= 0] = 1.0
+        d = 1.0 / np.sqrt(diag)
+        P = A * d[:, None] * d[None, :]
+        rr = np.broadcast_to(np.asarray(self.settings.ridge if ridge is None else ridge, dtype=float), d.shape)
+        P[np.diag_indices_from(P)] += rr
+        c = bvec * d
+        if prior is not None:
+            pr = np.asarray(prior, dtype=float)
+            if pr.size < d.size:  # a prior for the mPI weights only: the extra columns pull towards 0
+                pr = np.concatenate((pr, np.zeros(d.size - pr.size)))
+            c = c - rr * (pr / d)
+        # 2-norm condition number; P is symmetric, so its singular values are |eigenvalues| (eigvalsh is
+        # half the cost of the SVD np.linalg.cond runs)
+        ev = np.abs(np.linalg.eigvalsh(P))
+        cond = float(ev.max() / ev.min()) if ev.min() > 0 else float("inf")
+        if not np.isfinite(cond) or cond > self.settings.max_cond:
+            return SolveResult(False, f"ill-conditioned (cond {cond:.3g} > {self.settings.max_cond:.3g})",
+                               None, None, time.perf_counter() - t0, cond=cond)
+        Gs = self._G * d
+        lb = self._x_l / d
+        if self._solver is None:
+            self._setup(P, c, d)
+        else:  # warm: same solver object and sparsity, new data (the scaling moves G and the bounds)
+            self._solver.update(P=np.asfortranarray(P), c=c, G=np.asfortranarray(Gs),
+                                x_l=lb, x_u=self._x_u / d)
+            self._d = d
+        assert self._solver is not None  # _setup made it
+        status = self._solver.solve()
+        self.runs += 1
+        res = self._solver.result
+        if status != piqp.PIQP_SOLVED:
+            return SolveResult(False, f"PIQP status {status}", None, None, time.perf_counter() - t0, cond=cond)
+        ws = self._polish(P, c, res.x, lb, Gs)
+        w = ws * self._d
+        if not np.isfinite(w).all():
+            return SolveResult(False, "non-finite solution", None, None, time.perf_counter() - t0, cond=cond)
+        cost = float(0.5 * w @ A @ w + bvec @ w + 0.5 * db.c)
+        n0 = self.g.n_params
+        extra = w[n0:].copy() if self.n_extra else None
+        w = w[:n0] if self.n_extra else w
+        params = None
+        try:
+            params = params_from_weights(self.g, w, delay=delay)
+            if validate:
+                params.validate()
+        except ModelError as exc:
+            return SolveResult(False, f"invalid weights: {exc}", w, None, time.perf_counter() - t0, cost, cond,
+                               extra=extra)
+        return SolveResult(True, "ok", w, params, time.perf_counter() - t0, cost, cond,
+                           int(getattr(res.info, "iter", 0)), extra)
+
+
+def _qp_cases(sim, seed):
+    """(grid, database, prior, ridge, n_extra) cases from the identifier's own databases: plain, a per-column
+    ridge, a short prior with extra free columns, an ill-conditioned and a non-finite database."""
+    from pzctl.bench.solver import _stream
+    from pzctl.daemon.solver import make_identifier
+
+    cfg, plumb = sim
+    rng = np.random.default_rng(seed)
+    ident = make_identifier(cfg, plumb)
+    ident.decoupler = None
+    U, Y = _stream(cfg, ident.n_t + 2, ident.n_k, seed)
+    ident.ident.push(U, Y)
+    out = []
+    for ax in ident.ident._axes:
+        db = ax.window.total()
+        out.append((ax.g, db, ax.prior, None, 0))
+        out.append((ax.g, db, None, rng.uniform(1e-10, 1e-6, db.A.shape[0]), 0))
+        n = db.A.shape[0]
+        B = rng.normal(size=(n + 2, n + 2))
+        A2 = B @ B.T
+        A2[:n, :n] = db.A
+        b2 = np.concatenate((db.b, rng.normal(size=2)))
+        out.append((ax.g, Database(A2, b2, db.c, db.n, db.x_ptp), ax.prior, None, 2))
+        sing = db.A.copy()
+        sing[:, 3] = sing[:, 4] = sing[3, :] = sing[4, :] = sing[3, 3]  # two equal columns: singular
+        out.append((ax.g, Database(sing, db.b, db.c, db.n, db.x_ptp), None, 0.0, 0))
+        nan = db.A.copy()
+        nan[1, 2] = np.nan
+        out.append((ax.g, Database(nan, db.b, db.c, db.n, db.x_ptp), None, None, 0))
+    return out
+
+
+@pytest.mark.parametrize("path", ["compiled", "numpy"])
+@pytest.mark.parametrize("seed", SEEDS)
+def test_qp_solve_equals_the_frozen_wrapper_bit_for_bit(sim, seed, path):
+    """The rewritten IdentQP.solve (the scaling as one compiled pass ``kernels.qp_scale``, or its numpy code
+    without numba; preallocated buffers, fewer numpy calls) gives the same weights, cost, condition number
+    and verdict as round 3's code, bit for bit, cold and warm (PIQP update)."""
+    if path == "compiled" and not kernels.numba_enabled():
+        pytest.skip("numba not installed: nothing compiled")
+    ctx = kernels.disabled() if path == "numpy" else contextlib.nullcontext()
+    with ctx:
+        _compare_frozen(sim, seed)
+
+
+def _compare_frozen(sim, seed):
+    cases = _qp_cases(sim, seed)
+    st = QPSettings(ridge=1e-9)  # the online identifier's settings
+    qps: dict = {}
+    verdicts = []
+    for g, db, prior, ridge, n_extra in cases * 2:  # twice: the second pass is warm
+        key = (id(g), n_extra)
+        if key not in qps:
+            qps[key] = (IdentQP(g, st, n_extra=n_extra), _FrozenQP(g, st, n_extra=n_extra))
+        new, old = qps[key]
+        a = new.solve(db, prior=prior, ridge=ridge, delay=2)
+        b = old.solve(db, prior=prior, ridge=ridge, delay=2)
+        assert (a.ok, a.reason) == (b.ok, b.reason)
+        verdicts.append(a.reason.split(" ")[0])
+        assert a.cond == b.cond or (np.isnan(a.cond) and np.isnan(b.cond))
+        if b.w is not None:
+            assert a.w is not None and np.array_equal(a.w, b.w)
+            assert a.cost == b.cost
+        if b.extra is not None:
+            assert a.extra is not None and np.array_equal(a.extra, b.extra)
+    # the cases reach every branch: solved (with and without extra columns), ill-conditioned, non-finite
+    assert {"ok", "ill-conditioned", "non-finite"} <= set(verdicts) and verdicts.count("ok") >= len(cases) // 2
+
+
+def _param_variants(p, rng):
+    """A valid parameter set and copies that each break one condition ``AxisParams.validate`` checks."""
+    out = [p]
+    bad_h = p.w_h.copy()
+    bad_h[rng.integers(1, p.w_h.size)] = -10.0 * p.w_h.sum()
+    out.append(p.with_weights(w_h=bad_h))
+    out.append(p.with_weights(w_h=np.where(np.arange(p.w_h.size) == 0, 0.0, p.w_h)))
+    i0 = int(np.flatnonzero(p.r_s == 0)[0])
+    for j in (i0 + 1, i0 - 1, i0):
+        if 0 <= j < p.w_s.size:
+            ws = p.w_s.copy()
+            ws[j] = -10.0 * np.abs(p.w_s).sum()
+            out.append(p.with_weights(w_s=ws))
+    out.append(p.with_weights(w_s=np.where(np.arange(p.w_s.size) == i0, np.nan, p.w_s)))
+    out.append(p.with_weights(r_h=p.r_h[::-1].copy()))
+    out.append(p.with_weights(r_s=np.where(p.r_s == 0, 1e-3, p.r_s)))
+    out.append(p.with_weights(w_k=-np.abs(p.w_k) - 1e-9))
+    out.append(p.with_weights(lam=np.zeros_like(p.lam)))
+    out.append(p.with_weights(r_k=-np.ones_like(p.r_k)))
+    out.append(p.with_weights(ts=0.0))
+    out.append(p.with_weights(delay=-1))
+    out.append(p.with_weights(offset=np.inf))
+    return out
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", SEEDS)
+def test_compiled_params_check_agrees_with_validate(sim, seed):
+    """``kernels.params_ok`` (AxisParams.validate's compiled pre-check) passes exactly the parameter sets
+    the numpy checks pass, and a failure still raises validate's own message."""
+    from pzctl.errors import ModelError
+
+    cfg, plumb = sim
+    rng = np.random.default_rng(seed)
+    ok = kernels.kernel("params_ok")
+    assert ok is not None
+    from pzctl.bench.solver import _stream
+    from pzctl.daemon.solver import make_identifier
+
+    ident = make_identifier(cfg, plumb)
+    U, Y = _stream(cfg, ident.n_t + 1, ident.n_k, seed)
+    ident.push(U, Y)
+    verdicts = []
+    for p in list(ident.model.params) + list(plumb.model.params):
+        for q in _param_variants(p, rng):
+            with kernels.disabled():
+                try:
+                    q.validate("x")
+                    ref = None
+                except ModelError as exc:
+                    ref = str(exc)
+            try:
+                q.validate("x")
+                got = None
+            except ModelError as exc:
+                got = str(exc)
+            assert got == ref
+            verdicts.append(ref is None)
+    assert verdicts.count(True) >= 2 and verdicts.count(False) >= 20

@@ -17,6 +17,7 @@ reallocation) when only A and b change.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ import piqp
 from pzctl.errors import ModelError
 from pzctl.ident.database import Database
 from pzctl.ident.grids import Grids
+from pzctl.mpi import kernels
 from pzctl.mpi.params import AxisParams, superposition_inverse
 
 
@@ -118,9 +120,16 @@ class IdentQP:
         self._x_u = x_u
         self._solver: piqp.DenseSolver | None = None
         self._d: np.ndarray | None = None
+        n = G.shape[1]
+        # preallocated, column-major: the scaled Hessian and constraint matrix of the current solve
+        self._P = np.empty((n, n), order="F")
+        self._Gs = np.empty(G.shape, order="F")
+        self._di = np.arange(n)
+        self._lb_finite = np.isfinite(x_l)
+        self._no_prior = np.empty(0)
         self.runs = 0
 
-    def _setup(self, P: np.ndarray, c: np.ndarray, d: np.ndarray) -> None:
+    def _setup(self, P: np.ndarray, c: np.ndarray, Gs: np.ndarray, lb: np.ndarray) -> None:
         s = piqp.DenseSolver()
         st = self.settings
         s.settings.eps_abs = st.eps_abs
@@ -128,50 +137,52 @@ class IdentQP:
         s.settings.max_iter = st.max_iter
         s.settings.verbose = False
         s.settings.preconditioner_reuse_on_update = True  # we rescale every problem to unit diagonal
-        Gs = np.asfortranarray(self._G * d)
-        s.setup(np.asfortranarray(P), c, None, None, Gs, self._h, np.full(self._h.size, np.inf),
-                self._x_l / d, self._x_u / d)
+        s.setup(P, c, None, None, Gs, self._h, np.full(self._h.size, np.inf), lb, self._x_u)
         self._solver = s
-        self._d = d
 
     def _polish(self, P: np.ndarray, c: np.ndarray, x: np.ndarray, lb: np.ndarray, Gs: np.ndarray) -> np.ndarray:
         """Refine the interior-point answer on its active set with one direct KKT solve (as OSQP's
         polish does): exact to rounding when the active set is right; kept only if feasible and no worse.
-        ``lb``, ``Gs``: the scaled lower bounds and constraint matrix of this solve."""
+        ``lb``, ``Gs``: the scaled lower bounds and constraint matrix of this solve.
+
+        Written for few numpy calls (each costs ~1–3 µs, and this runs once per axis per database); the
+        arithmetic is the same operations in the same order as before (``tests/test_ident_fast.py``
+        compares it bit for bit with a frozen copy of the earlier code)."""
         h = self._h
         tol = 1e-7 * max(1.0, float(np.abs(x).max()))
-        at_bound = np.isfinite(lb) & (x - lb <= tol)
+        at_bound = (x - lb <= tol) & self._lb_finite
         gx = Gs @ x
         act = (gx - h) <= tol
-        free = ~at_bound
-        nf = int(free.sum())
-        xb = np.where(at_bound, lb, x)
-        fi = np.flatnonzero(free)
+        fi = np.flatnonzero(~at_bound)
         bi = np.flatnonzero(at_bound)
-        Ga_full = Gs[act]
+        nf = fi.size
+        xb = x.copy()
+        xb[bi] = lb[bi]
+        ai = np.flatnonzero(act)
+        k = ai.size
+        Ga_full = Gs[ai]
         Ga = Ga_full[:, fi]
-        k = Ga.shape[0]
         kkt = np.zeros((nf + k, nf + k))
-        kkt[:nf, :nf] = P[fi[:, None], fi]
+        kkt[:nf, :nf] = P[np.ix_(fi, fi)]
         kkt[:nf, nf:] = Ga.T
         kkt[nf:, :nf] = Ga
         rhs_all = np.empty(nf + k)
         xbb = xb[bi]
-        rhs_all[:nf] = -(c[fi] + P[fi[:, None], bi] @ xbb)
-        rhs_all[nf:] = h[act] - Ga_full[:, bi] @ xbb
+        rhs_all[:nf] = -(c[fi] + P[np.ix_(fi, bi)] @ xbb)
+        rhs_all[nf:] = h[ai] - Ga_full[:, bi] @ xbb
         try:
             sol = np.linalg.solve(kkt, rhs_all)
         except np.linalg.LinAlgError:
             return x
         # an ill-conditioned KKT system gives garbage: keep the polish only if it really solves it
-        if np.linalg.norm(kkt @ sol - rhs_all) > 1e-9 * max(1.0, float(np.linalg.norm(rhs_all))):
+        res = kkt @ sol - rhs_all
+        if math.sqrt(float(res @ res)) > 1e-9 * max(1.0, math.sqrt(float(rhs_all @ rhs_all))):
             return x
-        xp = xb.copy()
+        xp = xb
         xp[fi] = sol[:nf]
-        feasible = (xp - lb >= -tol).all() and (Gs @ xp - h >= -tol).all()
         if k and (sol[nf:] > tol).any():  # a multiplier of the wrong sign: wrong active set
-            feasible = False
-        if not feasible or not np.isfinite(xp).all():
+            return x
+        if not ((xp - lb >= -tol).all() and (Gs @ xp - h >= -tol).all() and np.isfinite(xp).all()):
             return x
         cp = float(0.5 * xp @ P @ xp + c @ xp)
         cx = float(0.5 * x @ P @ x + c @ x)
@@ -185,39 +196,62 @@ class IdentQP:
         fraction of that column's own data energy, so it means the same for every unit and record."""
         t0 = time.perf_counter()
         A, bvec = db.A, db.b
-        if A.shape[0] != self._G.shape[1]:
-            raise ValueError(f"database has {A.shape[0]} columns, this QP {self._G.shape[1]} "
+        n = self._G.shape[1]
+        if A.shape[0] != n:
+            raise ValueError(f"database has {A.shape[0]} columns, this QP {n} "
                              f"({self.g.n_params} mPI + {self.n_extra} extra)")
-        if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
-            return SolveResult(False, "non-finite database (bad samples)", None, None, time.perf_counter() - t0)
-        diag = np.diag(A).copy()
-        diag[diag <= 0] = 1.0
-        d = 1.0 / np.sqrt(diag)
-        P = A * d[:, None] * d[None, :]
-        rr = np.broadcast_to(np.asarray(self.settings.ridge if ridge is None else ridge, dtype=float), d.shape)
-        P[np.diag_indices_from(P)] += rr
-        c = bvec * d
+        P, Gs = self._P, self._Gs
+        rr: float | np.ndarray = self.settings.ridge if ridge is None else ridge
+        pr = None
         if prior is not None:
             pr = np.asarray(prior, dtype=float)
-            if pr.size < d.size:  # a prior for the mPI weights only: the extra columns pull towards 0
-                pr = np.concatenate((pr, np.zeros(d.size - pr.size)))
-            c = c - rr * (pr / d)
+            if pr.size < n:  # a prior for the mPI weights only: the extra columns pull towards 0
+                pr = np.concatenate((pr, np.zeros(n - pr.size)))
+        fits = A.flags.c_contiguous and bvec.flags.c_contiguous and (pr is None or pr.shape == (n,))
+        scale = kernels.kernel("qp_scale") if fits else None
+        if scale is not None:  # one compiled pass, the same bits as the numpy below (tests/test_ident_fast.py)
+            d, c, lb = np.empty(n), np.empty(n), np.empty(n)
+            rv = np.broadcast_to(np.asarray(rr, dtype=float), (n,))
+            prv = self._no_prior if pr is None else np.ascontiguousarray(pr)
+            if not scale(A, bvec, np.ascontiguousarray(rv), prv, self._G, self._x_l, P, Gs, c, lb, d):
+                return SolveResult(False, "non-finite database (bad samples)", None, None,
+                                   time.perf_counter() - t0)
+        else:
+            if not (np.isfinite(A).all() and np.isfinite(bvec).all()):
+                return SolveResult(False, "non-finite database (bad samples)", None, None,
+                                   time.perf_counter() - t0)
+            diag = A.diagonal().copy()
+            diag[diag <= 0] = 1.0
+            d = 1.0 / np.sqrt(diag)
+            # written into Fortran-ordered buffers PIQP copies from (its Eigen matrices are column-major);
+            # the same elementwise products as A * d[:, None] * d[None, :] and G * d, so the same bits
+            np.multiply(A, d[:, None], out=P)
+            P *= d[None, :]
+            if np.ndim(rr):
+                rr = np.broadcast_to(np.asarray(rr, dtype=float), d.shape)
+            else:
+                rr = float(rr)
+            P[self._di, self._di] += rr
+            c = bvec * d
+            if pr is not None:
+                c = c - rr * (pr / d)
+            np.multiply(self._G, d, out=Gs)
+            lb = self._x_l / d
         # 2-norm condition number; P is symmetric, so its singular values are |eigenvalues| (eigvalsh is
         # half the cost of the SVD np.linalg.cond runs)
         ev = np.abs(np.linalg.eigvalsh(P))
-        cond = float(ev.max() / ev.min()) if ev.min() > 0 else float("inf")
-        if not np.isfinite(cond) or cond > self.settings.max_cond:
+        emin = float(ev.min())
+        cond = float(ev.max()) / emin if emin > 0 else float("inf")
+        if not math.isfinite(cond) or cond > self.settings.max_cond:
             return SolveResult(False, f"ill-conditioned (cond {cond:.3g} > {self.settings.max_cond:.3g})",
                                None, None, time.perf_counter() - t0, cond=cond)
-        Gs = self._G * d
-        lb = self._x_l / d
+        # the upper bounds are all +inf, and inf / d (d > 0) is inf: passed as they are
         if self._solver is None:
-            self._setup(P, c, d)
+            self._setup(P, c, Gs, lb)
         else:  # warm: same solver object and sparsity, new data (the scaling moves G and the bounds)
-            self._solver.update(P=np.asfortranarray(P), c=c, G=np.asfortranarray(Gs),
-                                x_l=lb, x_u=self._x_u / d)
-            self._d = d
+            self._solver.update(P=P, c=c, G=Gs, x_l=lb, x_u=self._x_u)
         assert self._solver is not None  # _setup made it
+        self._d = d
         status = self._solver.solve()
         self.runs += 1
         res = self._solver.result

@@ -350,10 +350,116 @@ def stage_step_py(cf: np.ndarray, ci: np.ndarray, vprev: np.ndarray, w: np.ndarr
         y[i] = yi
 
 
+def qp_scale_py(A: np.ndarray, b: np.ndarray, rr: np.ndarray, pr: np.ndarray, G: np.ndarray, x_l: np.ndarray,
+                P: np.ndarray, Gs: np.ndarray, c: np.ndarray, lb: np.ndarray, d: np.ndarray) -> bool:
+    """The identification QP's scaling (``IdentQP.solve``) in one pass: False if A or b holds a non-finite
+    value (nothing else written), else d = diag(A)^−½ (1 where the diagonal is ≤ 0), P = A·d_i·d_j plus the
+    ridge rr on the diagonal, c = b·d − rr·(pr/d) (``pr`` empty: no prior), Gs = G·d_j, lb = x_l/d.
+
+    Each element gets the same IEEE operations in the same order as the numpy code it replaces
+    (``(A * d[:, None]) * d[None, :]``, then ``+ rr``; ``b * d − rr * (pr / d)``), so the bits are equal."""
+    n = A.shape[0]
+    for i in range(n):
+        if not np.isfinite(b[i]):
+            return False
+        for j in range(n):
+            if not np.isfinite(A[i, j]):
+                return False
+    for i in range(n):
+        v = A[i, i]
+        if v <= 0:
+            v = 1.0
+        d[i] = 1.0 / np.sqrt(v)
+    for j in range(n):
+        dj = d[j]
+        for i in range(n):
+            P[i, j] = A[i, j] * d[i] * dj
+    for i in range(n):
+        P[i, i] = P[i, i] + rr[i]
+        ci = b[i] * d[i]
+        if pr.shape[0]:
+            ci = ci - rr[i] * (pr[i] / d[i])
+        c[i] = ci
+        lb[i] = x_l[i] / d[i]
+    for j in range(n):
+        dj = d[j]
+        for i in range(G.shape[0]):
+            Gs[i, j] = G[i, j] * dj
+    return True
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
+def params_ok_py(r_h: np.ndarray, w_h: np.ndarray, r_s: np.ndarray, w_s: np.ndarray, r_k: np.ndarray,
+                 lam: np.ndarray, w_k: np.ndarray, scal: np.ndarray, eps: float) -> bool:
+    """True when ``AxisParams.validate`` would pass (``scal`` = [ts, offset, x0, y0, delay]; ``w_k``
+    flattened, its shape checked by the caller). The same conditions, partial sums in the same order as
+    np.cumsum and S's as ``w_s[i0] + cumsum(…)``; False sends the caller to the full check for the
+    message, so an error is always the one ``validate`` words."""
+    if not (_all_finite(r_h) and _all_finite(w_h) and _all_finite(r_s) and _all_finite(w_s)
+            and _all_finite(r_k) and _all_finite(lam) and _all_finite(w_k) and _all_finite(scal)):
+        return False
+    if scal[0] <= 0 or scal[4] < 0:
+        return False
+    nh = r_h.shape[0]
+    if nh < 1 or w_h.shape[0] != nh or r_h[0] != 0:
+        return False
+    for i in range(1, nh):
+        if r_h[i] - r_h[i - 1] <= 0:
+            return False
+    if w_h[0] <= 0:
+        return False
+    s = 0.0
+    for i in range(nh):
+        s = s + w_h[i]
+        if s <= eps:
+            return False
+    ns = r_s.shape[0]
+    if w_s.shape[0] != ns:
+        return False
+    zeros = 0
+    i0 = -1
+    for i in range(ns):
+        if r_s[i] == 0:
+            zeros += 1
+            if i0 < 0:
+                i0 = i
+        if i and r_s[i] - r_s[i - 1] <= 0:
+            return False
+    if zeros != 1 or w_s[i0] <= 0:
+        return False
+    s = 0.0
+    for i in range(i0 + 1, ns):
+        s = s + w_s[i]
+        if w_s[i0] + s <= eps:
+            return False
+    s = 0.0
+    for i in range(i0 - 1, -1, -1):
+        s = s + w_s[i]
+        if w_s[i0] + s <= eps:
+            return False
+    for i in range(r_k.shape[0]):
+        if r_k[i] < 0:
+            return False
+    for i in range(lam.shape[0]):
+        if lam[i] <= 0:
+            return False
+    for i in range(w_k.shape[0]):
+        if w_k[i] < -1e-12:
+            return False
+    return True
+
+
 _PY: dict[str, Callable[..., Any]] = {"creep_scan": creep_scan_py, "clamp_scan": clamp_scan_py, "ss_run": ss_run_py,
                                       "regress": regress_py,
                                       "comp_step": comp_step_py, "comp_commit": comp_commit_py,
-                                      "comp_law_tail": comp_law_tail_py, "stage_step": stage_step_py}
+                                      "comp_law_tail": comp_law_tail_py, "stage_step": stage_step_py,
+                                      "qp_scale": qp_scale_py, "params_ok": params_ok_py}
 #: eager signatures for the kernels a control tick calls: compiled (or loaded from the cache) when the
 #: compensator is built, never inside a tick; another argument type raises TypeError instead of compiling
 _SIG = {"comp_step": "void(f8[::1], i8[::1], f8[::1], f8[::1])",
@@ -375,7 +481,7 @@ def numba_enabled() -> bool:
 
 #: scalar helpers the kernels call: compiled first (inlined) and rebound here, so the compiled kernels
 #: resolve them as compiled functions; the plain-Python versions stay in _PY / the functions' py_func
-_HELPERS = ("_max", "_min", "_fmax", "_fmin", "comp_step_py", "creep_follow_py")
+_HELPERS = ("_max", "_min", "_fmax", "_fmin", "comp_step_py", "creep_follow_py", "_all_finite")
 
 
 def _jit_helpers(njit: Callable[..., Any]) -> None:

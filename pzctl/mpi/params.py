@@ -29,6 +29,7 @@ import numpy as np
 import yaml
 
 from pzctl.errors import ModelError
+from pzctl.mpi import kernels as _kernels
 
 _EPS = 1e-12
 
@@ -148,6 +149,15 @@ class AxisParams:
 
     def validate(self, axis: str = "?") -> None:
         """Raise ModelError naming the axis and the violated condition."""
+
+        ok = _kernels.kernel("params_ok")
+        if ok is not None and self.w_k.shape == (self.r_k.size, self.lam.size):
+            # the same conditions compiled (one call instead of ~25 numpy calls, run per axis per database
+            # by the online identifier); a failure falls through to the checks below for the message
+            scal = np.array([self.ts, self.offset, self.x0, self.y0, float(self.delay)])
+            if ok(self.r_h, self.w_h, self.r_s, self.w_s, self.r_k, self.lam, np.ascontiguousarray(self.w_k).ravel(),
+                  scal, _EPS):
+                return
 
         def bad(msg: str) -> None:
             raise ModelError(f"axis {axis}: {msg}")
