@@ -735,3 +735,48 @@ def test_random_command_sequences_never_crash_the_loop_or_break_its_limits():
         max_examples=int(os.environ.get("PZCTL_STATEFUL_EXAMPLES", "130")), stateful_step_count=100,
         deadline=None, suppress_health_check=list(HealthCheck)))
     assert LoopMachine.steps >= 10_000 or os.environ.get("PZCTL_STATEFUL_EXAMPLES"), LoopMachine.steps
+
+
+def test_identification_skips_databases_that_span_missed_ticks_on_a_simulated_clock():
+    """Issue 10's fault under load (mode comp, the loop at 40 % of its rate, re-identification on windows
+    full of held samples): reproduced on the offline session's simulated clock by injecting missed ticks
+    (the tick starts ``skip`` periods late while the simulated stage moves on under the held output). The
+    rows' tick indices jump there; every database containing such a jump is rejected and counted, and
+    the clean databases between the bursts are still identified and published."""
+    from pathlib import Path
+
+    from pzctl.experiments.session import Session
+    from pzctl.experiments.table1 import experiment_config
+
+    rate = 1000.0
+    cfg = experiment_config(Path(__file__).resolve().parents[1] / "config" / "pzctl-sim.yaml", rate)
+    rng = np.random.default_rng(int(np.random.SeedSequence().entropy % 2**31))
+    with Session(cfg, adapt=True) as s:
+        n_k = s.ident.n_k
+        loop, write, period = s.loop, s.driver.write, s.loop.period_ns
+        n_db = 30
+        # a burst of missed ticks in one database out of three (random place inside it and length)
+        bursts = {int(d * n_k + rng.integers(5, n_k - 5)): int(rng.integers(1, 40)) for d in range(1, n_db, 3)}
+        tick_at = loop.tick
+        calls = [0]
+
+        def late_tick(now):
+            skip = bursts.get(calls[0], 0)
+            calls[0] += 1
+            if skip:
+                for _ in range(skip):
+                    write(loop.u)  # the stage evolves under the held output meanwhile
+                now = now + skip * period
+                s.sim_clock.ns = now
+            return tick_at(now)
+
+        loop.tick = late_tick
+        s.run_ticks(n_db * n_k + 2)
+        c = s.ident.counters
+        assert loop.missed == sum(bursts.values())
+        # the first database fed starts at the first row; a burst at call i lands in the database of row i
+        gapped = {i // n_k for i in bursts}
+        assert c["rejected_missed_ticks"] == len(gapped)
+        assert c["databases"] == n_db
+        assert s.stats.published > 0  # the clean databases still re-identify
+        assert loop.state == L.ST_RUNNING and not loop.fault

@@ -117,8 +117,10 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         ts = 1.0 / cfg.rate_hz
         t0 = time.monotonic() - U.shape[0] * ts  # as if these samples were just measured
         chunk = 100
+        K = np.arange(U.shape[0], dtype=float)
+        K[2 * n_k + 123 :] += 4  # the loop missed 4 ticks inside database 2 (the rows' tick indices jump)
         for k in range(0, U.shape[0], chunk):  # all queued before the solver can take the first
-            inq.put(("data", U[k : k + chunk], Y[k : k + chunk], t0 + k * ts, ts))
+            inq.put(("data", U[k : k + chunk], Y[k : k + chunk], t0 + k * ts, ts, K[k : k + chunk]))
         ups = []
         deadline = time.monotonic() + 240
         while len(ups) < n_db and time.monotonic() < deadline:
@@ -132,6 +134,7 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         assert all(u["lag_s"] >= 0 for u in ups)
         last = ups[-1]
         assert last["coalesced"] > 0  # the backlog was folded into fewer solves
+        assert last["rejected_missed_ticks"] == 1  # database 2 spans missed ticks: not used
         assert last["solves"] < n_db * len(cfg.axes)
         assert any("coalesced" in (u["reason"] or "") for u in ups)
         pub = [u for u in ups if u.get("published")]
@@ -147,3 +150,48 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
             proc.kill()
             proc.join(10)
         weights.close()
+
+
+# ---- windows spanning missed ticks (issue 10's fault under load) ----------------------------------------
+
+
+def test_gaps_from_tick_indices_across_chunks(setup):
+    cfg, plumb = setup
+    ident = make_identifier(cfg, plumb)
+    assert ident.gaps([5, 6, 7]).tolist() == [False, False, False]  # the first chunk: nothing before it
+    assert ident.gaps([8, 10, 11]).tolist() == [False, True, False]
+    assert ident.gaps([15.0, 16.0]).tolist() == [True, False]  # 12..14 missed between the chunks
+    assert ident.gaps([]).tolist() == []
+    assert ident.gaps([17]).tolist() == [False]
+
+
+@pytest.mark.parametrize("seed", [0, 3, int(np.random.SeedSequence().entropy % 2**31)])
+def test_database_spanning_missed_ticks_is_not_used(setup, seed):
+    """A database with one sample after missed ticks is rejected and counted (the unflagged identifier
+    uses it); the operator states keep running through it (equal to the unflagged identifier's), and the
+    next clean database is solved again."""
+    from pzctl.ident.qp import SolveResult
+
+    cfg, _ = setup
+    rng = np.random.default_rng(seed)
+    gated, plain = _pair(setup)
+    for ident in (gated, plain):
+        ident.ident.min_excitation = 0.0  # every clean database enters the window
+    n_k, n_t = gated.n_k, gated.n_t
+    U, Y = _stream(cfg, n_t + 3, n_k, seed)
+    bad = int(rng.integers(0, n_t + 2))  # the database with the gap (not the last: one follows it)
+    gaps = np.zeros(U.shape[0], dtype=bool)
+    gaps[bad * n_k + int(rng.integers(0, n_k))] = True
+    ups = gated.ident.push(U, Y, gaps=gaps)
+    ref = plain.ident.push(U, Y)
+    assert len(ups) == len(ref) == n_t + 3
+    assert gated.counters["rejected_missed_ticks"] == 1 and plain.counters["rejected_missed_ticks"] == 0
+    assert all(r == "rejected: window spans missed ticks" for r in ups[bad].per_axis.values())
+    assert not ups[bad].ok and ups[bad].model is None
+    assert all(isinstance(r, SolveResult) for r in ref[bad].per_axis.values())  # used when not flagged
+    assert all(isinstance(r, SolveResult) for r in ups[bad + 1].per_axis.values())
+    assert gated.counters["solves"] == plain.counters["solves"] - len(cfg.axes)
+    for a, b in zip(gated.ident._axes, plain.ident._axes, strict=True):
+        assert np.array_equal(a.state.z_h, b.state.z_h) and np.array_equal(a.state.z_k, b.state.z_k)
+    with pytest.raises(ValueError, match="gaps has"):
+        gated.ident.push(U[:10], Y[:10], gaps=gaps[:3])

@@ -7,7 +7,8 @@ compensator buffers, see :mod:`pzctl.daemon.swap`) and published through the seq
 the loop polls in its idle time. Results and failures go back to the supervisor on a second queue
 (for status and throttled logs).
 
-Messages in: ``("data", U, Y, t_first_mono, ts)``, ``("load", ModelSet)``, ``("stop",)``.
+Messages in: ``("data", U, Y, t_first_mono, ts[, K])`` (K: the rows' tick indices), ``("load", ModelSet)``,
+``("stop",)``.
 Messages out: dicts with ``kind`` = ``ready`` | ``update`` | ``loaded`` | ``error``.
 """
 
@@ -59,14 +60,29 @@ class DaemonIdentifier:
         self.ident = ident
         self.n_t = n_t
         self.decoupler = decoupler
+        self._last_k: int | None = None  # tick index of the last sample fed (the gap check across chunks)
 
     def __getattr__(self, name):
         return getattr(self.ident, name)
 
-    def push(self, U, Y, coalesce: bool = False):
+    def gaps(self, k) -> np.ndarray:
+        """Per sample: True where its tick index ``k`` (the rows' ROW_K) does not follow the previous
+        sample's by one, i.e. the loop missed ticks in between (also across chunks)."""
+        k = np.asarray(k, dtype=np.float64).reshape(-1)
+        g = np.empty(k.shape[0], dtype=bool)
+        if k.shape[0]:
+            g[0] = self._last_k is not None and k[0] != self._last_k + 1
+            g[1:] = np.diff(k) != 1
+            self._last_k = int(k[-1])
+        return g
+
+    def push(self, U, Y, coalesce: bool = False, k=None):
+        """``k``: the samples' tick indices (None: no gap check); a database spanning missed ticks is not
+        used (OnlineIdentifier.push ``gaps``, counted as ``rejected_missed_ticks``)."""
+        gaps = None if k is None else self.gaps(k)
         if self.decoupler is not None:
             Y = self.decoupler.decouple(Y)
-        ups = self.ident.push(U, Y, coalesce=coalesce)
+        ups = self.ident.push(U, Y, coalesce=coalesce, gaps=gaps)
         held = self.ident.counters["databases"] - len(ups)
         out = []
         for up in ups:
@@ -160,9 +176,12 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             samples += c[1].shape[0]
         U = chunks[0][1] if len(chunks) == 1 else np.concatenate([c[1] for c in chunks])
         Y = chunks[0][2] if len(chunks) == 1 else np.concatenate([c[2] for c in chunks])
+        # the tick indices (a sixth element, from a supervisor that sends them): windows spanning missed
+        # ticks are not used
+        K = None if any(len(c) < 6 for c in chunks) else np.concatenate([c[5] for c in chunks])
         t_in = time.monotonic()  # every sample of these databases is here: they are complete
         try:
-            ups = ident.push(U, Y, coalesce=True)
+            ups = ident.push(U, Y, coalesce=True, k=K)
         except Exception as exc:
             failures += 1
             outq.put({"kind": "update", "ok": False, "reason": f"{type(exc).__name__}: {exc}", "runs": runs,
@@ -173,7 +192,8 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             c = ident.counters
             t_sample = _sample_time(spans, up.sample_index)
             # identification lag: the database's last sample in the loop → this result (queueing + work)
-            lag = {"lag_s": time.monotonic() - t_sample, "coalesced": c["coalesced"], "chunks": len(chunks)}
+            lag = {"lag_s": time.monotonic() - t_sample, "coalesced": c["coalesced"], "chunks": len(chunks),
+                   "rejected_missed_ticks": c["rejected_missed_ticks"]}
             if up.model is None or not up.ok:
                 outq.put({"kind": "update", "ok": up.ok, "reason": up.reason, "solve_s": up.solve_s,
                           "runs": runs, "failures": failures + c["solve_failures"], "solves": c["solves"],

@@ -76,6 +76,7 @@ class OnlineIdentifier:
         self.min_excitation = min_excitation
         self.counters: Counter[str] = Counter()
         self.samples = 0
+        self._gapped = False  # the database being filled has a sample after missed ticks
         # online, the ridge is a prior: directions the recent windows do not excite (large plays during
         # small motions) keep what earlier windows or the start model said, instead of making the
         # problem ill-conditioned and every solve fail
@@ -97,20 +98,33 @@ class OnlineIdentifier:
     def n_k(self) -> int:
         return self._axes[0].n_k
 
-    def push(self, U: np.ndarray, Y: np.ndarray, *, coalesce: bool = False) -> list[IdentUpdate]:
+    def push(self, U: np.ndarray, Y: np.ndarray, *, coalesce: bool = False,
+             gaps: np.ndarray | None = None) -> list[IdentUpdate]:
         """Feed applied inputs U (N, n_axes) [V] and measured outputs Y (N, n_axes) [µm].
 
         One update per completed database. With ``coalesce``, when this block completes several databases
         (a solver that fell behind), all of them enter the window but only the last one is solved for
-        (the others' updates say "coalesced"): the QP over the newest window is the one worth its time."""
+        (the others' updates say "coalesced"): the QP over the newest window is the one worth its time.
+
+        ``gaps`` (N,) bool: True where a sample does not follow the one before by exactly one tick (the
+        loop missed ticks in between, so its y answers an output held for several periods). A database
+        with such a sample is not used (``rejected_missed_ticks``): the regressor's operators count one
+        sample per period, and a window with held stretches taught a model that faulted the loop under load
+        (issue 10: "sensor value outside stroke"). The operator states keep running through it."""
         U = np.asarray(U, dtype=float).reshape(-1, len(self._axes))
         Y = np.asarray(Y, dtype=float).reshape(-1, len(self._axes))
+        n = U.shape[0]
+        if gaps is not None:
+            gaps = np.asarray(gaps, dtype=bool).reshape(-1)
+            if gaps.shape[0] != n:
+                raise ValueError(f"gaps has {gaps.shape[0]} entries for {n} samples")
         updates: list[IdentUpdate] = []
         pos = 0
-        n = U.shape[0]
         while pos < n:
             ax0 = self._axes[0]
             take = min(ax0.n_k - ax0.fill, n - pos)
+            if gaps is not None and gaps[pos : pos + take].any():
+                self._gapped = True
             for i, ax in enumerate(self._axes):
                 x = U[pos : pos + take, i] - ax.g.x0
                 if ax.delay:
@@ -142,6 +156,9 @@ class OnlineIdentifier:
 
     def _complete(self, solve: bool = True) -> IdentUpdate:
         self.counters["databases"] += 1
+        gapped, self._gapped = self._gapped, False
+        if gapped:
+            self.counters["rejected_missed_ticks"] += 1
         per_axis: dict[str, SolveResult | str] = {}
         model = self.model
         # accepted axes' parameters, validated once each by the QP; the ModelSet is built once at the end
@@ -158,17 +175,22 @@ class OnlineIdentifier:
                 self.counters["rejected_nonfinite"] += 1
                 per_axis[a] = "rejected: non-finite samples in window"
                 continue
-            db = Database.from_regressor(ax.phibuf, x)  # Φ was built as the samples came: one Gram product
-            ax.last_x_ptp = db.x_ptp
-            full_range = 2.0 * (ax.g.r_h[-1] * ax.g.n_h / max(ax.g.n_h - 1, 1)) if ax.g.n_h > 1 else 1.0
-            if db.x_ptp < self.min_excitation * full_range:
-                self.counters["rejected_excitation"] += 1
-                per_axis[a] = f"rejected: input moved {db.x_ptp:.3g} V < {self.min_excitation:g} of range"
+            if gapped:  # the window spans missed ticks (held outputs): not a one-sample-per-period record
+                per_axis[a] = "rejected: window spans missed ticks"
                 if not (solve and ax.dirty):
-                    continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
+                    continue  # nothing new to learn (as for an unexcited window below)
             else:
-                ax.window.push(db)
-                ax.dirty = True
+                db = Database.from_regressor(ax.phibuf, x)  # Φ was built as the samples came: one Gram product
+                ax.last_x_ptp = db.x_ptp
+                full_range = 2.0 * (ax.g.r_h[-1] * ax.g.n_h / max(ax.g.n_h - 1, 1)) if ax.g.n_h > 1 else 1.0
+                if db.x_ptp < self.min_excitation * full_range:
+                    self.counters["rejected_excitation"] += 1
+                    per_axis[a] = f"rejected: input moved {db.x_ptp:.3g} V < {self.min_excitation:g} of range"
+                    if not (solve and ax.dirty):
+                        continue  # nothing new to learn: the FIFO (and so the solution) is unchanged
+                else:
+                    ax.window.push(db)
+                    ax.dirty = True
             if not solve:
                 self.counters["coalesced"] += 1
                 per_axis[a] = "coalesced: solved with a later database"
