@@ -137,7 +137,9 @@ class Supervisor:
                        "deaths": 0, "restarts": 0, "down_reason": None, "last_exit_code": None,
                        # identification lag: a database's last sample → its result (ms), and how many
                        # databases were coalesced (folded into a later solve) because the solver fell behind
-                       "lag_ms": None, "coalesced": 0}
+                       "lag_ms": None, "coalesced": 0,
+                       # databases not used because they span ticks the loop missed (held outputs)
+                       "rejected_missed_ticks": 0}
         self.swap_log: collections.deque = collections.deque(maxlen=5000)  # solver side, per published set
         self.swap_events: collections.deque = collections.deque(maxlen=5000)  # loop side, per installed set
         self.baseline: dict = {}
@@ -393,7 +395,8 @@ class Supervisor:
                         U, Y = pairs
                         t_start = float(st[P.S["t_start"]])
                         try:
-                            self.solver_in.put_nowait(("data", U, Y, t_start + float(rows[0, P.ROW_T]), ts))
+                            self.solver_in.put_nowait(("data", U, Y, t_start + float(rows[0, P.ROW_T]), ts,
+                                                       rows[:, P.ROW_K].copy()))  # ticks: missed-tick gate
                             self.solver["fed_samples"] += rows.shape[0]
                             fed = True
                         except queue.Full:
@@ -440,6 +443,7 @@ class Supervisor:
                 if msg.get("lag_s") is not None:
                     s["lag_ms"] = msg["lag_s"] * 1e3
                     s["coalesced"] = msg.get("coalesced", s["coalesced"])
+                    s["rejected_missed_ticks"] = msg.get("rejected_missed_ticks", s["rejected_missed_ticks"])
                 if msg.get("published"):
                     s["published"] += 1
                     s["last_wall_ms"] = msg["wall_s"] * 1e3
