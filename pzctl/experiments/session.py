@@ -214,7 +214,7 @@ class Session:
         U, Y = pairs
         self._u_prev = U[-1] if rows.shape[0] == 1 else rows[-1, P.row_slices(self.n)[1]].copy()
         t_db = int(self.clock())
-        for up in self.ident.push(U, Y):
+        for up in self.ident.push(U, Y, k=rows[:, P.ROW_K]):  # windows spanning missed ticks are not used
             self.stats.databases += 1
             if up.solve_s is not None:
                 self.stats.solve_s.append(float(up.solve_s))
