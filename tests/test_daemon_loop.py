@@ -741,8 +741,10 @@ def test_identification_skips_databases_that_span_missed_ticks_on_a_simulated_cl
     """Issue 10's fault under load (mode comp, the loop at 40 % of its rate, re-identification on windows
     full of held samples): reproduced on the offline session's simulated clock by injecting missed ticks
     (the tick starts ``skip`` periods late while the simulated stage moves on under the held output). The
-    rows' tick indices jump there; every database containing such a jump is rejected and counted, and
-    the clean databases between the bursts are still identified and published."""
+    rows' tick indices jump there; every database with more than 1 % of its samples missed is rejected and
+    counted, and
+    the clean databases between the bursts (and those with no more than 1 % missed) are still identified
+    and published."""
     from pathlib import Path
 
     from pzctl.experiments.session import Session
@@ -755,8 +757,12 @@ def test_identification_skips_databases_that_span_missed_ticks_on_a_simulated_cl
         n_k = s.ident.n_k
         loop, write, period = s.loop, s.driver.write, s.loop.period_ns
         n_db = 30
-        # a burst of missed ticks in one database out of three (random place inside it and length)
-        bursts = {int(d * n_k + rng.integers(5, n_k - 5)): int(rng.integers(1, 40)) for d in range(1, n_db, 3)}
+        # a burst of missed ticks in one database out of three (random place inside it and length, more
+        # than the 1 % of its samples tolerated), and a short one (within the 1 %) in the database after
+        limit = int(0.01 * n_k)
+        bursts = {int(d * n_k + rng.integers(5, n_k - 5)): int(rng.integers(limit + 1, 40)) for d in range(1, n_db, 3)}
+        bursts.update({int((d + 1) * n_k + rng.integers(5, n_k - 5)): int(rng.integers(1, limit + 1))
+                       for d in range(1, n_db - 1, 3)})
         tick_at = loop.tick
         calls = [0]
 
@@ -775,8 +781,8 @@ def test_identification_skips_databases_that_span_missed_ticks_on_a_simulated_cl
         c = s.ident.counters
         assert loop.missed == sum(bursts.values())
         # the first database fed starts at the first row; a burst at call i lands in the database of row i
-        gapped = {i // n_k for i in bursts}
-        assert c["rejected_missed_ticks"] == len(gapped)
+        gapped = {i // n_k for i, m in bursts.items() if m > limit}
+        assert len(gapped) == len(range(1, n_db, 3)) and c["rejected_missed_ticks"] == len(gapped)
         assert c["databases"] == n_db
         assert s.stats.published > 0  # the clean databases still re-identify
         assert loop.state == L.ST_RUNNING and not loop.fault

@@ -155,21 +155,21 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
 # ---- windows spanning missed ticks (issue 10's fault under load) ----------------------------------------
 
 
-def test_gaps_from_tick_indices_across_chunks(setup):
+def test_missed_ticks_from_tick_indices_across_chunks(setup):
     cfg, plumb = setup
     ident = make_identifier(cfg, plumb)
-    assert ident.gaps([5, 6, 7]).tolist() == [False, False, False]  # the first chunk: nothing before it
-    assert ident.gaps([8, 10, 11]).tolist() == [False, True, False]
-    assert ident.gaps([15.0, 16.0]).tolist() == [True, False]  # 12..14 missed between the chunks
-    assert ident.gaps([]).tolist() == []
-    assert ident.gaps([17]).tolist() == [False]
+    assert ident.missed([5, 6, 7]).tolist() == [0, 0, 0]  # the first chunk: nothing before it
+    assert ident.missed([8, 10, 11]).tolist() == [0, 1, 0]
+    assert ident.missed([15.0, 16.0]).tolist() == [3, 0]  # 12..14 missed between the chunks
+    assert ident.missed([]).tolist() == []
+    assert ident.missed([17, 17, 3]).tolist() == [0, ident.n_k, ident.n_k]  # not increasing: a restart
 
 
 @pytest.mark.parametrize("seed", [0, 3, int(np.random.SeedSequence().entropy % 2**31)])
 def test_database_spanning_missed_ticks_is_not_used(setup, seed):
-    """A database with one sample after missed ticks is rejected and counted (the unflagged identifier
-    uses it); the operator states keep running through it (equal to the unflagged identifier's), and the
-    next clean database is solved again."""
+    """A database with more than 1 % of its samples' worth of missed ticks is rejected and counted (the
+    unflagged identifier uses it; one with exactly 1 % is used); the operator states keep running through
+    it (equal to the unflagged identifier's), and the next clean database is solved again."""
     from pzctl.ident.qp import SolveResult
 
     cfg, _ = setup
@@ -180,9 +180,14 @@ def test_database_spanning_missed_ticks_is_not_used(setup, seed):
     n_k, n_t = gated.n_k, gated.n_t
     U, Y = _stream(cfg, n_t + 3, n_k, seed)
     bad = int(rng.integers(0, n_t + 2))  # the database with the gap (not the last: one follows it)
-    gaps = np.zeros(U.shape[0], dtype=bool)
-    gaps[bad * n_k + int(rng.integers(0, n_k))] = True
-    ups = gated.ident.push(U, Y, gaps=gaps)
+    missed = np.zeros(U.shape[0])
+    limit = gated.ident.max_missed_fraction * n_k
+    assert limit == 0.01 * n_k
+    missed[bad * n_k + int(rng.integers(0, n_k))] = np.floor(limit) + 1  # just over 1 % of the samples
+    ok_db = (bad + 1 + int(rng.integers(0, n_t + 1))) % (n_t + 3)  # another one: 1 % exactly, tolerated
+    for i in rng.choice(n_k, size=int(limit), replace=False):
+        missed[ok_db * n_k + i] = 1
+    ups = gated.ident.push(U, Y, missed=missed)
     ref = plain.ident.push(U, Y)
     assert len(ups) == len(ref) == n_t + 3
     assert gated.counters["rejected_missed_ticks"] == 1 and plain.counters["rejected_missed_ticks"] == 0
@@ -193,5 +198,6 @@ def test_database_spanning_missed_ticks_is_not_used(setup, seed):
     assert gated.counters["solves"] == plain.counters["solves"] - len(cfg.axes)
     for a, b in zip(gated.ident._axes, plain.ident._axes, strict=True):
         assert np.array_equal(a.state.z_h, b.state.z_h) and np.array_equal(a.state.z_k, b.state.z_k)
-    with pytest.raises(ValueError, match="gaps has"):
-        gated.ident.push(U[:10], Y[:10], gaps=gaps[:3])
+    assert all(isinstance(r, SolveResult) for r in ups[ok_db].per_axis.values())
+    with pytest.raises(ValueError, match="missed has"):
+        gated.ident.push(U[:10], Y[:10], missed=missed[:3])

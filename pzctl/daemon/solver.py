@@ -65,24 +65,27 @@ class DaemonIdentifier:
     def __getattr__(self, name):
         return getattr(self.ident, name)
 
-    def gaps(self, k) -> np.ndarray:
-        """Per sample: True where its tick index ``k`` (the rows' ROW_K) does not follow the previous
-        sample's by one, i.e. the loop missed ticks in between (also across chunks)."""
+    def missed(self, k) -> np.ndarray:
+        """Per sample: the ticks the loop missed just before it, from the rows' tick indices ``k`` (ROW_K),
+        also across chunks. An index that does not increase (the loop's count restarted) counts as a whole
+        database missed."""
         k = np.asarray(k, dtype=np.float64).reshape(-1)
-        g = np.empty(k.shape[0], dtype=bool)
+        m = np.zeros(k.shape[0])
         if k.shape[0]:
-            g[0] = self._last_k is not None and k[0] != self._last_k + 1
-            g[1:] = np.diff(k) != 1
+            if self._last_k is not None:
+                m[0] = k[0] - self._last_k - 1
+            m[1:] = np.diff(k) - 1
+            m[m < 0] = self.ident.n_k
             self._last_k = int(k[-1])
-        return g
+        return m
 
     def push(self, U, Y, coalesce: bool = False, k=None):
-        """``k``: the samples' tick indices (None: no gap check); a database spanning missed ticks is not
-        used (OnlineIdentifier.push ``gaps``, counted as ``rejected_missed_ticks``)."""
-        gaps = None if k is None else self.gaps(k)
+        """``k``: the samples' tick indices (None: no check); a database spanning too many missed ticks is
+        not used (OnlineIdentifier.push ``missed``, counted as ``rejected_missed_ticks``)."""
+        missed = None if k is None else self.missed(k)
         if self.decoupler is not None:
             Y = self.decoupler.decouple(Y)
-        ups = self.ident.push(U, Y, coalesce=coalesce, gaps=gaps)
+        ups = self.ident.push(U, Y, coalesce=coalesce, missed=missed)
         held = self.ident.counters["databases"] - len(ups)
         out = []
         for up in ups:

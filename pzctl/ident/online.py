@@ -67,6 +67,7 @@ class OnlineIdentifier:
         delay: int | None = None,
         min_excitation: float = 0.02,
         settings: QPSettings | None = None,
+        max_missed_fraction: float = 0.01,
     ):
         if len(grids) != model.n_axes:
             raise ValueError(f"{len(grids)} grids for {model.n_axes} axes")
@@ -76,7 +77,8 @@ class OnlineIdentifier:
         self.min_excitation = min_excitation
         self.counters: Counter[str] = Counter()
         self.samples = 0
-        self._gapped = False  # the database being filled has a sample after missed ticks
+        self._missed = 0.0  # ticks the loop missed inside the database being filled
+        self.max_missed_fraction = max_missed_fraction
         # online, the ridge is a prior: directions the recent windows do not excite (large plays during
         # small motions) keep what earlier windows or the start model said, instead of making the
         # problem ill-conditioned and every solve fail
@@ -99,32 +101,33 @@ class OnlineIdentifier:
         return self._axes[0].n_k
 
     def push(self, U: np.ndarray, Y: np.ndarray, *, coalesce: bool = False,
-             gaps: np.ndarray | None = None) -> list[IdentUpdate]:
+             missed: np.ndarray | None = None) -> list[IdentUpdate]:
         """Feed applied inputs U (N, n_axes) [V] and measured outputs Y (N, n_axes) [µm].
 
         One update per completed database. With ``coalesce``, when this block completes several databases
         (a solver that fell behind), all of them enter the window but only the last one is solved for
         (the others' updates say "coalesced"): the QP over the newest window is the one worth its time.
 
-        ``gaps`` (N,) bool: True where a sample does not follow the one before by exactly one tick (the
-        loop missed ticks in between, so its y answers an output held for several periods). A database
-        with such a sample is not used (``rejected_missed_ticks``): the regressor's operators count one
-        sample per period, and a window with held stretches taught a model that faulted the loop under load
-        (issue 10: "sensor value outside stroke"). The operator states keep running through it."""
+        ``missed`` (N,): the ticks the loop missed just before each sample (its y then answers an output
+        held for 1 + missed periods). A database with more than ``max_missed_fraction`` of its samples'
+        worth of missed ticks is not used (``rejected_missed_ticks``): the regressor counts one sample per
+        period, so such a window's time axis is off by that much, and windows full of held stretches taught
+        a model that faulted the loop under load (issue 10: "sensor value outside stroke", the loop at 40 %
+        of its rate). The operator states keep running through it."""
         U = np.asarray(U, dtype=float).reshape(-1, len(self._axes))
         Y = np.asarray(Y, dtype=float).reshape(-1, len(self._axes))
         n = U.shape[0]
-        if gaps is not None:
-            gaps = np.asarray(gaps, dtype=bool).reshape(-1)
-            if gaps.shape[0] != n:
-                raise ValueError(f"gaps has {gaps.shape[0]} entries for {n} samples")
+        if missed is not None:
+            missed = np.asarray(missed, dtype=np.float64).reshape(-1)
+            if missed.shape[0] != n:
+                raise ValueError(f"missed has {missed.shape[0]} entries for {n} samples")
         updates: list[IdentUpdate] = []
         pos = 0
         while pos < n:
             ax0 = self._axes[0]
             take = min(ax0.n_k - ax0.fill, n - pos)
-            if gaps is not None and gaps[pos : pos + take].any():
-                self._gapped = True
+            if missed is not None:
+                self._missed += float(missed[pos : pos + take].sum())
             for i, ax in enumerate(self._axes):
                 x = U[pos : pos + take, i] - ax.g.x0
                 if ax.delay:
@@ -156,7 +159,8 @@ class OnlineIdentifier:
 
     def _complete(self, solve: bool = True) -> IdentUpdate:
         self.counters["databases"] += 1
-        gapped, self._gapped = self._gapped, False
+        gapped = not (self._missed <= self.max_missed_fraction * self.n_k)  # (NaN: rejected)
+        self._missed = 0.0
         if gapped:
             self.counters["rejected_missed_ticks"] += 1
         per_axis: dict[str, SolveResult | str] = {}
