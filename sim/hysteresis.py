@@ -62,6 +62,51 @@ class PreisachBank:
         t *= self.z
         np.sum(t, axis=1, out=out)
 
+    def inverse(self, h: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray) -> np.ndarray:
+        """The centred amplifier output x (n,) [V] whose :meth:`step` would give the output ``h`` (n,)
+        [µm] from the present state (which is not changed), clipped to [x_lo, x_hi]; exact.
+
+        An analysis oracle (the stage's own inverse, which no compensator knows). x ↦ h is increasing
+        (each play output g_i(z) = w_i (z + a z²/2r_max) rises on |z| ≤ r_max/|a|) and piecewise
+        quadratic between the breakpoints z_i ± r_i, where a play starts to be dragged: locate the
+        piece, then solve its quadratic in closed form."""
+        fast = _inverse_kernel()
+        if fast is not None:
+            out = np.empty(self.n)
+            fast(self.z, self.R, self.W1, self.W2, np.ascontiguousarray(h, dtype=float),
+                 np.ascontiguousarray(x_lo, dtype=float), np.ascontiguousarray(x_hi, dtype=float), out)
+            return out
+        return self._inverse_np(h, x_lo, x_hi)
+
+    def _inverse_np(self, h: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray) -> np.ndarray:
+        """:meth:`inverse` in numpy (the reference; ≈ 0.5 ms a call, the compiled bisection ≈ 10 µs)."""
+        n = self.n
+        z, R, W1, W2 = self.z, self.R, self.W1, self.W2
+        bp = np.sort(np.concatenate((z - R, z + R, x_lo[:, None], x_hi[:, None]), axis=1), axis=1)
+        bp = np.clip(bp, x_lo[:, None], x_hi[:, None])
+        zc = np.clip(z[:, None, :], bp[:, :, None] - R[:, None, :], bp[:, :, None] + R[:, None, :])
+        hb = (zc * (W1[:, None, :] + W2[:, None, :] * zc)).sum(axis=2)
+        k = bp.shape[1]
+        j = np.clip((hb < h[:, None]).sum(axis=1), 1, k - 1)  # the piece [bp[j−1], bp[j]] holding h
+        rows = np.arange(n)
+        xa, xb = bp[rows, j - 1], bp[rows, j]
+        m = (0.5 * (xa + xb))[:, None]
+        lo = z < m - R  # dragged up on this piece: z' = x − r
+        up = z > m + R  # dragged down: z' = x + r
+        fr = ~(lo | up)  # free: z' = z
+        s = lo.astype(float) - up.astype(float)  # z' = x − s·r on a dragged play
+        d = ~fr
+        a2 = (W2 * d).sum(axis=1)
+        a1 = ((W1 - 2.0 * s * W2 * R) * d).sum(axis=1)
+        a0 = ((W1 + W2 * z) * z * fr).sum(axis=1) + ((W2 * R - s * W1) * R * d).sum(axis=1)
+        c = h - a0  # a2 x² + a1 x = c on the rising branch (a1 + 2 a2 x > 0): its numerically stable root
+        den = a1 + np.sqrt(np.maximum(a1 * a1 + 4.0 * a2 * c, 0.0))
+        x = np.where(den > 0, 2.0 * c / np.where(den > 0, den, 1.0), xa)
+        x = np.clip(x, xa, xb)
+        x[hb[:, 0] >= h] = x_lo[hb[:, 0] >= h]
+        x[hb[:, -1] <= h] = x_hi[hb[:, -1] <= h]
+        return x
+
     def batch(self, X: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
         """X (N, n) → H (N, n), with optional threshold increments ``scale`` (N, n); advances the state.
 
@@ -114,6 +159,47 @@ class PreisachBank:
             t.sum(axis=2, out=H[:, j])
         self.z[:] = z[-1]
         return H.reshape(nb * b, self.n)[:n_s]
+
+
+def _inverse_py(z, R, W1, W2, h, x_lo, x_hi, out):  # pragma: no cover - run compiled
+    """Bisection of x ↦ Σ_i g_i(clip(z_i, x − r_i, x + r_i)) = h per axis, to the last bit (64 halvings
+    of the range); the numpy path :meth:`PreisachBank._inverse_np` is the exact piecewise solution."""
+    n, p = z.shape
+    for i in range(n):
+        a, b = x_lo[i], x_hi[i]
+        for _ in range(64):
+            m = 0.5 * (a + b)
+            if m <= a or m >= b:
+                break
+            acc = 0.0
+            for k in range(p):
+                zz = min(max(z[i, k], m - R[i, k]), m + R[i, k])
+                acc += (W1[i, k] + W2[i, k] * zz) * zz
+            if acc < h[i]:
+                a = m
+            else:
+                b = m
+        out[i] = 0.5 * (a + b)
+
+
+_INV: list = []
+
+
+def _inverse_kernel():
+    """The compiled bisection (numba), or None: the numpy path runs."""
+    if not _INV:
+        fn = None
+        try:
+            from pzctl.mpi.kernels import numba_enabled
+
+            if numba_enabled():
+                from numba import njit
+
+                fn = njit(cache=True, nogil=True)(_inverse_py)
+        except ImportError:
+            fn = None
+        _INV.append(fn)
+    return _INV[0]
 
 
 def preisach_weights(h) -> tuple[np.ndarray, np.ndarray]:

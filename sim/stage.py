@@ -450,6 +450,35 @@ class Stage:
         return Y
 
     # ---- helpers ------------------------------------------------------------------------------------
+    def ideal_input(self, target_um: np.ndarray) -> np.ndarray:
+        """An analysis oracle: the amplifier inputs [V] that make each Preisach axis's hysteresis + creep
+        output q (before the coupling, the structural mode and the sensor) equal ``target_um`` at the next
+        :meth:`step`, from the present state (not changed): the stage's own exact inverse, which no
+        compensator can know. What then remains of the error is the coupling, the dynamics, the sensor,
+        the slew limit and the loop's one-tick lag (issue 10's decomposition of the compensated column).
+        A twin axis, or any axis with rate dependence or an input delay, gets :meth:`static_input`."""
+        u = self.static_input(target_um)
+        ri = self._rich_idx
+        if not ri.size or self._rate_on or self._din.on:
+            return u
+        if not hasattr(self, "_creep_rows"):
+            L = self._lin  # q_i = d_i h_i + γ_i Σ_j s_j over axis i's creep lag states s_j (DF2T: y = s + b0 h)
+            rows = []
+            for i in ri:
+                idx = [L.sl[("c", int(i), j)] for j in range(len(L.creep[i]))]
+                rows.append((np.array(idx, dtype=int), np.full(len(idx), L.creep_gain[i])))
+            d = np.array([1.0 + L.creep_gain[i] * sum(f.b[0] for f in L.creep[i]) for i in ri])
+            self._creep_rows, self._creep_d = rows, d
+        st = self._w[: self._ns]
+        h = np.array([float(np.asarray(target_um)[i]) for i in ri])
+        for q, (idx, c) in enumerate(self._creep_rows):
+            h[q] = (h[q] - float(c @ st[idx])) / self._creep_d[q]
+        lo = np.maximum(self._rail_lo, self._g * self.v_min + self._off)[ri] - self._vc[ri]
+        hi = np.minimum(self._rail_hi, self._g * self.v_max + self._off)[ri] - self._vc[ri]
+        x = self._bank.inverse(h, lo, hi)
+        u[ri] = (x + self._vc[ri] - self._off[ri]) / self._g[ri]
+        return np.clip(u, self.v_min, self.v_max)
+
     def static_input(self, r_um: np.ndarray) -> np.ndarray:
         """Open-loop input for a reference [µm]: u_center + r/gain_um_per_v (no compensation), clipped."""
         return np.clip(self.u_center + np.asarray(r_um) / self.gain_um_per_v, self.v_min, self.v_max)

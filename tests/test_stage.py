@@ -569,3 +569,45 @@ def test_twin_overrides_refuse_a_model_with_an_output_centre():
     ok = twin_overrides(ModelSet(("x",), (p.with_weights(y0=0.0),)))
     assert ok["axes"]["x"]["hysteresis"]["kind"] == "twin"
     assert np.isclose(ok["axes"]["x"]["hysteresis"]["mpi"]["x0"], 5.0)
+
+
+@pytest.mark.parametrize("seed", [3, 17, 2024])
+def test_preisach_inverse_is_exact_from_any_state(seed):
+    """PreisachBank.inverse (the oracle of issue 10's decomposition): from a state left by a random input
+    history, the x it returns makes the next play step give the asked output, in the compiled and the
+    numpy path alike; a target beyond the reachable range gives the range's end."""
+    from pzctl.sim.hysteresis import PreisachBank
+
+    rng = np.random.default_rng(seed)
+    cfg = load_stage(ts=1e-3).config
+    bank = PreisachBank([a.hysteresis for a in cfg.axes])
+    bank.batch(np.cumsum(rng.normal(0, 4.0, (3000, 3)), axis=0).clip(-90, 70), None)
+    lo, hi = np.full(3, -95.0), np.full(3, 75.0)
+    for _ in range(20):
+        h = rng.uniform(-60, 60, 3)
+        x = bank.inverse(h, lo, hi)
+        np.testing.assert_allclose(x, bank._inverse_np(h, lo, hi), atol=1e-9)
+        z0 = bank.z.copy()
+        out = np.empty(3)
+        bank.step(x, None, out)
+        np.testing.assert_allclose(out, h, atol=1e-9)
+        bank.z[:] = z0  # inverse() itself did not move the state
+    x = bank.inverse(np.array([1e4, -1e4, 0.0]), lo, hi)
+    assert x[0] == hi[0] and x[1] == lo[1]
+
+
+def test_ideal_input_tracks_to_the_dynamics_left():
+    """Stage.ideal_input inverts hysteresis + creep: on a stage without coupling and sensor noise, a ±2 V
+    0.3 Hz circle is tracked to what the structural mode leaves (half a sample of ZOH lag ≈ 0.012 µm rms),
+    ~400× better than the static inverse of the uncompensated column."""
+    ov = {"coupling": {"gains": {"xy": 0.0, "yx": 0.0, "xz": 0.0, "yz": 0.0, "zx": 0.0, "zy": 0.0}},
+          "axes": {a: {"sensor": {"noise_rms_um": 0.0, "resolution_um": 0.0}} for a in "xyz"}}
+    st = load_stage(ts=1 / 2000, overrides=ov)
+    t = np.arange(8000) / 2000
+    R = np.stack([37.56 * np.sin(2 * np.pi * 0.3 * t), 37.56 * np.cos(2 * np.pi * 0.3 * t), 0 * t], 1)
+    Y = np.array([st.step(st.ideal_input(r)) for r in R])
+    static = load_stage(ts=1 / 2000, overrides=ov)
+    Ys = np.array([static.step(static.static_input(r)) for r in R])
+    e, es = (R - Y)[4000:, :2], (R - Ys)[4000:, :2]
+    assert float(np.sqrt(np.mean(e ** 2))) < 0.02
+    assert float(np.sqrt(np.mean(es ** 2))) > 100 * float(np.sqrt(np.mean(e ** 2)))

@@ -93,3 +93,58 @@ def test_json_of_the_cli_has_both_forms(tmp_path, monkeypatch, capsys):
     assert len(res["sequence"]) == 10 and len(res["rows"]) == 10
     assert {"calibrated_rows", "cd_le_paper_rows", "improvement_ge_paper_rows"} <= set(res["checks"]["sequence"])
     assert np.isclose(res["sequence"][0]["improvement"], 1 - 0.012 / 0.02)
+
+
+def _command_ticks(monkeypatch, delay_s: float) -> tuple[int, int]:
+    """Ticks a small (ping) and a large (a 1 MB Samples track) command take to be answered, with the
+    session's sender thread held back ``delay_s`` before it writes (a descheduled thread, as on a loaded
+    machine: the cause of 'no reply to track within 100 ticks' when every command went from a thread)."""
+    import threading
+    import types
+
+    from pzctl.experiments import session as S
+    from pzctl.reference import Samples
+
+    class Held(threading.Thread):
+        def run(self) -> None:
+            import time
+
+            time.sleep(delay_s)
+            super().run()
+
+    monkeypatch.setattr(S, "threading", types.SimpleNamespace(Thread=Held))
+    cfg = experiment_config(patch={"ident.enabled": False})
+    with S.Session(cfg) as s:
+        k0 = s.stats.ticks
+        assert s.command({"kind": "ping"})["ok"]
+        k1 = s.stats.ticks
+        R = np.zeros((45_000, cfg.n_axes))  # 1.1 MB pickled: far above the inline limit and a socket buffer
+        s.play(Samples(1.0 / cfg.rate_hz, R))
+        return k1 - k0, s.stats.ticks - k1
+
+
+def test_a_command_lands_on_the_same_tick_however_late_the_sender_thread_runs(monkeypatch):
+    """The reply's tick depends on the loop's round robin only, never on when a thread gets the CPU: a
+    small command is written inline, a large one's writer is waited for before the first tick."""
+    prompt = _command_ticks(monkeypatch, 0.0)
+    late = _command_ticks(monkeypatch, 0.3)  # 0.3 s: thousands of ticks' worth of compute
+    assert prompt == late
+    assert all(1 <= n <= 8 for n in prompt), prompt  # housekeeping polls the pipe every 4th idle
+
+
+def test_a_replay_of_a_session_is_the_session_bit_for_bit():
+    """The decomposition's oracle runs on a replay of the session's own stage: with the recorded inputs
+    the replay gives the recorded positions exactly (noise, quantisation, states), so the ideal-inverse
+    figure differs from the session only by the inputs."""
+    from pzctl.experiments.decompose import replay
+
+    cfg = experiment_config(patch={"ident.enabled": False})
+    s = run_session(cfg, "comp", ("sinusoid_x",), periods=0.5, keep_session=True)
+    rec = s["recording"]
+    assert rec.t.size > 1000
+    np.testing.assert_array_equal(replay(s["stage"], s["safe_v"], rec, None), rec.y)
+    ideal = replay(s["stage"], s["safe_v"], rec, s["track_t"][0])
+    m = rec.t >= s["trajectories"]["sinusoid_x"]["t_start"]
+    e_ideal = np.abs(rec.r[m, 0] - ideal[m, 0]).mean()
+    e_comp = np.abs(rec.r[m, 0] - rec.y[m, 0]).mean()
+    assert e_ideal < 0.5 * e_comp  # the linear start model (no identification here) is far from the inverse

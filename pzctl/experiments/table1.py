@@ -170,10 +170,14 @@ def _nrmse(r: np.ndarray, y: np.ndarray) -> float | None:
 
 def run_session(cfg, mode: str, names: Sequence[str] = SEQUENCE, *, periods: float = 2.0,
                 warmup_periods: float = 0.0, seed: int | None = None, solve_latency_s: float | None = None,
-                keep_signals: bool = False, overrides: dict | None = None, speed: float = 1.0) -> dict[str, Any]:
+                keep_signals: bool = False, overrides: dict | None = None, speed: float = 1.0,
+                keep_session: bool = False) -> dict[str, Any]:
     """One daemon session in ``mode`` (a name of :data:`MODES`): start-up, then each trajectory of ``names``
     back to back at ``speed`` × its frequencies, measured over ``periods`` periods after ``warmup_periods``.
-    Returns per trajectory the per-axis NRMSE, rms error and mean |error| (µm)."""
+    Returns per trajectory the per-axis NRMSE, rms error and mean |error| (µm). ``keep_session``: also the
+    whole recording (``recording``, from tick 0), the simulated stage object (``stage``), the driver's
+    safe volts (``safe_v``) and the loop time of each track command (``track_t``), for a replay
+    (:mod:`pzctl.experiments.decompose`; in-process only)."""
     from pzctl.experiments.session import SOLVE_LATENCY_S, Session
 
     t0 = time.perf_counter()
@@ -184,7 +188,9 @@ def run_session(cfg, mode: str, names: Sequence[str] = SEQUENCE, *, periods: flo
         out["startup_s"] = s.startup()  # in the config's mode, as the daemon starts
         if mode != cfg.mode:
             s.mode(mode)  # what a user does next: pzctl mode MODE
+        track_t = []
         for name in names:
+            track_t.append(s.t)
             t_start, T = s.track(name, True, **speed_options(name, speed))
             a = t_start + warmup_periods * T
             b = a + periods * T
@@ -200,6 +206,11 @@ def run_session(cfg, mode: str, names: Sequence[str] = SEQUENCE, *, periods: flo
             if keep_signals:
                 tr["t"], tr["R"], tr["Y"] = rec.t, rec.r, rec.y
             out["trajectories"][name] = tr
+        if keep_session:
+            out["recording"] = s.recording()
+            out["stage"] = getattr(s.driver, "stage", None)
+            out["safe_v"] = np.array(s.driver._safe) if hasattr(s.driver, "_safe") else None
+            out["track_t"] = track_t
         st = s.stats
         out["databases"] = st.databases
         out["published"] = st.published
