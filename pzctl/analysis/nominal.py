@@ -46,6 +46,13 @@ class Split:
     burn: int = 0  # samples at the start that drive the states but enter no fit (start-up transient)
     n_choose: int | None = None  # None: no separate report part (choose = report = hold)
 
+    @classmethod
+    def of_record(cls, n: int, ts: float, holdout_frac: float) -> Split:
+        """The analysis's split of an n-sample record: fit = the first 1 − holdout_frac (0.1 s burn-in, at
+        most 10 % of it), the held-out share halved between choose and report."""
+        n_fit = round((1 - holdout_frac) * n)
+        return cls(n, n_fit, int(min(max(0.1 / ts, 50), 0.1 * n_fit)), n_fit + (n - n_fit) // 2)
+
     @property
     def fit(self) -> slice:
         return slice(self.burn, self.n_fit)
@@ -343,7 +350,21 @@ def select_nominal_structure(u: np.ndarray, y: np.ndarray, ts: float, split: Spl
     return chosen, tuple(taus)
 
 
-def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=None) -> tuple[TwinModel, list[States]]:
+def forced_taus(u: np.ndarray, y: np.ndarray, ts: float, split: Split, s: Any) -> tuple[float, ...]:
+    """The creep lags a given structure gets: those the fit part excites (as the selection gives them)."""
+    if s.kind != "mpi+creep":
+        return ()
+    from pzctl.ident.offline import excited_taus, segments
+
+    hi = min(split.n_fit, max(split.burn, 0) + SELECT_ROWS)
+    return tuple(excited_taus(u, ts, segments(u, ts, 0, hi, detect_burn_in=True, n_folds=5)))
+
+
+def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=None,
+                structures: Sequence[Any] | None = None) -> tuple[TwinModel, list[States]]:
+    """The nominal twin on the fit part. ``structures`` (per axis, ``offline.Structure``): the hysteresis
+    structure to use instead of the offline fit's selection (the twin-error measurement's oracle,
+    :mod:`pzctl.analysis.twin_error`); None: the selection chooses."""
     axes = record.axes
     ts = record.ts
     U, Y = record.U(), record.Y()
@@ -377,7 +398,10 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
         yf = Y[rows, i]
         yr = 0.5 * (float(yf.min()) + float(yf.max()))
         y_ref.append(yr)
-        chosen, taus = select_nominal_structure(ue[:, i], Y[:, i], ts, split, spec, progress)
+        if structures is None:
+            chosen, taus = select_nominal_structure(ue[:, i], Y[:, i], ts, split, spec, progress)
+        else:
+            chosen, taus = structures[i], forced_taus(ue[:, i], Y[:, i], ts, split, structures[i])
         structs.append(chosen)
         lat[i] = chosen.delay
         if progress:
