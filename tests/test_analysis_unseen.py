@@ -290,3 +290,27 @@ def test_step_level_test_says_why_without_steps():
     out = step_distortion(u[:, None], u[:, None], u[:, None], u[:, None], u[:, None], 1 / FS,
                           slice(0, t.size), (300.0, 0.04), 0)
     assert not out["significant"] and "usable steps" in out["why"]
+
+
+def test_period_difference_cancels_what_repeats_and_keeps_a_disturbance():
+    """A 0.3 Hz input repeats every 6666.67 samples at 2 kHz: r(t) − r(t − T) with the fractional lag
+    found from the input cancels a residual that repeats with it (harmonics up to the 23rd, what a relay
+    staircase leaves) to < 1 %, and keeps an input-independent 37.1 Hz tone at 2|sin(π f T)| of its
+    amplitude; the tone fitted through the same difference has its own amplitude and phase."""
+    from pzctl.analysis.effects import _tone_ls, period_difference, repeat_lag_fractional
+
+    ts = 1.0 / FS
+    t = np.arange(int(20 * FS)) * ts
+    f0 = 0.3
+    U = np.column_stack([5 + 2 * np.sin(2 * np.pi * f0 * t), 5 + 2 * np.cos(2 * np.pi * f0 * t)])
+    lag = repeat_lag_fractional(U, ts, f0)
+    assert lag is not None and abs(lag - 1 / (f0 * ts)) < 0.05
+    rng = np.random.default_rng(2024)
+    periodic = sum(rng.uniform(0.1, 1) * np.sin(2 * np.pi * k * f0 * t + rng.uniform(0, 6)) for k in range(1, 24))
+    tone = 0.4 * np.sin(2 * np.pi * 37.1 * t + 1.0)
+    lo = int(np.ceil(lag)) + 1
+    d_per = period_difference(periodic, lag)[lo:]
+    assert np.sqrt(np.mean(d_per**2)) < 0.01 * np.sqrt(np.mean(periodic**2))
+    d = period_difference(periodic + tone, lag)
+    amp, ph, _ = _tone_ls(d[lo:], t[lo:], 37.1, lag * ts)
+    assert abs(amp - 0.4) < 0.01 and abs(ph - math.degrees(1.0)) < 2.0

@@ -80,21 +80,24 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
     significant at LINE_ALPHA when it stands ≥ log2(N/α) over the background (fit part), and at least
     LINE_RATIO_MIN (the statistic's measured null tail); and the
     tone must be there on the choose part too, at the same frequency with an amplitude within ±50 %
-    and a phase within 45° of the fitted one (a coherent line, not a one-off)."""
+    and a phase within 45° of the fitted one (a coherent line, not a one-off). When the input repeats,
+    all of this is done on the period-differenced residual (:func:`pzctl.analysis.effects.period_difference`:
+    the plant's answer to the input and the twin's mismatch of it cancel, a disturbance stays)."""
+    from pzctl.analysis.effects import _tone_ls, tone_view
+
     e = cand.params
     ev = cand.evidence
+    if ev.get("on_excluded_tone"):
+        return False, (f"the line ({float(e['freq_hz']):.4g} Hz) sits on a harmonic/product of the input's lines "
+                       f"(within {float(ev.get('excluded_tol_hz', 0.0)):.3g} Hz): the plant's own answer")
     n_bins = max(int(ev.get("searched_bins", 1)), 1)
     need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
     prom = float(ev.get("peak_to_background", 0.0))
     if prom < need:
         return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"
+    r, lag_s, lo = tone_view(ev, resid[:, i])
     sl = ctx.split.choose
-    t = ctx.t[sl]
-    w = 2 * math.pi * float(e["freq_hz"])
-    A = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
-    c, *_ = np.linalg.lstsq(A, resid[sl, i], rcond=None)
-    amp = math.hypot(c[0], c[1])
-    ph = math.degrees(math.atan2(c[1], c[0]))
+    amp, ph, _ = _tone_ls(r[sl], ctx.t[sl], float(e["freq_hz"]), lag_s)
     dph = abs((ph - float(e["phase_deg"]) + 180.0) % 360.0 - 180.0)
     if not (0.5 <= amp / max(float(e["amplitude_um"]), 1e-300) <= 1.5) or dph > 45.0:
         return False, (f"the tone is not coherent on the choose part: {amp:.3g} µm at {ph:.0f}° vs fitted "
@@ -102,7 +105,7 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
     # a disturbance adds to the output whatever the input does; a line the twin's structural mismatch
     # makes (a product of the input's lines the exclusion list does not hold) comes and goes with the
     # input's content: the tone must be there, with its amplitude and phase, in every block of the record
-    for k, (a_k, ph_k) in enumerate(tone_blocks(ctx, resid[:, i], float(e["freq_hz"]))):
+    for k, (a_k, ph_k) in enumerate(tone_blocks(ctx, r, float(e["freq_hz"]), lag_s, lo)):
         dph = abs((ph_k - float(e["phase_deg"]) + 180.0) % 360.0 - 180.0)
         if not (0.5 <= a_k / max(float(e["amplitude_um"]), 1e-300) <= 1.5) or dph > 45.0:
             return False, (f"the tone is not stationary: block {k + 1} of {TONE_BLOCKS} has {a_k:.3g} µm at "
@@ -115,20 +118,23 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
 TONE_BLOCKS = 6
 
 
-def tone_blocks(ctx: Context, r: np.ndarray, f: float) -> list[tuple[float, float]]:
+def tone_blocks(ctx: Context, r: np.ndarray, f: float, lag_s: float | None = None,
+                first: int = 0) -> list[tuple[float, float]]:
     """(amplitude [µm], phase [°]) of the tone at f, least squares in each of TONE_BLOCKS blocks of
-    [burn, end of choose) (time is absolute, so a stationary tone keeps its phase)."""
+    [max(burn, first), end of choose) (time is absolute, so a stationary tone keeps its phase); ``lag_s``:
+    r is period-differenced with that lag (the tone is fitted through the same difference)."""
+    from pzctl.analysis.effects import _tone_ls
+
     hi = ctx.split.choose.stop
-    rows = np.arange(ctx.split.burn, hi)
+    rows = np.arange(max(ctx.split.burn, first), hi)
     out = []
-    w = 2 * math.pi * f
     for b in np.array_split(rows, TONE_BLOCKS):
         if b.size < 20:
             continue
         t = ctx.t[b]
-        A = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t), t - t.mean()])
-        c, *_ = np.linalg.lstsq(A, r[b], rcond=None)
-        out.append((math.hypot(c[0], c[1]), math.degrees(math.atan2(c[1], c[0]))))
+        rb = r[b] - np.polyval(np.polyfit(t - t.mean(), r[b], 1), t - t.mean())  # a block's own trend out
+        amp, ph, _ = _tone_ls(rb, t, f, lag_s)
+        out.append((amp, ph))
     return out
 
 
@@ -399,6 +405,11 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             cand = FITTERS[cause](ctx, i)
             if cand is None:
                 continue
+            if cand.evidence.get("not_identifiable"):
+                # the fitter found that the record cannot show it (e.g. a tone on a repeating input whose
+                # record resolves nothing between the input's harmonics)
+                noid.setdefault(cause, {})[a] = str(cand.evidence["not_identifiable"])
+                continue
             Yh = cand.model.simulate(ctx.U, cand.sts)
             cand.release(ctx)
             n_nom = per_axis[a]
@@ -501,7 +512,7 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
                 continue
             say(f"extension {r.cause} on axis {ext.axes[i]} on top of {top.cause}")
             cand = FITTERS[r.cause](ctx2, i)
-            if cand is None:
+            if cand is None or cand.evidence.get("not_identifiable"):
                 continue
             n_top = holdout_nrmse(ctx2, ctx2.Yh, [i], "choose")
             Y2 = cand.model.simulate(ctx2.U, cand.sts)

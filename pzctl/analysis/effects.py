@@ -499,7 +499,9 @@ def input_period_hz(U: np.ndarray, ts: float, lines: list[tuple[float, float]], 
     f_min = min(fund)
     for k in range(1, 13):
         fc = f_min / k
-        if fc < 2.0 / (U.shape[0] * ts):
+        # at least two periods in the record — of the true period, which the lines know only to ±tol_hz
+        # (a 0.2 Hz input in a 12 s fit part shows its line at 0.167 Hz, one bin off)
+        if fc + tol_hz < 2.0 / (U.shape[0] * ts):
             break
         if all(abs(f / fc - round(f / fc)) * fc <= tol_hz for f in fund):
             # the lines are known to a bin (1/T): the period is refined where the input repeats best
@@ -608,17 +610,70 @@ def _periodogram_peak(r: np.ndarray, ts: float, f_lo: float, exclude: np.ndarray
     return float(f[k]), float(ratio[k]), n_ind
 
 
-def _tone_ls(r: np.ndarray, t: np.ndarray, f: float) -> tuple[float, float, float]:
-    A = np.column_stack([np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t), np.ones_like(t)])
+def _tone_ls(r: np.ndarray, t: np.ndarray, f: float, lag_s: float | None = None) -> tuple[float, float, float]:
+    """Amplitude, phase [°] and residual SSE of the tone A·sin(2πft + φ) fitted to r at times t; with
+    ``lag_s`` r is a period-differenced residual (:func:`period_difference`) and the tone is fitted through
+    the same difference, so A and φ are the tone's own."""
+    w = 2 * np.pi * f
+    s_, c_ = np.sin(w * t), np.cos(w * t)
+    if lag_s is not None:
+        s_, c_ = s_ - np.sin(w * (t - lag_s)), c_ - np.cos(w * (t - lag_s))
+    A = np.column_stack([s_, c_, np.ones_like(t)])
     c, *_ = np.linalg.lstsq(A, r, rcond=None)
     return float(math.hypot(c[0], c[1])), float(math.degrees(math.atan2(c[1], c[0]))), float(np.sum((A @ c - r) ** 2))
+
+
+def repeat_lag_fractional(U: np.ndarray, ts: float, period_hz: float) -> float | None:
+    """The input's repetition lag [samples, fractional] near 1/period_hz: the integer lag where it repeats
+    best, refined by a parabola through the mean-square change at lag − 1, lag, lag + 1 (a paper trajectory
+    at 0.3 Hz repeats every 6666.67 samples at 2 kHz; an integer lag leaves 0.7 % of its 23rd harmonic)."""
+    n = U.shape[0]
+    lag = round(1.0 / (period_hz * ts))
+    if lag < 3 or lag + 2 > n // 2 + 1:
+        return None
+
+    def ms(L: int) -> float:
+        d = U[L:] - U[:-L]
+        return float(np.mean(d * d))
+
+    m0, m1, m2 = ms(lag - 1), ms(lag), ms(lag + 1)
+    den = m0 - 2 * m1 + m2
+    off = 0.5 * (m0 - m2) / den if den > 0 else 0.0
+    return lag + float(np.clip(off, -0.5, 0.5))
+
+
+def period_difference(r: np.ndarray, lag: float) -> np.ndarray:
+    """r(t) − r(t − lag) (lag in samples, fractional: linear interpolation); the first ⌈lag⌉ samples are 0.
+    On a record whose input repeats with that lag, everything the plant answers to the input — and the
+    twin's mismatch, which repeats with it — cancels; an input-independent tone at f stays, scaled by
+    2|sin(π f T)| (zero on the multiples of 1/T: there it cannot be told from the plant's own answer)."""
+    L = math.floor(lag)
+    a = lag - L
+    out = np.zeros_like(r)
+    n = r.shape[0]
+    if L + 1 < n:
+        out[L + 1 :] = r[L + 1 :] - (1.0 - a) * r[1 : n - L] - a * r[0 : n - L - 1]
+    return out
+
+
+def tone_view(ev: dict[str, Any], r: np.ndarray) -> tuple[np.ndarray, float | None, int]:
+    """(the residual the tone tests look at, lag [s] of the difference or None, first usable row): the
+    period-differenced residual when the candidate was found on one (evidence ``period_lag_samples``)."""
+    lag = ev.get("period_lag_samples")
+    if lag is None:
+        return r, None, 0
+    lag = float(lag)
+    return period_difference(r, lag), lag * float(ev["ts"]), math.ceil(lag) + 1
+
+
+#: on a period-differenced residual a tone within this share of the repetition frequency from one of its
+#: multiples is attenuated to |2 sin(π f T)| < 1 and is not searched (not separable from the plant's answer)
+PERIOD_EXCLUDE_SHARE = 1.0 / 6.0
 
 
 def fit_periodic(ctx: Context, i: int) -> Candidate:
     m0 = ctx.nominal
     nf = ctx.split.n_fit
-    t = ctx.t[ctx.split.burn : nf]
-    r = ctx.resid[ctx.split.burn : nf, i]
     T = nf * ctx.ts
     df = 1.0 / T
     lines = input_lines(ctx.U[: nf], ctx.ts)
@@ -627,26 +682,62 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     fund = _fundamentals(lines, 2.0 * df)
     per = len(fund) == 1 and is_periodic(ctx.U[:nf], ctx.ts, fund[0])
     f_per = input_period_hz(ctx.U[:nf], ctx.ts, lines, 2.0 * df)
-    excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df, periodic=per, period_hz=f_per)
-    # a harmonic grid (one fundamental) is dense: exclude ±1 bin around it, ±2 bins around sparse products
-    tol = (1.0 if excl.size > 1 and np.all(np.abs(np.diff(excl) - (excl[1] - excl[0])) < 1e-9) else 2.0) * df
+    if f_per is None and per:
+        f_per = fund[0]
+    lag = repeat_lag_fractional(ctx.U[:nf], ctx.ts, f_per) if f_per is not None else None
+    b0 = ctx.split.burn
+    f_rep = 0.0
+    if lag is not None and nf - (b0 + math.ceil(lag) + 1) >= max(2000, 0.25 * (nf - b0)):
+        # the input repeats: search the period-differenced residual, where the plant's whole answer to the
+        # input (and the twin's mismatch of it, however large) cancels and a disturbance stays; the
+        # multiples of the repetition frequency are excluded (there a tone is not separable)
+        f_rep = 1.0 / (lag * ctx.ts)
+        excl = np.arange(1, int(0.5 / ctx.ts / f_rep) + 1) * f_rep
+        lo = b0 + math.ceil(lag) + 1
+        # and at least the Hann window's main lobe (±2 bins of the searched span) around each multiple: a
+        # harmonic whose phase creeps from period to period (a plant still settling: creep, drift) does not
+        # cancel, and its leakage is no disturbance. If that leaves nothing, a tone is not identifiable here.
+        tol = max(PERIOD_EXCLUDE_SHARE * f_rep, 2.0 / ((nf - lo) * ctx.ts))
+        src = period_difference(ctx.resid[:, i], lag)
+        lag_s: float | None = lag * ctx.ts
+    else:
+        lag = None
+        lag_s = None
+        excl = excluded_tones(lines, 0.5 / ctx.ts, 2.0 * df, periodic=per, period_hz=f_per)
+        # a harmonic grid (one fundamental) is dense: exclude ±1 bin around it, ±2 bins around sparse products
+        tol = (1.0 if excl.size > 1 and np.all(np.abs(np.diff(excl) - (excl[1] - excl[0])) < 1e-9) else 2.0) * df
+        lo = b0
+        src = ctx.resid[:, i]
+    t = ctx.t[lo:nf]
+    r = src[lo:nf]
     f_lo = max(1.0, 5.0 / T)
     if len(lines) > 4 and f_per is None:
         # many input lines (a multisine): below three times the highest, the plant's distortion products
         # of the lines (order ≤ 3) fill the band at the record's resolution; no tone is searched there
         f_lo = max(f_lo, 3.0 * max(f for f, _ in lines) + tol)
+    if lag is not None and tol >= 0.5 * f_rep:
+        ev0 = {"period_lag_samples": lag, "repeats_at_hz": f_rep, "excluded_tol_hz": tol, "ts": ctx.ts,
+               "not_identifiable": (
+                   f"not identifiable from this record, because the input repeats every {1 / f_rep:.3g} s and "
+                   f"the {(nf - lo) * ctx.ts:.3g} s of fit part left after one period resolve no frequency "
+                   f"between its multiples (±{tol:.3g} Hz of each is the plant's answer); would need a longer "
+                   "record or an input that does not repeat")}
+        return Candidate("periodic_disturbance", (m0.axes[i],), {}, m0.copy(), list(ctx.sts), ev0)
     f0, prom, n_bins = _periodogram_peak(r, ctx.ts, f_lo, excl, tol)
-    f_best, _ = _refine(lambda f: _tone_ls(r, t, f)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
+    f_best, _ = _refine(lambda f: _tone_ls(r, t, f, lag_s)[2], [f0 - df, f0 - df / 3, f0, f0 + df / 3, f0 + df],
                         log=False, iters=20)
-    amp_, ph, _ = _tone_ls(r, t, f_best)
+    amp_, ph, _ = _tone_ls(r, t, f_best, lag_s)
     m = m0.copy()
     m.effects["periodic_disturbance"] = {"freq_hz": f_best, "amplitude_um": amp_, "phase_deg": ph % 360.0,
                                          "axes": [m0.axes[i]]}
     e = m.effects["periodic_disturbance"]
+    # the refinement may walk onto an excluded frequency (a peak between bins next to a harmonic): say so
+    near = float(np.min(np.abs(excl - f_best))) if excl.size else math.inf
     ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300)),
           "input_lines_hz": [round(x, 4) for x, _ in lines[:8]], "excluded_tones": int(excl.size),
           "searched_bins": n_bins, "searched_from_hz": f_lo,
-          "excluded_tol_hz": tol}
+          "excluded_tol_hz": tol, "on_excluded_tone": bool(near <= tol), "ts": ctx.ts,
+          "period_lag_samples": lag}
     return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
                      list(ctx.sts), ev)
 
