@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from pzctl.analysis.effects import CAUSES, FITTERS, Candidate, Context, holdout_nrmse
+from pzctl.analysis.effects import CAUSES, FITTERS, Candidate, Context, _finish_mpi, holdout_nrmse
 from pzctl.analysis.nominal import Split, base_config, fit_nominal, nrmse
 from pzctl.analysis.twin import TwinModel
 from pzctl.data import Record
@@ -170,26 +170,70 @@ REPLICATE: dict[str, Callable[[dict, dict], bool]] = {
 }
 
 
+#: a replicated cause fitted on one half of the fit part must gain at least this share of its choose-part
+#: gain on the other half (when its parameters differ beyond the rule above; drift has no parameter rule)
+CROSS_SHARE = 0.5
+
+
+def _rows_gain(ctx: Context, Y0: np.ndarray, Y1: np.ndarray, lo: int, hi: int, i: int, part: Split) -> float:
+    """1 − ‖y − ŷ₁‖/‖y − ŷ₀‖ of axis i over rows [lo, hi), ŷ₁ the extension and ŷ₀ the nominal twin, both
+    re-identified on ``part`` alone; only rows whose input lies inside the range ``part``'s fit rows
+    covered (elsewhere the half's re-identified curves extrapolate — an error of the half, not of the cause)."""
+    from pzctl.analysis.effects import comparable_rows
+
+    ok = comparable_rows(ctx.U, part, ctx.ts)
+    rows = np.arange(lo, hi)[ok[lo:hi]]
+    if rows.size < 10:
+        return 0.0
+    e0 = float(np.sum((ctx.Y[rows, i] - Y0[rows, i]) ** 2))
+    e1 = float(np.sum((ctx.Y[rows, i] - Y1[rows, i]) ** 2))
+    return 1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0
+
+
 def replicates(ctx: Context, r: Ranked) -> tuple[bool, str]:
     """A null from the record itself: a physical effect has the same parameters wherever it acts, so the
     cause is refitted, on the same axis, on each half of the fit part alone (the nominal twin held); an
     extension that only soaks up the twin's structural mismatch takes whatever parameters the local input
-    content favours (a delay of 5 samples on one half, 14 on the other), and is not a cause. On a
-    periodic record both halves hold the same input, so this cannot reject a mismatch that repeats with
-    the period (the warning says so)."""
+    content favours (a delay of 5 samples on one half, 14 on the other), and is not a cause. And each
+    half's fit must predict the OTHER half (2-fold cross-prediction, ``cross_gains`` in the evidence):
+    both gains > 0, and where the parameters differ beyond the cause's rule (or the cause has none:
+    drift), both ≥ CROSS_SHARE × its choose-part gain — a physical effect fitted on one half explains
+    the other half, a term that absorbs the twin's slow wander or the local input's mismatch does not.
+    On a periodic record both halves hold the same input, so this cannot reject a mismatch that repeats
+    with the period (the warning says so)."""
     sp = ctx.split
     mid = sp.burn + (sp.n_fit - sp.burn) // 2
     i = ctx.nominal.axes.index(r.axis[0])
     got = []
-    for part in (Split(sp.n, mid, sp.burn, sp.n_choose), Split(sp.n, sp.n_fit, mid, sp.n_choose)):
-        c = FITTERS[r.cause](Context(ctx.U, ctx.Y, ctx.ts, part, ctx.nominal, ctx.sts, ctx.base), i)
+    cross = []
+    halves = ((sp.burn, mid), (mid, sp.n_fit))
+    for k, part in enumerate((Split(sp.n, mid, sp.burn, sp.n_choose), Split(sp.n, sp.n_fit, mid, sp.n_choose))):
+        ctx_h = Context(ctx.U, ctx.Y, ctx.ts, part, ctx.nominal, ctx.sts, ctx.base)
+        c = FITTERS[r.cause](ctx_h, i)
         if c is None:
             return False, "the extension could not be fitted on one half of the fit part"
         got.append(c.params)
-    if REPLICATE[r.cause](got[0], got[1]):
+        other = halves[1 - k]
+        # the baseline is the nominal twin re-identified on the same half (as the extension was), so that
+        # the comparison is of the cause, not of how well half the data identifies the hysteresis
+        base_h = _finish_mpi(ctx_h, ctx.nominal.copy(), list(ctx.sts), i)
+        cross.append(_rows_gain(ctx, base_h.simulate(ctx.U, list(ctx.sts)), c.model.simulate(ctx.U, c.states(ctx)),
+                                other[0], other[1], i, part))
+    r.evidence["cross_gains"] = [round(g, 4) for g in cross]
+    rule = REPLICATE.get(r.cause)
+    same = rule(got[0], got[1]) if rule is not None else False
+    if min(cross) <= 0:
+        return False, (f"the fit on one half of the fit part does not predict the other half (gains "
+                       f"{cross[0]:.3f}, {cross[1]:.3f}): it absorbs the twin's mismatch where the input favours it")
+    if same or min(cross) >= CROSS_SHARE * r.gain_choose:
         return True, ""
+    if rule is None:
+        return False, (f"the fit on one half of the fit part predicts the other half by only {min(cross):.3f} "
+                       f"(< {CROSS_SHARE} x its choose gain {r.gain_choose:.3f})")
     return False, (f"its parameters do not replicate on the two halves of the fit part ({_brief(got[0])} vs "
-                   f"{_brief(got[1])}): it absorbs the twin's mismatch where the input favours it")
+                   f"{_brief(got[1])}) and the halves predict each other by only {min(cross):.3f} "
+                   f"(< {CROSS_SHARE} x {r.gain_choose:.3f}): it absorbs the twin's mismatch where the input "
+                   "favours it")
 
 
 def _brief(p: dict) -> str:
@@ -215,9 +259,54 @@ def step_test(ctx: Context, cand: Candidate, i: int, gain_c: float) -> tuple[boo
     return True, ""
 
 
-def significance(cause: str, gain_c: float, n0: float, n1: float, blocks: list[float]) -> tuple[bool, str]:
+#: placebo extensions per axis and column count (the null's size: a gain above all of them has p < 1/40)
+PLACEBO_DRAWS = 39
+#: extra columns of each gain-based cause's placebo: its number of fitted parameters
+PLACEBO_COLUMNS = {"delay": 1, "rate_dependence": 2, "drift": 3, "resonance": 2, "cross_coupling": 2,
+                   "saturation": 3}
+
+
+def placebo_null(ctx: Context, i: int, k: int, draws: int = PLACEBO_DRAWS) -> np.ndarray:
+    """The choose-part gains of ``draws`` placebo extensions of axis i with k extra columns each, built
+    from the record itself so that they carry no true cause: the nominal twin's own output, its rate,
+    its square and the other axis's output, circularly shifted by a random lag (every other one also
+    time-reversed), fitted by least squares to the nominal residual on the fit part. On a record whose
+    input repeats, a shifted output is another periodic signal of the same period, so a placebo absorbs
+    as much of the twin's mismatch that repeats with the period as a k-parameter cause can; on any
+    record, as much of the residual as its own spectrum lets k unaligned columns explain. The seed is
+    derived from the record (reproducible, no global state)."""
+    n = ctx.Y.shape[0]
+    y0 = ctx.Yh[:, i] - ctx.Yh[:, i].mean()
+    feats = [y0, np.gradient(y0) / ctx.ts, y0**2]
+    for j in range(ctx.Yh.shape[1]):
+        if j != i:
+            feats.append(ctx.Yh[:, j] - ctx.Yh[:, j].mean())
+    F = np.column_stack(feats[: max(1, min(k, len(feats)))])
+    F = (F - F.mean(axis=0)) / (F.std(axis=0) + 1e-300)
+    r = ctx.resid[:, i]
+    fit = np.arange(ctx.split.burn, ctx.split.n_fit)
+    fit = fit[ctx.valid[fit]]
+    ch = np.arange(n)[ctx.split.choose]
+    ch = ch[ctx.valid[ch]]
+    if fit.size < 10 or ch.size < 10:
+        return np.zeros(0)
+    e0 = float(np.sum(r[ch] ** 2))
+    rng = np.random.default_rng([n, i, k, int(abs(float(np.sum(ctx.Y[:: max(1, n // 64), i]))) * 1e3) % 2**31])
+    out = np.empty(draws)
+    for d in range(draws):
+        G = np.roll(F[::-1] if d % 2 else F, int(rng.integers(n // 5, 4 * n // 5)), axis=0)
+        A = np.column_stack([G, np.ones(n)])
+        c, *_ = np.linalg.lstsq(A[fit], r[fit], rcond=None)
+        e1 = float(np.sum((r[ch] - A[ch] @ c) ** 2))
+        out[d] = 1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0
+    return out
+
+
+def significance(cause: str, gain_c: float, n0: float, n1: float, blocks: list[float],
+                 null: np.ndarray | None = None) -> tuple[bool, str]:
     """The rule (docs/analysis.md): choose-part gain ≥ its threshold, an absolute NRMSE reduction
-    ≥ MIN_DELTA_NRMSE, and a gain in ≥ MIN_BLOCK_SHARE of the choose part's blocks. Returns (ok, why not)."""
+    ≥ MIN_DELTA_NRMSE, a gain in ≥ MIN_BLOCK_SHARE of the choose part's blocks, and above every placebo
+    extension's gain (``null``, :func:`placebo_null`). Returns (ok, why not)."""
     if gain_c < gain_min(cause):
         return False, f"gain {gain_c:.3f} < {gain_min(cause):.2f}"
     if n0 - n1 < MIN_DELTA_NRMSE:
@@ -225,7 +314,12 @@ def significance(cause: str, gain_c: float, n0: float, n1: float, blocks: list[f
     share = float(np.mean([g > 0 for g in blocks])) if blocks else 0.0
     if share < MIN_BLOCK_SHARE:
         return False, f"gains in {share:.0%} of the choose part's blocks (< {MIN_BLOCK_SHARE:.0%})"
+    if null is not None and null.size and gain_c <= float(null.max()):
+        return False, (f"gain {gain_c:.3f} <= the largest of {null.size} placebo extensions' ({float(null.max()):.3f}: "
+                       "columns from the record's own shifted/reversed output explain as much)")
     return True, ""
+
+
 #: a nominal twin whose report-part NRMSE reaches this on an axis does not represent that axis (warned)
 POOR_TWIN_NRMSE = 0.5
 #: held-out share of the record (the last part)
@@ -423,13 +517,15 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             elif cause == "sensor_nonlinearity":
                 ok, why = step_test(ctx, cand, i, gain_c)
             else:
-                ok, why = significance(cause, gain_c, nc, n_c, block_gains(ctx, ctx.Yh, Yh, i))
+                null = placebo_null(ctx, i, PLACEBO_COLUMNS.get(cause, 2))
+                cand.evidence["placebo_gain_max"] = float(null.max()) if null.size else None
+                ok, why = significance(cause, gain_c, nc, n_c, block_gains(ctx, ctx.Yh, Yh, i), null)
             ev = dict(cand.evidence, not_significant_because=why) if why else cand.evidence
             r = Ranked(cause, cand.axis, float(gain), cand.params, ev, float(n_nom), float(n_ext),
                        ok, cand, gain_choose=float(gain_c))
             if best is None or r.gain_choose > best.gain_choose:
                 best = r
-        if best is not None and best.significant and best.cause in REPLICATE:
+        if best is not None and best.significant and (best.cause in REPLICATE or best.cause == "drift"):
             say(f"replicating {cause} on the halves of the fit part")
             ok, why = replicates(ctx, best)
             best.evidence = dict(best.evidence, replication=why or "the same on both halves of the fit part")
@@ -524,7 +620,8 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
             elif r.cause == "sensor_nonlinearity":
                 sig = step_test(ctx2, cand, i, g2)
             else:
-                sig = significance(r.cause, g2, n_top, n2, block_gains(ctx2, ctx2.Yh, Y2, i))
+                sig = significance(r.cause, g2, n_top, n2, block_gains(ctx2, ctx2.Yh, Y2, i),
+                                   placebo_null(ctx2, i, PLACEBO_COLUMNS.get(r.cause, 2)))
             if best is None or g2 > best[0]:
                 best = (g2, cand, i, sig)
         if best is None:

@@ -145,7 +145,8 @@ def run_cli(args) -> int:
     excs = tuple(args.excitations.split(",")) if args.excitations else None
 
     def say(row: dict) -> None:
-        verdict = {"null": "FA" if row.get("false_alarm") else "ok", "single": "hit" if row.get("hit") else "miss",
+        single = "hit" if row.get("hit") else ("n/i" if row.get("declared_not_identifiable") else "miss")
+        verdict = {"null": "FA" if row.get("false_alarm") else "ok", "single": single,
                    "pair": "both" if row.get("both") else "miss"}[row["kind"]]
         print(f"seed {row['seed']} {row['family']:15s} {row['excitation']:16s} "
               f"{','.join(f'{c}@{a}' for c, a in row['causes'].items()) or 'none':40s} -> "
