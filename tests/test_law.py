@@ -3,37 +3,12 @@ the protocol's status table; and that the daemon's loop and the offline session 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
+from law_helpers import LinComp, axis
 
 from pzctl.control.law import BAD_OUTPUT, BAD_REFERENCE, HOLD, MODE_TABLE, RUN, SAFE, ControlLaw, Mode
 from pzctl.daemon import protocol as P
-
-
-@dataclass(frozen=True)
-class Ax:
-    v_min: float = 0.0
-    v_max: float = 10.0
-    u_center: float = 5.0
-    gain_um_per_v: float = 20.0
-    slew_v_per_s: float = 2000.0
-    safe_v: float = 0.0
-
-
-class LinComp:
-    """A linear 'compensator' u = u_center + y_d/gain (commit records what was applied)."""
-
-    def __init__(self) -> None:
-        self.applied = []
-
-    def step(self, yd, out):
-        np.multiply(yd, 1 / 20.0, out=out)
-        out += 5.0
-
-    def commit(self, u):
-        self.applied.append(float(u[0]))
 
 
 class Sine:
@@ -55,7 +30,7 @@ class FakeDec:
 
 
 def law(mode=Mode.COMP, dec=None, n=3, transition_s=0.01, ts=1e-3):
-    return ControlLaw([Ax()] * n, ts, LinComp(), dec, mode, transition_s)
+    return ControlLaw([axis()] * n, ts, LinComp(), dec, mode, transition_s)
 
 
 def test_step_allocates_nothing():

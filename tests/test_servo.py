@@ -5,13 +5,14 @@ on a random plant family, tracking on the simulated stage, and the table's --mod
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.signal as sig
 import yaml
+from law_helpers import LinComp, axis
 
 from pzctl.cli import main
 from pzctl.control import servo as sv
@@ -153,23 +154,8 @@ def test_rule_refuses_a_plant_it_cannot_serve():
 # ---- per tick, in the law ---------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Ax:
-    v_min: float = 0.0
-    v_max: float = 10.0
-    u_center: float = 5.0
-    gain_um_per_v: float = 20.0
-    slew_v_per_s: float = 2000.0
-    safe_v: float = 5.0
-
-
-class LinComp:
-    def step(self, yd, out):
-        np.multiply(yd, 1 / 20.0, out=out)
-        out += 5.0
-
-    def commit(self, u):
-        pass
+def Ax(**changes):  # the shared axis, its safe output at mid-range (5 V)
+    return axis(**{"safe_v": 5.0, **changes})
 
 
 class Const:
@@ -203,7 +189,7 @@ def shipped_servo(n=3) -> sv.Servo:
 def test_servo_modes_allocate_nothing_per_tick():
     import tracemalloc
 
-    lw = ControlLaw([Ax()] * 3, TS, LinComp(), None, Mode.COMPSERVO, 0.01, servo=shipped_servo())
+    lw = ControlLaw([Ax()] * 3, TS, LinComp(record=False), None, Mode.COMPSERVO, 0.01, servo=shipped_servo())
     lw.set_reference(Const(lambda t: 10 * np.sin(t)), 0.0)
     y = np.full(3, 0.3)
     for k in range(20):
@@ -232,7 +218,7 @@ def _saturating_run(cls, v_max: float):
     g = mode_tf()
     s = sv.load_servo(ROOT / "config" / "servo-xyz200m.yaml", ("x",), TS)
     servo = cls(s.design, TS)
-    lw = ControlLaw([Ax(v_max=v_max)], TS, LinComp(), None, Mode.SERVO, 0.01, servo=servo)
+    lw = ControlLaw([Ax(v_max=v_max)], TS, LinComp(record=False), None, Mode.SERVO, 0.01, servo=servo)
     plant = Plant(g, 1, d=-15.0)
 
     def ref(t):
@@ -279,7 +265,7 @@ def test_bumpless_switch_on_and_off():
     """Switching open → servo → open: no output jump beyond the ramp's share of the servo output per tick."""
     g = mode_tf()
     servo = shipped_servo(1)
-    lw = ControlLaw([Ax()], TS, LinComp(), None, Mode.OPEN, 0.05, servo=servo)
+    lw = ControlLaw([Ax()], TS, LinComp(record=False), None, Mode.OPEN, 0.05, servo=servo)
     plant = Plant(g, 1, d=3.0)  # a 3 µm offset the open loop leaves
     lw.set_reference(Const(lambda t: 20 * np.sin(2 * np.pi * 0.3 * t)), 0.0)
     y = np.zeros(1)
@@ -302,12 +288,12 @@ def test_bumpless_switch_on_and_off():
     assert lw.w_servo == 0.0 and abs(np.mean(np.array(Y[2500:3000]) - 20 * np.sin(2 * np.pi * 0.3 * np.arange(
         2500, 3000) * TS))) < 0.1  # in servo mode the offset is gone
     # switched on instantly (no ramp) the first tick would jump by the whole proportional + integral term
-    lw2 = ControlLaw([Ax()], TS, LinComp(), None, Mode.SERVO, 0.0, servo=shipped_servo(1))
+    lw2 = ControlLaw([Ax()], TS, LinComp(record=False), None, Mode.SERVO, 0.0, servo=shipped_servo(1))
     assert lw2.w_servo == 1.0
 
 
 def test_a_servo_mode_needs_a_servo_and_an_unstable_file_is_refused(tmp_path, capsys):
-    lw = ControlLaw([Ax()], TS, LinComp(), None, Mode.COMP, 0.01)
+    lw = ControlLaw([Ax()], TS, LinComp(record=False), None, Mode.COMP, 0.01)
     for m in (Mode.SERVO, Mode.COMPSERVO):
         with pytest.raises(ValueError, match="needs a servo"):
             lw.set_mode(m)
@@ -360,7 +346,7 @@ def test_combined_loop_with_the_decoupler_is_checked():
     dec = load_decoupler(ROOT / "config" / "decoupler-xyz200m.yaml", ts=TS)
     p = np.abs(sv.poles_with_decoupler(shipped_servo(), dec))
     assert p.max() < 1.0
-    lw = ControlLaw([Ax()] * 3, TS, LinComp(), dec, Mode.COMPDECSERVO, 0.01, servo=shipped_servo())
+    lw = ControlLaw([Ax()] * 3, TS, LinComp(record=False), dec, Mode.COMPDECSERVO, 0.01, servo=shipped_servo())
     assert lw.servo_dec_error is None
     # a servo that is stable alone at its margins but made 3× hotter: the combined check must catch what it
     # can (either alone or together) — the law refuses the mode when the pair is unstable
@@ -370,9 +356,9 @@ def test_combined_loop_with_the_decoupler_is_checked():
     hs = sv.Servo(hot, TS, check=False)
     if np.abs(sv.poles_with_decoupler(hs, dec)).max() >= 1.0:
         with pytest.raises(ValueError, match="unstable"):
-            ControlLaw([Ax()] * 3, TS, LinComp(), dec, Mode.COMPDECSERVO, 0.01, servo=hs)
+            ControlLaw([Ax()] * 3, TS, LinComp(record=False), dec, Mode.COMPDECSERVO, 0.01, servo=hs)
     else:  # pragma: no cover - the pair happens to be stable: then the law accepts it
-        ControlLaw([Ax()] * 3, TS, LinComp(), dec, Mode.COMPDECSERVO, 0.01, servo=hs)
+        ControlLaw([Ax()] * 3, TS, LinComp(record=False), dec, Mode.COMPDECSERVO, 0.01, servo=hs)
 
 
 # ---- on the simulated stage, through the daemon's code ------------------------------------------------------------
