@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_helpers import FakeClock, config_text, loop_parts
+from daemon_helpers import DaemonProc, FakeClock, config_text, loop_parts
 
 pytest.importorskip("serial")
 pytest.importorskip("pymodbus")
@@ -333,9 +333,6 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
 
     import yaml
 
-    from pzctl.daemon.client import Client
-    from pzctl.daemon.spawn import spawn_daemon
-
     base = Path(__file__).resolve().parents[1] / "config" / "pzctl-sim.yaml"
     raw = yaml.safe_load(base.read_text())
     name = f"e2e{tag}{os.getpid()}"
@@ -347,24 +344,15 @@ def _daemon_track(tmp_path, tag, driver, rate, seconds):
     raw["ident"] = {"enabled": False}
     raw["log"] = {"level": "warning", "format": "json"}
     raw["driver"] = driver
-    cfg = tmp_path / f"{name}.yaml"
-    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
-    proc, ready = spawn_daemon(str(cfg), tmp_path / f"{name}.log", 120.0)
-    try:
-        assert ready, (tmp_path / f"{name}.log").read_text()[-3000:]
-        rec = tmp_path / "state" / "recordings" / f"{name}.csv"
-        with Client(Path(raw["runtime_dir"]) / f"{name}.sock", timeout=30) as c:
-            assert c.track("circle", repeat=True)["ok"]
-            c.record_start(rec.name)
-            time.sleep(seconds)
-            stats = c.stats()
-            c.record_stop()
-            c.stop()
-        assert proc.wait(120) == 0
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            proc.wait(30)
+    rec = tmp_path / "state" / "recordings" / f"{name}.csv"
+    with DaemonProc(tmp_path, yaml.safe_dump(raw, sort_keys=False), name) as dp, dp.client() as c:
+        assert c.track("circle", repeat=True)["ok"]
+        c.record_start(rec.name)
+        time.sleep(seconds)
+        stats = c.stats()
+        c.record_stop()
+        c.stop()
+        assert dp.wait(120) == 0
     d = read_recording(rec)
     r = np.column_stack([d["r_x"], d["r_y"]])
     y = np.column_stack([d["y_x"], d["y_y"]])
