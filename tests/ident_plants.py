@@ -18,6 +18,24 @@ from scipy.signal import lfilter
 from pzctl.data import Record
 
 
+def mpi_weights(g, seed: int, *, play: tuple[float, float], sup: float, sup0: float, creep: float | None = None,
+                offset: float = 0.0, offset_sd: float | None = None) -> np.ndarray:
+    """A weight vector on the grids ``g`` (pzctl.ident.grids.Grids) of an mPI actuator inside the model
+    class, drawn with ``default_rng(seed)`` in this order: plays U(play), superposition U(±sup) with the
+    central slope sup0, creep U(0, creep) if given, then the offset (``offset``, or N(0, offset_sd))."""
+    rng = np.random.default_rng(seed)
+    b = g.blocks()
+    w = np.zeros(g.n_params)
+    w[b["play"]] = rng.uniform(*play, g.n_h - 1)
+    ws = rng.uniform(-sup, sup, g.n_s)
+    ws[g.i0] = sup0
+    w[b["sup"]] = ws
+    if creep is not None:
+        w[b["creep"]] = rng.uniform(0.0, creep, g.n_c)
+    w[b["offset"]] = offset if offset_sd is None else rng.normal(0, offset_sd)
+    return w
+
+
 def bouc_wen(u: np.ndarray, *, d: float = 0.16, alpha: float = 0.45, beta: float = 0.012, gamma: float = 0.004,
              n: float = 1.0, h0: float = 0.0) -> np.ndarray:
     """Bouc–Wen output y = d·u − h [µm] for inputs u [V] (per-sample increments; the sample grid must be

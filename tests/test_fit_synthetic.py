@@ -16,14 +16,7 @@ TS = 1e-3
 def actuator(delay: int):
     g = grids_from_stroke(5.0, -80.0, 80.0, TS, x0=5.0, y0=3.0, n_play=8, n_sup_pos=2, n_sup_neg=2,
                           creep_r_frac=())
-    rng = np.random.default_rng(42)
-    b = g.blocks()
-    w = np.zeros(g.n_params)
-    w[b["play"]] = rng.uniform(0.05, 0.3, g.n_h - 1)
-    ws = rng.uniform(-0.004, 0.004, g.n_s)
-    ws[g.i0] = 0.06
-    w[b["sup"]] = ws
-    w[b["offset"]] = 0.3
+    w = mpi_weights(g, 42, play=(0.05, 0.3), sup=0.004, sup0=0.06, offset=0.3)
     return params_from_weights(g, w, delay=delay)
 
 
@@ -60,7 +53,7 @@ def test_fit_generalises_to_another_recording(tmp_path):
 # ---- the pipeline's parts on data it did not generate ------------------------------------------------------
 
 import pytest  # noqa: E402
-from ident_plants import bouc_wen, lab_pair  # noqa: E402
+from ident_plants import bouc_wen, lab_pair, mpi_weights  # noqa: E402
 
 from pzctl.data import Record, read_csv  # noqa: E402
 from pzctl.ident import offline  # noqa: E402

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from ident_plants import mpi_weights
 
 from pzctl.ident import (
     Database,
@@ -19,15 +20,7 @@ TS = 1e-3
 
 def true_model(seed: int, creep: bool = True):
     g = grids_from_stroke(5.0, -100.0, 100.0, TS, x0=5.0, creep_r_frac=(0.0, 1 / 3) if creep else ())
-    rng = np.random.default_rng(seed)
-    b = g.blocks()
-    w = np.zeros(g.n_params)
-    w[b["play"]] = rng.uniform(0.02, 0.3, g.n_h - 1)
-    ws = rng.uniform(-0.005, 0.005, g.n_s)
-    ws[g.i0] = 0.05
-    w[b["sup"]] = ws
-    w[b["creep"]] = rng.uniform(0.0, 0.05, g.n_c)
-    w[b["offset"]] = rng.normal(0, 0.2)
+    w = mpi_weights(g, seed, play=(0.02, 0.3), sup=0.005, sup0=0.05, creep=0.05, offset_sd=0.2)
     return g, w, params_from_weights(g, w)
 
 
