@@ -6,7 +6,7 @@ JSON with ``--json``.
 
 from __future__ import annotations
 
-import importlib
+from pzctl.commands.common import register_group
 
 BENCH_MODULES: tuple[str, ...] = (
     "pzctl.commands.bench_core",
@@ -18,9 +18,5 @@ BENCH_MODULES: tuple[str, ...] = (
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (figures, with --json)",
-                       description="Benchmarks: tick cost, QP solve time, loop timing.")
-    bsub = p.add_subparsers(dest="bench_command", metavar="BENCHMARK")
-    bsub.required = True
-    for name in BENCH_MODULES:
-        importlib.import_module(name).register(bsub)
+    register_group(sub, "bench", BENCH_MODULES, help="benchmarks (figures, with --json)",
+                   description="Benchmarks: tick cost, QP solve time, loop timing.", metavar="BENCHMARK")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 
+from pzctl.commands.common import finite_float
 from pzctl.commands.daemon import add_target, client_for
 from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
 from pzctl.errors import ConfigError
@@ -18,13 +18,7 @@ NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
 def coordinate(text: str) -> float:
     """A finite position [µm] (NaN or inf would reach the daemon as a target)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r}: a position must be a finite number of µm")
-    return v
+    return finite_float(text, "a position", "µm")
 
 
 def speed(text: str) -> float:
@@ -33,7 +27,7 @@ def speed(text: str) -> float:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (MIN_SPEED_UM_S <= v <= MAX_SPEED_UM_S):
+    if not (MIN_SPEED_UM_S <= v <= MAX_SPEED_UM_S):  # (NaN fails this too)
         raise argparse.ArgumentTypeError(f"{text!r}: a speed in [{MIN_SPEED_UM_S:g}, {MAX_SPEED_UM_S:g}] µm/s")
     return v
 

@@ -4,24 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
+from pzctl.commands.common import finite_float
 from pzctl.data import AXIS_NAMES, read_csv, write_csv
 from pzctl.errors import DataError
 from pzctl.ident.offline import fit_record, predict_holdout
 from pzctl.progress import progress_for
 
+DESCRIPTION = (
+    "Identify per-axis mPI models from a CSV recording (header t,u_<axis>...,y_<axis>...). Delay and model size "
+    "are chosen by blocked cross-validation inside the training part (the simplest model within one standard "
+    "error of the best); the burn-in (until the input has reached both ends of its range) only drives the "
+    "operator states. The hold-out (the rest after --train-until, or --holdout FILE) is only used for the "
+    "reported figures.")
+
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "fit", help="identify the model offline from a recording",
-        description="Identify per-axis mPI models from a CSV recording (header t,u_<axis>...,y_<axis>...). "
-        "Delay and model size are chosen by blocked cross-validation inside the training part (the simplest "
-        "model within one standard error of the best); the burn-in (until the input has reached both ends "
-        "of its range) only drives the operator states. The hold-out (the rest after --train-until, or "
-        "--holdout FILE) is only used for the reported figures.",
-    )
+    p = sub.add_parser("fit", help="identify the model offline from a recording", description=DESCRIPTION)
     p.add_argument("data", help="recording: CSV t,u_<axis>...,y_<axis>... or the recorder's .csv/.f64/.h5")
     p.add_argument("--axes", default=None, metavar="x,y", type=parse_axes,
                    help="identify only these axes (default: every axis that moved; one that never moved is "
@@ -58,13 +58,7 @@ def _expected_candidates(max_delay: int) -> int:
 
 def finite_time(text: str) -> float:
     """A time [s] for --train-from/--train-until: a finite number (NaN read as 'nothing to hold out')."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r}: a time must be a finite number of seconds")
-    return v
+    return finite_float(text, "a time", "seconds")
 
 
 def parse_axes(text: str) -> tuple[str, ...]:
