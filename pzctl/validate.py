@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Final
 
 import yaml
@@ -317,6 +317,25 @@ PLAIN = Validator()
 #: the largest file a config may reference (stage description, decoupler, initial model): far above any
 #: real one, small enough that a wrong path (a log, a disk image) fails at once instead of filling memory
 MAX_REFERENCED_BYTES = 16 * 1024 * 1024
+
+
+def yaml_error_at(exc: BaseException) -> str:
+    """" at line N" for a YAML error that knows its line, else "": the line, never the file's text."""
+    mark = getattr(exc, "problem_mark", None)
+    return f" at line {mark.line + 1}" if mark is not None else ""
+
+
+def read_referenced_yaml(path: str | os.PathLike[str], key: str, what: str,
+                         bad: Callable[[str], Exception] | None = None) -> Any:
+    """The YAML document of a file a config names under ``key`` (read by :func:`read_referenced`). Unparsable:
+    ``bad(" at line N")`` is raised, by default ConfigError(key, path, "<what> (YAML error at line N)")."""
+    text = read_referenced(path, key)
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        at = yaml_error_at(exc)
+        raise (bad(at) if bad is not None else
+               ConfigError(key, os.fspath(path), f"{what}{f' (YAML error{at})' if at else ''}")) from None
 
 
 def read_referenced(path: str | os.PathLike[str], key: str, limit: int = MAX_REFERENCED_BYTES) -> str:

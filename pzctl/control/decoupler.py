@@ -429,15 +429,9 @@ class Decoupler:
 
     @classmethod
     def from_yaml(cls, path: str | Path, *, axes: Sequence[str] | None = None, ts: float | None = None) -> Decoupler:
-        from pzctl.validate import read_referenced
+        from pzctl.validate import read_referenced_yaml
 
-        text = read_referenced(path, "control.decoupler")  # a regular file, size-capped
-        try:
-            d = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)  # the line, never the file's text
-            at = f" (YAML error at line {mark.line + 1})" if mark is not None else ""
-            raise ConfigError("control.decoupler", str(path), f"a decoupler YAML file{at}") from None
+        d = read_referenced_yaml(path, "control.decoupler", "a decoupler YAML file")
         return cls.from_dict(d, where=str(path), axes=axes, ts=ts)
 
 

@@ -403,16 +403,9 @@ def from_dict(d: Any, *, where: str = "<dict>") -> ServoDesign:
 
 def load_servo(path: str | Path, axes: Sequence[str], ts: float) -> Servo:
     """A servo file for a loop with these axes at sample time ``ts``: checked there (refused if unstable)."""
-    from pzctl.validate import read_referenced
+    from pzctl.validate import read_referenced_yaml
 
-    text = read_referenced(path, "control.servo")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" (YAML error at line {mark.line + 1})" if mark is not None else ""
-        raise ConfigError("control.servo", str(path), f"a servo YAML file{at}") from None
-    des = from_dict(data, where=str(path))
+    des = from_dict(read_referenced_yaml(path, "control.servo", "a servo YAML file"), where=str(path))
     if not set(axes) <= set(des.axes):
         raise ConfigError("axes", list(des.axes), f"the loop's axes {list(axes)}", str(path))
     try:

@@ -22,6 +22,7 @@ from pzctl.daemon import protocol as P
 from pzctl.daemon.config import MAX_SPEED_UM_S, MAX_TRACK_S, MIN_SPEED_UM_S
 from pzctl.daemon.files import FileAccessError, FileArea
 from pzctl.errors import PzctlError
+from pzctl.validate import yaml_error_at
 
 MAX_WEIGHTS_BYTES = 16 * 2**20
 FAST = frozenset({"ping", "status", "stats", "stats_reset", "stop"})  # answered in the server's event loop
@@ -334,10 +335,8 @@ class Handlers:
         try:
             data = yaml.safe_load(raw.decode("utf-8"))
         except Exception as exc:  # never echo the file's contents: the type (and line) only
-            mark = getattr(exc, "problem_mark", None)
-            where = f" at line {mark.line + 1}" if mark is not None else ""
-            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set ({type(exc).__name__}{where})") \
-                from None
+            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set "
+                      f"({type(exc).__name__}{yaml_error_at(exc)})") from None
         try:
             model = ModelSet.from_dict(data, str(name))
             # against the running configuration, before anything reaches the solver or the loop
