@@ -369,15 +369,10 @@ class ModelSet:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> ModelSet:
-        from pzctl.validate import read_referenced
+        from pzctl.validate import read_referenced_yaml
 
-        text = read_referenced(path, "model.initial")  # a regular file, size-capped
-        try:
-            d = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)  # the line, never the file's text
-            at = f" at line {mark.line + 1}" if mark is not None else ""
-            raise ModelError(f"{path}: not YAML{at}") from None
+        d = read_referenced_yaml(path, "model.initial", "a parameter set",
+                                 lambda at: ModelError(f"{path}: not YAML{at}"))
         return cls.from_dict(d, str(path))
 
     # constructors
