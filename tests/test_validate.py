@@ -123,3 +123,23 @@ def test_hostile_yaml_is_refused_at_its_line():
         load_yaml_lines(bomb, "bomb.yaml")
     with pytest.raises(ConfigError, match="plain scalar keys"):
         load_yaml_lines("? [1, 2]\n: 3\n", "k.yaml")
+
+
+def test_a_referenced_file_that_is_not_yaml_is_named_with_its_key_and_line_never_its_text(tmp_path):
+    """Decoupler, servo and initial model files: one reader (read_referenced_yaml); the error names the
+    config key, the file and the YAML error's line, and echoes nothing of the file."""
+    from pzctl.control.decoupler import load_decoupler
+    from pzctl.control.servo import load_servo
+    from pzctl.errors import ModelError
+    from pzctl.mpi.params import ModelSet
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("axes: [x, y]\nsecret: {a: [1, 2\nb: 3\n")
+    for load, key in ((lambda: load_decoupler(bad, ("x",), 1e-3), "control.decoupler"),
+                      (lambda: load_servo(bad, ("x",), 1e-3), "control.servo")):
+        with pytest.raises(ConfigError) as ei:
+            load()
+        assert ei.value.path == key and str(bad) in str(ei.value), str(ei.value)
+        assert "YAML error at line 3" in str(ei.value) and "secret" not in str(ei.value)
+    with pytest.raises(ModelError, match=r"bad\.yaml: not YAML at line 3$"):
+        ModelSet.from_yaml(bad)
