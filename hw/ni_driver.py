@@ -288,13 +288,10 @@ class NiDriver(Driver):
         self._vbuf = np.zeros(spec.n_axes, dtype=np.float64)
         self._wbuf = np.zeros(spec.n_axes, dtype=np.float64)
         self._last_written = self._safe.copy()
-        self._reader = self._writer = self._en_writer = None
-        self._wait_fn = None
-        self._is_late = None
-        self._late_ref = None
-        self._ai_handle = None
-        self._first_tick = False
-        self._keep_wd_armed = False
+        # the tasks' stream readers/writers and the C-level hooks on them: made by on_activate
+        self._reader = self._writer = self._en_writer = self._ai_handle = None
+        self._wait_fn = self._is_late = self._late_ref = None
+        self._first_tick = self._keep_wd_armed = False
         self.family = "unknown"
         self.product = ""
         self.late_ticks = self.late_warnings = self.late_errors = 0

@@ -97,18 +97,13 @@ class ControlServer:
                  request_timeout_s: float = 10.0, idle_timeout_s: float = 60.0,
                  is_fast: Callable[[str], bool] | None = None, workers: int = 8,
                  on_close: Callable[[dict], None] | None = None):
-        self.path = str(path)
-        self.handler = handler
-        self.max_request = max_request
-        self.mode = mode
-        self.group = group
-        self.log = log
-        self.max_clients = max_clients
-        self.request_timeout = request_timeout_s
-        self.idle_timeout = idle_timeout_s
-        self.is_fast = is_fast or (lambda kind: False)
-        self.workers = workers
+        self.path, self.mode, self.group = str(path), mode, group  # the socket file and its permissions
+        self.handler, self.log = handler, log
+        self.is_fast = is_fast or (lambda kind: False)  # answered in the event loop, not by a worker
         self.on_close = on_close  # called with a connection's session when it goes (frees uploads)
+        # limits: request size, connections, worker threads, and how long a request / an idle connection lasts
+        self.max_request, self.max_clients, self.workers = max_request, max_clients, workers
+        self.request_timeout, self.idle_timeout = request_timeout_s, idle_timeout_s
         self.sock: socket.socket | None = None
         self.sel: selectors.BaseSelector = selectors.DefaultSelector()  # closed by close()
         self.conns: dict[int, _Conn] = {}
