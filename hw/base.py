@@ -140,12 +140,8 @@ class ErrorBudget:
     __slots__ = ("consecutive", "label", "limit", "total", "what", "where")
 
     def __init__(self, limit: int, label: str, where: str, what: str = "failed ticks"):
-        self.limit = limit
-        self.label = label
-        self.where = where
-        self.what = what
-        self.consecutive = 0
-        self.total = 0
+        self.limit, self.label, self.where, self.what = limit, label, where, what
+        self.consecutive = self.total = 0  # failures in a row, and ever
 
     def ok(self) -> None:
         self.consecutive = 0

@@ -221,15 +221,9 @@ class FrameParser:
         self.capacity = capacity
         self.buf = bytearray(capacity)
         self.view = memoryview(self.buf)
-        self.start = 0
-        self.end = 0
-        self.seq = 0
-        self.payload_start = 0
-        self.payload_len = 0
-        self.frames = 0
-        self.crc_errors = 0
-        self.bad_length = 0
-        self.discarded_bytes = 0
+        self.start = self.end = 0  # the unparsed bytes: buf[start:end]
+        self.seq = self.payload_start = self.payload_len = 0  # the last frame's (valid until the next call)
+        self.frames = self.crc_errors = self.bad_length = self.discarded_bytes = 0  # counters
         self.overflows = 0
 
     def reset(self) -> None:
