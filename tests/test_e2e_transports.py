@@ -13,6 +13,7 @@ whose gain differs from the loop's linear model by 10 % (so the tracking error i
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_helpers import DaemonProc, FakeClock, config_text, loop_parts
+from daemon_helpers import DaemonProc, FakeClock, config_text, loop_parts, wait_for
 
 pytest.importorskip("serial")
 pytest.importorskip("pymodbus")
@@ -191,25 +192,15 @@ def test_circle_over_pty_serial_and_modbus_tcp_tracks_like_the_in_process_driver
     assert rc == 0
     results["in-process"] = (nrmse(rows), rows)
     # pty serial
-    p = fresh()
-    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
-    try:
-        opts = {"port": emu.path, "timeout_s": 2.0, "watchdog_ms": 0}
-        rc, rows, st, _ = run_loop(SerialDriver(), stage, opts)
+    with serial_emulator(fresh()) as emu:
+        rc, rows, st, _ = run_loop(SerialDriver(), stage, {"port": emu.path, "timeout_s": 2.0, "watchdog_ms": 0})
         assert rc == 0 and st["timeouts"] == 0 and st["crc_errors"] == 0
         results["serial"] = (nrmse(rows), rows)
-    finally:
-        emu.stop()
     # Modbus TCP on loopback
-    p = fresh()
-    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3)).start()
-    try:
-        opts = {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 2.0}
-        rc, rows, st, _ = run_loop(ModbusDriver(), stage, opts)
+    with modbus_emulator(fresh()) as memu:
+        rc, rows, st, _ = run_loop(ModbusDriver(), stage, modbus_opts(memu, timeout_s=2.0))
         assert rc == 0 and st["timeouts"] == 0 and st["exception_responses"] == 0
         results["modbus"] = (nrmse(rows), rows)
-    finally:
-        memu.stop()
     base = results["in-process"][0]
     assert math.isfinite(base) and base > 0
     for name in ("serial", "modbus"):
@@ -225,106 +216,85 @@ def assert_all_recorded(rows):
     assert np.array_equal(rows[:, L.ROW_K], np.arange(rows.shape[0]))  # no recorded tick lost
 
 
-def wait_for(pred, timeout=10.0):
-    import time
+@contextlib.contextmanager
+def serial_emulator(p):
+    """The pty serial device emulator on plant ``p``, stopped when the block ends."""
+    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
+    try:
+        yield emu
+    finally:
+        emu.stop()
 
-    deadline = time.monotonic() + timeout
-    while not pred() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return pred()
+
+@contextlib.contextmanager
+def modbus_emulator(p, **kw):
+    """The Modbus TCP device emulator (loopback) on plant ``p``, stopped when the block ends."""
+    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3), **kw).start()
+    try:
+        yield memu
+    finally:
+        memu.stop()
+
+
+def at_ticks(actions):
+    """A run_loop hook: at tick k, call ``actions[k]()`` (a fault injected mid-run)."""
+    return lambda k: actions[k]() if k in actions else None
+
+
+def modbus_opts(memu, **kw):
+    return {"host": "127.0.0.1", "port": memu.port, "registers": MAP, **kw}
 
 
 def test_serial_crc_errors_mid_run_are_counted_and_survived():
-    p = LinearPlant()
-    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
-    try:
-        def hook(k):
-            if k == 600:
-                emu.inject("corrupt_crc", 4)
-            if k == 900:
-                emu.inject("garbage", 3)
-
+    with serial_emulator(LinearPlant()) as emu:
+        hook = at_ticks({600: lambda: emu.inject("corrupt_crc", 4), 900: lambda: emu.inject("garbage", 3)})
         rc, rows, st, loop = run_loop(SerialDriver(), False, {"port": emu.path, "timeout_s": 2.0}, hook)
         assert rc == 0 and loop.fault == L.F_NONE
         assert loop.derr_total == 4 and st["crc_errors"] == 4 and st["discarded_bytes"] > 0
         assert_all_recorded(rows)
         assert rows.shape[0] >= N_TICKS
-    finally:
-        emu.stop()
 
 
 def test_serial_device_going_silent_mid_run_faults_and_outputs_go_safe():
-    p = LinearPlant()
-    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
-    try:
-        def hook(k):
-            if k == 500:
-                emu.inject("silent")
-
+    with serial_emulator(LinearPlant()) as emu:
         rc, rows, st, loop = run_loop(SerialDriver(), False,
-                                      {"port": emu.path, "timeout_s": 0.02, "max_consecutive_errors": 5}, hook)
+                                      {"port": emu.path, "timeout_s": 0.02, "max_consecutive_errors": 5},
+                                      at_ticks({500: lambda: emu.inject("silent")}))
         assert loop.fault in (L.F_DRIVER, L.F_DRIVER_ERRORS)
         assert st["timeouts"] >= 1
-        assert wait_for(lambda: emu.stops >= 1)  # STOP reached the (still listening) device
+        wait_for(lambda: emu.stops >= 1, timeout=10)  # STOP reached the (still listening) device
         np.testing.assert_array_equal(emu.u, np.zeros(3))
         assert_all_recorded(rows)
-    finally:
-        emu.stop()
 
 
 def test_serial_device_disappearing_mid_run_faults_and_every_tick_is_recorded():
-    p = LinearPlant()
-    emu = SerialDeviceEmulator(p.step, 3, v_min=p.v_min, v_max=p.v_max, v_safe=np.zeros(3)).start()
-    try:
-        def hook(k):
-            if k == 500:
-                emu.inject("close")
-
-        rc, rows, st, loop = run_loop(SerialDriver(), False,
-                                      {"port": emu.path, "timeout_s": 0.5, "watchdog_ms": 50}, hook)
+    with serial_emulator(LinearPlant()) as emu:
+        rc, rows, st, loop = run_loop(SerialDriver(), False, {"port": emu.path, "timeout_s": 0.5, "watchdog_ms": 50},
+                                      at_ticks({500: lambda: emu.inject("close")}))
         assert loop.fault == L.F_DRIVER
         assert st["disconnects"] == 1
         assert_all_recorded(rows)
-    finally:
-        emu.stop()
 
 
 def test_modbus_exception_responses_mid_run_are_counted_and_survived():
-    p = LinearPlant()
-    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3)).start()
-    try:
-        def hook(k):
-            if k == 700:
-                memu.fail_next(3)
-
-        rc, rows, st, loop = run_loop(ModbusDriver(), False,
-                                      {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 2.0},
-                                      hook)
+    with modbus_emulator(LinearPlant()) as memu:
+        rc, rows, st, loop = run_loop(ModbusDriver(), False, modbus_opts(memu, timeout_s=2.0),
+                                      at_ticks({700: lambda: memu.fail_next(3)}))
         assert rc == 0 and loop.fault == L.F_NONE
         assert st["exception_responses"] == 3 and loop.derr_total >= 2  # write errors are counted by the driver
         assert_all_recorded(rows)
-    finally:
-        memu.stop()
 
 
 def test_modbus_server_going_away_mid_run_faults_and_the_device_watchdog_goes_safe():
-    p = LinearPlant()
-    memu = ModbusDeviceEmulator(p.step, parse_map(MAP, "r", 3), v_safe=np.zeros(3), watchdog_s=0.1).start()
-    try:
-        def hook(k):
-            if k == 500:
-                memu.go_away()
-
+    with modbus_emulator(LinearPlant(), watchdog_s=0.1) as memu:
         rc, rows, st, loop = run_loop(ModbusDriver(), False,
-                                      {"host": "127.0.0.1", "port": memu.port, "registers": MAP, "timeout_s": 0.2,
-                                       "reconnect": {"attempts": 0}}, hook)
+                                      modbus_opts(memu, timeout_s=0.2, reconnect={"attempts": 0}),
+                                      at_ticks({500: memu.go_away}))
         assert loop.fault == L.F_DRIVER
         assert st["disconnects"] == 1
-        assert wait_for(lambda: memu.watchdog_trips >= 1)  # nobody can write any more: the device goes safe
+        wait_for(lambda: memu.watchdog_trips >= 1, timeout=10)  # nobody can write any more: the device goes safe
         np.testing.assert_array_equal(memu.u, np.zeros(3))
         assert_all_recorded(rows)
-    finally:
-        memu.stop()
 
 
 # ---- the real daemon (separate processes, real pacing) --------------------------------------------------
