@@ -3,6 +3,7 @@ drives (pzctl.sim.modbus_device), plus the register map's parsing, codec and bat
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -33,6 +34,16 @@ def plant(u):
 
 def start_emu(regs, **kw):
     return ModbusDeviceEmulator(plant, parse_map(regs, "r", 3), v_safe=SAFE, **kw).start()
+
+
+@contextlib.contextmanager
+def emulator(regs, **kw):
+    """:func:`start_emu`, stopped when the block ends."""
+    emu = start_emu(regs, **kw)
+    try:
+        yield emu
+    finally:
+        emu.stop()
 
 
 def make_driver(port, regs, **opts):
@@ -122,8 +133,7 @@ def test_register_map_from_yaml_file(tmp_path):
 # ---- over the wire ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("regs", [INPUT_MAP, HOLDING_MAP], ids=["fc16+fc04", "fc23"])
 def test_tracks_the_plant_over_tcp(regs):
-    emu = start_emu(regs)
-    try:
+    with emulator(regs) as emu:
         d = make_driver(emu.port, regs)
         info = d.activate()
         assert info.extra["requests_per_tick"] == (2 if regs is INPUT_MAP else 1)
@@ -139,15 +149,12 @@ def test_tracks_the_plant_over_tcp(regs):
         assert emu.requests - r0 == 30 * info.extra["requests_per_tick"]  # batched as the map allows
         d.shutdown()
         np.testing.assert_allclose(emu.u, SAFE)
-    finally:
-        emu.stop()
 
 
 def test_scaled_integer_registers_little_word_order():
     regs = {"word_order": "little", "setpoint": {"addresses": [0, 10, 20], "type": "int32", "scale": 1e5},
             "position": {"table": "input", "address": 5, "type": "int32", "scale": 1e-3, "offset": -100.0}}
-    emu = start_emu(regs)
-    try:
+    with emulator(regs) as emu:
         d = make_driver(emu.port, regs)
         d.activate()
         out = np.zeros(3)
@@ -156,13 +163,10 @@ def test_scaled_integer_registers_little_word_order():
         np.testing.assert_allclose(emu.u, [1.23456, 2.5, 7.0], atol=1e-5)
         np.testing.assert_allclose(out, plant([1.23456, 2.5, 7.0]), atol=2e-3)
         d.shutdown()
-    finally:
-        emu.stop()
 
 
 def test_exception_responses_are_counted_and_n_in_a_row_fault_then_safe():
-    emu = start_emu(INPUT_MAP)
-    try:
+    with emulator(INPUT_MAP) as emu:
         d = make_driver(emu.port, INPUT_MAP, max_consecutive_errors=3)
         d.activate()
         ticks(d, 3)
@@ -182,13 +186,10 @@ def test_exception_responses_are_counted_and_n_in_a_row_fault_then_safe():
         np.testing.assert_allclose(emu.u, SAFE)
         assert d.state is DriverState.FAULT
         d.reset()
-    finally:
-        emu.stop()
 
 
 def test_timeouts_are_counted_and_late_answers_do_not_poison_later_ticks():
-    emu = start_emu(HOLDING_MAP)
-    try:
+    with emulator(HOLDING_MAP) as emu:
         d = make_driver(emu.port, HOLDING_MAP, timeout_s=0.1)
         d.activate()
         ticks(d, 3)
@@ -207,13 +208,10 @@ def test_timeouts_are_counted_and_late_answers_do_not_poison_later_ticks():
             d.read(out)
             np.testing.assert_allclose(out, plant(u), rtol=1e-6)
         d.shutdown()
-    finally:
-        emu.stop()
 
 
 def test_server_goes_away_and_comes_back():
-    emu = start_emu(INPUT_MAP)
-    try:
+    with emulator(INPUT_MAP) as emu:
         d = make_driver(emu.port, INPUT_MAP, timeout_s=0.2, max_consecutive_errors=1000,
                         reconnect={"attempts": 100, "interval_s": 0.05})
         d.activate()
@@ -233,13 +231,10 @@ def test_server_goes_away_and_comes_back():
         np.testing.assert_allclose(out, plant([2.0, 2.0, 2.0]), rtol=1e-6)
         d.shutdown()
         np.testing.assert_allclose(emu.u, SAFE)
-    finally:
-        emu.stop()
 
 
 def test_server_gone_for_good_is_a_fault():
-    emu = start_emu(INPUT_MAP)
-    try:
+    with emulator(INPUT_MAP) as emu:
         d = make_driver(emu.port, INPUT_MAP, timeout_s=0.2, reconnect={"attempts": 2, "interval_s": 0.01})
         d.activate()
         ticks(d, 2)
@@ -251,13 +246,10 @@ def test_server_gone_for_good_is_a_fault():
                 time.sleep(0.01)
         d.fault("gone")
         d.reset()
-    finally:
-        emu.stop()
 
 
 def test_device_watchdog_goes_safe_when_the_host_stops():
-    emu = start_emu(INPUT_MAP, watchdog_s=0.1)
-    try:
+    with emulator(INPUT_MAP, watchdog_s=0.1) as emu:
         d = make_driver(emu.port, INPUT_MAP)
         d.activate()
         ticks(d, 2, u=(8.0, 8.0, 8.0))
@@ -267,13 +259,10 @@ def test_device_watchdog_goes_safe_when_the_host_stops():
             time.sleep(0.02)
         np.testing.assert_allclose(emu.u, SAFE)
         d.shutdown()
-    finally:
-        emu.stop()
 
 
 def test_a_device_that_does_not_serve_the_map_is_refused():
-    emu = start_emu(INPUT_MAP)
-    try:
+    with emulator(INPUT_MAP) as emu:
         regs = {"setpoint": {"address": 0}, "position": {"table": "input", "address": 50}}
         d = make_driver(emu.port, regs)
         with pytest.raises(DriverFault, match="does not serve the register map"):
@@ -283,8 +272,6 @@ def test_a_device_that_does_not_serve_the_map_is_refused():
         with pytest.raises(DriverFault):
             d.activate()
         d.reset()
-    finally:
-        emu.stop()
 
 
 def test_nothing_listening_is_a_clear_fault():
