@@ -260,3 +260,36 @@ def test_fused_law_tail_with_servo_and_decoupler_equals_numpy_law():
         yf += 0.05 * (20 * (fast.u - 5.0) - yf)  # the plant: each law sees its own output
         yr += 0.05 * (20 * (ref.u - 5.0) - yr)
     assert worst <= 1e-12 * 100, worst  # measured 7.6e-14 (the limited ticks' state maps, fed back)
+
+
+def test_fused_law_tail_allocates_nothing_on_a_limited_tick():
+    """A tick whose output is limited (range or slew: the applied value differs from the compensator's
+    prediction) maps the forward plays back in the compiled tail through a scratch row of the
+    compensator's flat buffer: no allocation there by numba's runtime (the round-3 tail allocated
+    np.empty(nh) on each; tracemalloc cannot see numba's allocations, NRT's own counters can)."""
+    from numba.core.runtime import _nrt_python, rtsys
+
+    from pzctl.control.law import RUN, Mode
+
+    rng = np.random.default_rng(7)
+    fast, _ = _law_pair(default_model(seed=1), rng, mode=Mode.COMP)
+    fast.set_reference(_Src(rng), 0.0)
+    y = np.zeros(3)
+    for k in range(50):
+        fast.step(k * 2e-4, y, True, RUN)
+    was_on = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()
+    try:
+        per_tick = {True: set(), False: set()}  # allocations per tick, limited ticks and the others
+        for k in range(50, 2050):
+            a0 = rtsys.get_allocation_stats().alloc
+            fast.step(k * 2e-4, y, True, RUN)
+            a1 = rtsys.get_allocation_stats().alloc
+            per_tick[not np.array_equal(fast.u, fast.comp._pred)].add(a1 - a0)
+    finally:
+        if not was_on:
+            _nrt_python.memsys_disable_stats()
+    # numba wraps each array argument of a call from Python in a MemInfo (5 per call): a constant count,
+    # the same for every tick; the round-3 tail's np.empty added one on each limited tick
+    assert per_tick[True] and per_tick[False]  # both branches ran
+    assert per_tick[True] == per_tick[False] and len(per_tick[True]) == 1

@@ -84,6 +84,7 @@ class Compensator:
         self._mf = np.empty((A, nh, nh))
         self._mi = np.empty((A, nh, nh))
         self._rh = np.empty((A, nh))
+        self._zf_tick = np.zeros(nh)  # the compiled tail's scratch row (a limited tick): no allocation per tick
         # S⁻¹ elements | creep states | constant 1 (offset)
         self._rsi = np.zeros((A, ns))
         self._slo = np.empty((A, ns))
@@ -122,8 +123,8 @@ class Compensator:
     _KERNEL_FIELDS = ("_rsi", "_slo", "_shi", "_sk", "_wv", "_pm_rhi", "_zi", "_zi_pred", "_whi", "_pred",
                       "_pm_rk", "_zc", "_alpha")
     #: and those the fused law tail (kernels.comp_law_tail_py) also reads: the forward-play state maps
-    #: of a limited tick (offsets after A nh ns nc in ``_idx``)
-    _KERNEL_FIELDS2 = ("_mf", "_mi", "_rh", "_x0")
+    #: of a limited tick and its scratch row (offsets after A nh ns nc in ``_idx``)
+    _KERNEL_FIELDS2 = ("_mf", "_mi", "_rh", "_x0", "_zf_tick")
 
     def _rehome(self) -> bool:
         """With the compiled tick available (pzctl.mpi.kernels), move its buffers into one flat array, so

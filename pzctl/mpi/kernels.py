@@ -200,7 +200,8 @@ def comp_law_tail_py(b: np.ndarray, idx: np.ndarray, lb: np.ndarray, r: np.ndarr
     state-map products of a limited tick are summed left to right here (numpy's matmul may pair them
     differently: 1e-12, tests/test_compensator_fast.py). Returns 1 when u_c was not finite, else 0.
 
-    idx: the compensator's offsets (``Compensator._idx``: 13 buffers, A nh ns nc, then _mf _mi _rh _x0);
+    idx: the compensator's offsets (``Compensator._idx``: 13 buffers, A nh ns nc, then _mf _mi _rh _x0
+    _zf_tick);
     lb: the law's buffers (``LAW_FIELDS``, A values each). ``action``: 0 run, 1 safe, 2 hold.
     ``yd_is_r``: the desired input is r (no decoupler or servo correction): copied here."""
     A = idx[13]
@@ -251,7 +252,7 @@ def comp_law_tail_py(b: np.ndarray, idx: np.ndarray, lb: np.ndarray, r: np.ndarr
     else:
         # Compensator._follow_applied: forward plays under the applied value, mapped back to inverse states
         mf, mi, rh, x0 = idx[17], idx[18], idx[19], idx[20]
-        zf = np.empty(nh)
+        zf = b[idx[21] : idx[21] + nh]  # the compensator's scratch row (a view: no allocation in the tick)
         for i in range(A):
             zi0 = idx[6] + i * nh1
             m0 = mi + i * nh * nh
