@@ -20,6 +20,11 @@ def test_bench_tick_reports_percentiles_and_reference():
     # the ratio is what it says: the reference tick's median over the product tick's, from the same run
     assert res["ratio_p50"] == res["reference"]["p50_us"] / res["tick"]["p50_us"]
     assert res["sizes"]["weights_per_axis"] == 27
+    # p50 is the median of the 3 blocks' medians (1000 ticks each); the floor is timed in the same blocks
+    assert res["tick"]["blocks"] == 3 and res["tick"]["pooled_p50_us"] > 0
+    f = res["call_floor"]
+    assert f["n"] == 3000 and 0 < f["p50_us"] < res["reference"]["p50_us"]
+    assert res["tick_minus_floor_p50_us"] == res["tick"]["p50_us"] - f["p50_us"]
     assert res["targets"]["p50_met"] == (res["tick"]["p50_us"] <= res["targets"]["p50_us"])
 
 
@@ -86,3 +91,20 @@ def test_null_driver_runs_the_loop_without_io():
         assert "driver.options" in str(exc)
     else:
         raise AssertionError("unknown option accepted")
+
+
+def test_block_median_summary():
+    """p50 of blocked samples is the median of the block medians: one slow block (a load burst) moves
+    the pooled median, not the blocked one."""
+    import numpy as np
+
+    from pzctl.bench.stats import summarize_us
+
+    rng = np.random.default_rng(int(np.random.SeedSequence().entropy % 2**31))
+    ns = rng.normal(2000, 50, 5000)
+    ns[2000:4000] += 3000  # two of five blocks slowed as a whole
+    s = summarize_us(ns, 1000)
+    assert s["blocks"] == 5 and abs(s["p50_us"] - 2.0) < 0.05
+    assert s["pooled_p50_us"] > s["p50_us"] + 0.01
+    assert summarize_us(ns)["p50_us"] == s["pooled_p50_us"]
+    assert "blocks" not in summarize_us(ns[:1500], 1000)  # fewer than two blocks: the plain median

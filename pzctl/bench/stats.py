@@ -5,12 +5,22 @@ from __future__ import annotations
 import numpy as np
 
 
-def summarize_us(ns: np.ndarray) -> dict[str, float]:
-    """p50/p99/p99.9/max/mean in µs from durations in ns."""
+def summarize_us(ns: np.ndarray, block: int | None = None) -> dict[str, float]:
+    """p50/p99/p99.9/max/mean in µs from durations in ns.
+
+    With ``block``: ``p50_us`` is the median of the per-block medians (samples in consecutive blocks of
+    that size), ``pooled_p50_us`` the plain median. A block the machine's load slowed as a whole moves
+    one block median, not the figure (the pooled median moved 2.2–3.4 µs between two runs on a shared VM)."""
     us = np.asarray(ns, dtype=float) / 1e3
+    out = {"n": int(us.size)}
+    if block is not None and us.size >= 2 * block:
+        nb = us.size // block
+        out["p50_us"] = float(np.median(np.median(us[: nb * block].reshape(nb, block), axis=1)))
+        out["pooled_p50_us"] = float(np.percentile(us, 50))
+        out["blocks"] = nb
     return {
-        "n": int(us.size),
-        "p50_us": float(np.percentile(us, 50)),
+        **out,
+        "p50_us": out.get("p50_us", float(np.percentile(us, 50))),
         "p99_us": float(np.percentile(us, 99)),
         "p99_9_us": float(np.percentile(us, 99.9)),
         "max_us": float(us.max()),

@@ -93,7 +93,11 @@ class ReferenceTick:
             ring_row[3 + i] = y_meas[i]
 
 
-def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
+#: ticks per block: every variant runs a block in turn (the same machine load); p50 = median of block medians
+BLOCK = 1000
+
+
+def run(n_ticks: int = 200_000, seed: int = 0, realtime: bool = False) -> dict:
     model = default_model(seed=seed)
     from pzctl.mpi import kernels
 
@@ -132,6 +136,15 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
     rowbuf = np.zeros(2 * n_axes)
     u = rowbuf[:n_axes]
 
+    def step_commit_tick(c: Compensator, uo: np.ndarray, rg: np.ndarray, rb: np.ndarray):
+        def tick(k: int) -> None:  # step and commit as two calls (compiled or numpy, as ``c`` was built)
+            row = k & 4095
+            c.step(yd_tab[row], uo)
+            c.commit(uo)
+            rb[n_axes:] = ym_tab[row]
+            rg[row] = rb
+        return tick
+
     if bound is not None:
         k_tail = bound.kernel
         flat, idx, _ = bound.args
@@ -142,23 +155,11 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
             rowbuf[n_axes:] = ym_tab[row]
             ring[row] = rowbuf
     else:
-        def fast_tick(k: int) -> None:
-            row = k & 4095
-            comp.step(yd_tab[row], u)
-            comp.commit(u)
-            rowbuf[n_axes:] = ym_tab[row]
-            ring[row] = rowbuf
+        fast_tick = step_commit_tick(comp, u, ring, rowbuf)
 
-    u_np = np.empty(n_axes)
-    ring_np = np.zeros_like(ring)
-
-    def np_tick(k: int) -> None:
-        row = k & 4095
-        comp_np.step(yd_tab[row], u_np)
-        comp_np.commit(u_np)
-        r = ring_np[row]
-        r[:n_axes] = u_np
-        r[n_axes:] = ym_tab[row]
+    rowbuf_np = np.zeros(2 * n_axes)
+    u_np = rowbuf_np[:n_axes]
+    np_tick = step_commit_tick(comp_np, u_np, np.zeros_like(ring), rowbuf_np)
 
     yd_list = yd_tab.tolist()
     ym_list = ym_tab.tolist()
@@ -180,22 +181,12 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
             raise AssertionError(f"reference and fast tick disagree at tick {k}: {u_ref[0]} vs {u[0]}")
         if np.abs(u - u_np).max() > 1e-12 * (1 + np.abs(u_np).max()):
             raise AssertionError(f"compiled and numpy tick disagree at tick {k}: {u_np} vs {u}")
-    # a fixed busy loop of about the tick's length: its tail is the machine's own jitter floor
-    def busy(n: int) -> float:
-        acc = 0.0
-        for i in range(n):
-            acc += i
-        return acc
+    # the floor: an empty tick timed the same way (two clock reads and a Python call): what the timing
+    # itself costs; tick − floor is the tick's own work (the busy loop used before was scaled to the
+    # tick's own length, so it was no floor)
+    def empty_tick(k: int) -> None:
+        return None
 
-    n_busy = 50
-    t0 = time.perf_counter_ns()
-    for _ in range(2000):
-        fast_tick(0)
-    per_tick = (time.perf_counter_ns() - t0) / 2000
-    t0 = time.perf_counter_ns()
-    for _ in range(2000):
-        busy(n_busy)
-    n_busy = max(1, int(n_busy * per_tick / ((time.perf_counter_ns() - t0) / 2000)))
     res: dict[str, Any] = {}
     if realtime:
         # as the loop process runs the tick: SCHED_FIFO, 1 ns timer slack, mlockall (best effort)
@@ -210,21 +201,17 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
         ref_ns = np.empty(n_ticks, dtype=np.int64)
         np_ns = np.empty(n_ticks, dtype=np.int64)
         two_ns = np.empty(n_ticks, dtype=np.int64)
-        busy_ns = np.empty(n_ticks, dtype=np.int64)
+        floor_ns = np.empty(n_ticks, dtype=np.int64)
         clock = time.perf_counter_ns
-        block = 1000
-        timed = ((fast_tick, fast_ns), (ref_tick, ref_ns), (np_tick, np_ns), (two_call_tick, two_ns))
-        for start in range(0, n_ticks, block):
-            stop = min(start + block, n_ticks)
+        timed = ((fast_tick, fast_ns), (ref_tick, ref_ns), (np_tick, np_ns), (two_call_tick, two_ns),
+                 (empty_tick, floor_ns))
+        for start in range(0, n_ticks, BLOCK):
+            stop = min(start + BLOCK, n_ticks)
             for tick, out in timed:
                 for k in range(start, stop):
                     t0 = clock()
                     tick(k)
                     out[k] = clock() - t0
-            for k in range(start, stop):
-                t0 = clock()
-                busy(n_busy)
-                busy_ns[k] = clock() - t0
             # a real-time thread that never sleeps is frozen by the kernel's RT throttling (~50 ms/s);
             # the loop sleeps every tick, so give the same slack here (~5 % of the time)
             time.sleep(0.0015)
@@ -237,12 +224,13 @@ def run(n_ticks: int = 100_000, seed: int = 0, realtime: bool = False) -> dict:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             except OSError:
                 pass
-    res["tick"] = summarize_us(fast_ns)
-    res["reference"] = summarize_us(ref_ns)
-    res["machine_floor"] = summarize_us(busy_ns)
-    res["machine_floor"]["what"] = f"plain-Python busy loop of {n_busy} additions, same blocks"
-    res["numpy_tick"] = summarize_us(np_ns)
-    res["two_call_tick"] = summarize_us(two_ns)
+    res["tick"] = summarize_us(fast_ns, BLOCK)
+    res["reference"] = summarize_us(ref_ns, BLOCK)
+    res["call_floor"] = summarize_us(floor_ns, BLOCK)
+    res["call_floor"]["what"] = "an empty Python call timed the same way (two clock reads + the call), same blocks"
+    res["tick_minus_floor_p50_us"] = res["tick"]["p50_us"] - res["call_floor"]["p50_us"]
+    res["numpy_tick"] = summarize_us(np_ns, BLOCK)
+    res["two_call_tick"] = summarize_us(two_ns, BLOCK)
     res["two_call_tick"]["what"] = "comp.step + comp.commit as two compiled calls + two ring-slice writes (round 2)"
     res["one_call"] = bound is not None
     res["compiled"] = bool(comp._fast)

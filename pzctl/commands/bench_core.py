@@ -40,9 +40,10 @@ def run_tick(args) -> int:
     rows = [("pzctl tick" + (" (compiled)" if res.get("compiled") else ""), t)]
     if "numpy_tick" in res:
         rows.append(("numpy path (fallback)", res["numpy_tick"]))
-    rows += [("python reference", r), ("machine floor (busy)", res["machine_floor"])]
+    rows += [("python reference", r), ("call floor (empty)", res["call_floor"])]
     for name, s in rows:
         print(f"{name:22s} {s['p50_us']:8.2f} {s['p99_us']:8.2f} {s['p99_9_us']:9.2f} {s['max_us']:8.1f}")
+    print(f"p50 = median of {t.get('blocks', 1)} block medians; tick − floor {res['tick_minus_floor_p50_us']:.2f} µs")
     print(f"reference / pzctl (p50): {res['ratio_p50']:.2f}x   targets p50 <= {res['targets']['p50_us']:g} µs: "
           f"{'met' if res['targets']['p50_met'] else 'MISSED'}, p99 <= 30 µs: "
           f"{'met' if res['targets']['p99_met'] else 'MISSED'}")
