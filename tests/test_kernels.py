@@ -259,3 +259,29 @@ def test_daemon_runs_and_swaps_without_numba(tmp_path):
         assert st["state"] == "running" and st["fault"] is None, st
         assert st["weights"]["swaps"] > 0 and st["solver"]["solves"] > 0, st["solver"]
     assert "Traceback" not in d.log_text()
+
+
+@pytest.mark.parametrize("seed", [0, 1, int(np.random.SeedSequence().entropy % 2**31)])
+def test_superposition_inverse_compiled_equals_numpy_bit_for_bit(seed):
+    """params.superposition_inverse through kernels.sup_inverse (a process with numba loaded) and its
+    numpy code give the same bits: zero threshold anywhere (also first and last), weights over 12 decades,
+    negative partial weights, and the involution."""
+    from pzctl.mpi.params import superposition_inverse
+
+    assert kernels.kernel("sup_inverse") is not None
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        n = int(rng.integers(1, 16))
+        i0 = int(rng.integers(0, n))
+        r = np.zeros(n)
+        r[i0 + 1 :] = np.cumsum(rng.uniform(0.01, 5, n - i0 - 1))
+        r[:i0] = -np.cumsum(rng.uniform(0.01, 5, i0))[::-1]
+        w = rng.uniform(-0.05, 1, n) * 10.0 ** rng.uniform(-6, 6)
+        w[i0] = abs(w[i0]) + 1e-3
+        a = superposition_inverse(r, w)
+        with kernels.disabled():
+            b = superposition_inverse(r, w)
+            bb = superposition_inverse(*b)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        aa = superposition_inverse(*a)
+        assert np.array_equal(aa[0], bb[0]) and np.array_equal(aa[1], bb[1])

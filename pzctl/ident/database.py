@@ -24,7 +24,8 @@ class Database:
     @classmethod
     def from_regressor(cls, phi: np.ndarray, x: np.ndarray) -> Database:
         """One matrix product per window (not per sample)."""
-        return cls(phi.T @ phi, phi.T @ x, float(x @ x), int(x.size), float(np.ptp(x)) if x.size else 0.0)
+        # (max − min is what np.ptp computes, without its wrapper's ~10 µs)
+        return cls(phi.T @ phi, phi.T @ x, float(x @ x), int(x.size), float(x.max() - x.min()) if x.size else 0.0)
 
     def __add__(self, other: Database) -> Database:
         return Database(self.A + other.A, self.b + other.b, self.c + other.c, self.n + other.n,

@@ -351,6 +351,39 @@ def stage_step_py(cf: np.ndarray, ci: np.ndarray, vprev: np.ndarray, w: np.ndarr
         y[i] = yi
 
 
+def sup_inverse_py(r: np.ndarray, w: np.ndarray, i0: int, r_inv: np.ndarray, w_inv: np.ndarray) -> None:
+    """(r', w') of S⁻¹ from (r, w) of S, written into r_inv, w_inv (``params.superposition_inverse``, its
+    numpy code: the partial sums are np.cumsum's sequential sums, each side outward from the zero threshold
+    ``i0``; slope σ_k = w_i0 + Σ w, w'_k = 1/σ_k − 1/σ_(k−1), r'_k = σ_k r_k − Σ w r): the same bits."""
+    n = r.shape[0]
+    w0 = w[i0]
+    inv0 = 1.0 / w0
+    w_inv[i0] = inv0
+    r_inv[i0] = 0.0
+    c = 0.0
+    d = 0.0
+    prev = inv0
+    for k in range(i0 + 1, n):
+        c = c + w[k]
+        sp = w0 + c
+        q = 1.0 / sp
+        w_inv[k] = q - prev
+        prev = q
+        d = d + w[k] * r[k]
+        r_inv[k] = sp * r[k] - d
+    c = 0.0
+    d = 0.0
+    prev = inv0
+    for k in range(i0 - 1, -1, -1):
+        c = c + w[k]
+        sp = w0 + c
+        q = 1.0 / sp
+        w_inv[k] = q - prev
+        prev = q
+        d = d + w[k] * r[k]
+        r_inv[k] = sp * r[k] - d
+
+
 def qp_scale_py(A: np.ndarray, b: np.ndarray, rr: np.ndarray, pr: np.ndarray, G: np.ndarray, x_l: np.ndarray,
                 P: np.ndarray, Gs: np.ndarray, c: np.ndarray, lb: np.ndarray, d: np.ndarray) -> bool:
     """The identification QP's scaling (``IdentQP.solve``) in one pass: False if A or b holds a non-finite
@@ -460,7 +493,8 @@ _PY: dict[str, Callable[..., Any]] = {"creep_scan": creep_scan_py, "clamp_scan":
                                       "regress": regress_py,
                                       "comp_step": comp_step_py, "comp_commit": comp_commit_py,
                                       "comp_law_tail": comp_law_tail_py, "stage_step": stage_step_py,
-                                      "qp_scale": qp_scale_py, "params_ok": params_ok_py}
+                                      "qp_scale": qp_scale_py, "params_ok": params_ok_py,
+                                      "sup_inverse": sup_inverse_py}
 #: eager signatures for the kernels a control tick calls: compiled (or loaded from the cache) when the
 #: compensator is built, never inside a tick; another argument type raises TypeError instead of compiling
 _SIG = {"comp_step": "void(f8[::1], i8[::1], f8[::1], f8[::1])",
@@ -505,6 +539,17 @@ def kernel(name: str) -> Callable[..., Any] | None:
         fn = jit(_PY[name])
     _compiled[name] = fn
     return fn
+
+
+def kernel_if_loaded(name: str) -> Callable[..., Any] | None:
+    """``kernel(name)`` in a process that has numba imported already (the daemon's processes, the
+    identification), else None: small helpers (a parameter check, S⁻¹) must not make a command that only
+    reads a config pay numba's import (~0.5 s) for a 40 µs saving."""
+    import sys
+
+    if name in _compiled:
+        return _compiled[name]
+    return kernel(name) if "numba" in sys.modules else None
 
 
 class disabled:

@@ -81,6 +81,10 @@ def superposition_inverse(r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.
     i0 = int(np.flatnonzero(r == 0)[0])
     w_inv = np.empty_like(w)
     r_inv = np.empty_like(r)
+    k = _kernels.kernel_if_loaded("sup_inverse") if r.ndim == w.ndim == 1 and r.shape == w.shape else None
+    if k is not None:  # compiled, the same bits (one call instead of ~15 numpy calls; per axis per database)
+        k(np.ascontiguousarray(r), np.ascontiguousarray(w), i0, r_inv, w_inv)
+        return r_inv, w_inv
     w_inv[i0] = 1.0 / w[i0]
     r_inv[i0] = 0.0
     # positive side, outward: slopes σ_i = w_0 + Σ_{1..i} w_j
@@ -150,7 +154,7 @@ class AxisParams:
     def validate(self, axis: str = "?") -> None:
         """Raise ModelError naming the axis and the violated condition."""
 
-        ok = _kernels.kernel("params_ok")
+        ok = _kernels.kernel_if_loaded("params_ok")
         if ok is not None and self.w_k.shape == (self.r_k.size, self.lam.size):
             # the same conditions compiled (one call instead of ~25 numpy calls, run per axis per database
             # by the online identifier); a failure falls through to the checks below for the message
