@@ -12,7 +12,7 @@ def summarize_us(ns: np.ndarray, block: int | None = None) -> dict[str, float]:
     that size), ``pooled_p50_us`` the plain median. A block the machine's load slowed as a whole moves
     one block median, not the figure (the pooled median moved 2.2–3.4 µs between two runs on a shared VM)."""
     us = np.asarray(ns, dtype=float) / 1e3
-    out = {"n": int(us.size)}
+    out: dict[str, float] = {"n": int(us.size)}
     if block is not None and us.size >= 2 * block:
         nb = us.size // block
         out["p50_us"] = float(np.median(np.median(us[: nb * block].reshape(nb, block), axis=1)))
