@@ -21,7 +21,7 @@ what the limits let through (conditional integration: ``Servo.commit`` after the
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -77,9 +77,9 @@ class ControlLaw:
     ``servo``: a :class:`pzctl.control.servo.Servo` (modes servo, comp+servo, comp+dec+servo).
     """
 
-    def __init__(self, axes: Sequence[Any], ts: float, comp, decoupler=None, mode: Mode = Mode.COMP,
+    def __init__(self, axes: Sequence[Any], ts: float, comp: Any, decoupler: Any = None, mode: Mode = Mode.COMP,
                  transition_s: float = 0.05, r: np.ndarray | None = None, u: np.ndarray | None = None,
-                 servo=None) -> None:
+                 servo: Any = None) -> None:
         n = len(axes)
         self.n = n
         self.ts = float(ts)
@@ -127,7 +127,7 @@ class ControlLaw:
         self.src_t0 = 0.0
         self._tail = self._bind_tail()
 
-    def _bind_tail(self):
+    def _bind_tail(self) -> Callable[..., int] | None:
         """The compensator's fused tail (step → blend → limits → commit in one compiled call,
         pzctl.mpi.kernels.comp_law_tail_py; issue 13), or None: the numpy path below runs. The law's
         per-axis buffers move into one flat array (views of the same names), as the kernel reads them."""
@@ -143,7 +143,8 @@ class ControlLaw:
             v[:] = getattr(self, f)
             setattr(self, f, v)
         self._lb = lb
-        return bind(lb)
+        tail: Callable[..., int] = bind(lb)
+        return tail
 
     # ---- commands (idle time) --------------------------------------------------------------------------
     def set_mode(self, mode: Mode) -> None:
@@ -156,7 +157,7 @@ class ControlLaw:
             raise ValueError(self.servo_dec_error)
         self.mode = mode
 
-    def set_reference(self, src, t0: float) -> None:
+    def set_reference(self, src: Any, t0: float) -> None:
         self.src = src
         self.src_t0 = t0
 
