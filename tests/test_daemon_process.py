@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from daemon_helpers import DaemonProc, config_text, daemon_env, pids_alive, record_then_sigkill, wait_for
 
+from pzctl.daemon.config import MAX_SPEED_UM_S, MIN_SPEED_UM_S
 from pzctl.daemon.recorder import read_recording
 
 LIN = "daemon_helpers:LinearDriver"
@@ -221,7 +222,7 @@ def test_zero_length_repeated_at_rest_and_infinite_speed_moves_neither_crash_nor
         # refused by the CLI's argument check, naming the option, the value and the range
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert "--speed" in p.stderr and "'Infinity'" in p.stderr and "µm/s" in p.stderr, p.stderr
-        for speed in (True, 0, -1.0, 1e300, "fast"):
+        for speed in (True, 0, -1.0, 1e300, 1e-300, "fast"):
             rep = c.request("move", target=[1.0, 0.0, 0.0], speed=speed)
             assert rep["ok"] is False and "speed" in rep["error"], (speed, rep)
         cur = c.status()["reference_um"]
@@ -349,6 +350,30 @@ def test_record_start_refuses_a_name_whose_extension_picks_no_format(tmp_path):
         c.stop()
         assert d.wait(60) == 0
     assert rows > 0 and read_recording(area / "X.CSV")["t"].size == rows
+
+
+def test_a_sigkilled_daemons_shared_memory_is_removed_at_the_next_start(tmp_path):
+    """Blocks are named pzctl_<creator pid>_…: a daemon killed with SIGKILL (its process group, resource
+    tracker included) leaves them in /dev/shm; the next daemon's start removes those whose creator is dead,
+    and a clean stop leaves none of its own."""
+    def blocks(pid):
+        return sorted(n for n in os.listdir("/dev/shm") if n.startswith(f"pzctl_{pid}_"))
+
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        pid = c.status()["pids"]["supervisor"]
+        left = blocks(pid)
+        assert len(left) >= 4, left  # sample ring, status, heartbeats, weights
+        d.kill()
+    wait_for(lambda: not pids_alive([pid]), timeout=30)
+    assert blocks(pid) == left  # the leak this guards against: nothing else removes them
+    with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
+        assert blocks(pid) == []
+        pid2 = c.status()["pids"]["supervisor"]
+        assert len(blocks(pid2)) >= 4
+        assert "removed stale shared memory" in d.log_text()
+        c.stop()
+        assert d.wait(60) == 0
+    assert blocks(pid2) == []
 
 
 def test_a_fifo_never_blocks_the_drain_or_stop(tmp_path):
@@ -484,7 +509,7 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
             def move(self, x, y, z, s):
                 rep = c.request("move", target=[x, y, z], speed=s)
                 nums = all(isinstance(v, float) and abs(v) <= 14.0 for v in (x, y, z))
-                good_s = s is None or (type(s) in (int, float) and 0 < s <= 1e6)
+                good_s = s is None or (type(s) in (int, float) and MIN_SPEED_UM_S <= s <= MAX_SPEED_UM_S)
                 if rep["ok"]:
                     assert nums and good_s, rep
 
@@ -521,7 +546,7 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
                 rep = c.request("track_data", rows=rows)
                 assert rep["ok"] == (n >= 2 and not bad), rep
 
-            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", "", "c.txt"]))
+            @rule(name=st.sampled_from(["a.csv", "b.f64", "/tmp/x.csv", "../x.csv", ""]))
             def record(self, name):
                 if c.status()["recording"]:
                     rep = c.request("record_stop")
