@@ -44,6 +44,10 @@ class ConfigError(PzctlError, ValueError):
         loc = f"{where}: " if where else ""
         super().__init__(f"{loc}{path}: got {shown(value)}, expected {expected}")
 
+    def __reduce__(self) -> tuple[type, tuple[object, ...]]:
+        # pickled back from a worker process (sim table1 --jobs): keep its four fields
+        return (type(self), (self.path, self.value, self.expected, self.where))
+
 
 class DataError(PzctlError, ValueError):
     """A data file (CSV recording, parameter file) cannot be used as it is."""
