@@ -536,7 +536,7 @@ def test_a_large_command_reaches_the_session_loop():
 
 
 def test_a_session_whose_loop_cannot_be_built_leaves_no_shared_memory_behind():
-    """The shipped servo's 329 Hz notch is refused at 500 Hz (above Nyquist): the session's constructor
+    """The shipped servo's 329 Hz notch is refused at 500 Hz in mode comp+servo (above Nyquist): the constructor
     raises that one error and unlinks the shared memory it had created (``pzctl identify --rate 500``
     warned of 3 leaked objects)."""
     import dataclasses
@@ -547,7 +547,9 @@ def test_a_session_whose_loop_cannot_be_built_leaves_no_shared_memory_behind():
     from pzctl.errors import ConfigError
     from pzctl.experiments.session import Session
 
-    cfg = dataclasses.replace(load_config(str(resources.shipped(resources.SIM_CONFIG))), rate_hz=500.0)
+    # in a servo mode (in mode comp a servo unusable at the rate is only left out: tests/test_table1.py)
+    cfg = dataclasses.replace(load_config(str(resources.shipped(resources.SIM_CONFIG))), rate_hz=500.0,
+                              mode="comp+servo")
     before = set(os.listdir("/dev/shm"))
     with pytest.raises(ConfigError, match="Nyquist"):
         Session(cfg)

@@ -148,3 +148,34 @@ def test_a_replay_of_a_session_is_the_session_bit_for_bit():
     e_ideal = np.abs(rec.r[m, 0] - ideal[m, 0]).mean()
     e_comp = np.abs(rec.r[m, 0] - rec.y[m, 0]).mean()
     assert e_ideal < 0.5 * e_comp  # the linear start model (no identification here) is far from the inverse
+
+
+def test_a_servo_unusable_at_the_rate_only_turns_the_servo_modes_off(tmp_path):
+    """The shipped servo's 329 Hz notch cannot run at 500 Hz (Nyquist 250 Hz). In mode comp that leaves
+    the servo out (the loop runs; asking for a servo mode says why and what to do); in a servo mode it is
+    an error naming control.servo; a servo file wrong at its own design rate is an error in any mode."""
+    import pickle
+    import shutil
+
+    from pzctl.errors import ConfigError, ModelError
+    from pzctl.experiments.session import Session
+
+    cfg = experiment_config(rate_hz=500.0, patch={"ident.enabled": False})
+    with Session(cfg) as s:
+        assert s.loop.law.servo is None and "Nyquist" in s.loop.servo_unusable
+        rep = s.command({"kind": "mode", "mode": "comp+servo"})
+        assert not rep["ok"] and "Nyquist" in rep["error"] and "pzctl identify --servo-out" in rep["error"]
+        assert s.command({"kind": "mode", "mode": "comp+dec"})["ok"]
+    with pytest.raises(ConfigError, match=r"control\.servo.*a mode without the servo"):
+        Session(experiment_config(rate_hz=500.0, patch={"ident.enabled": False, "control.mode": "comp+servo"}))
+    # a ConfigError raised in a worker of `sim table1 --jobs N` comes back whole (it used not to unpickle)
+    e = pickle.loads(pickle.dumps(ConfigError("control.servo", "x.yaml", "a servo", "cfg.yaml:3")))
+    assert (e.path, e.value, e.expected, e.where) == ("control.servo", "x.yaml", "a servo", "cfg.yaml:3")
+    # a servo whose own design is broken (unstable at its design rate too) stays an error in mode comp
+    src = ROOT / "config" / "servo-xyz200m.yaml"
+    bad = tmp_path / "servo-bad.yaml"
+    bad.write_text(src.read_text().replace("ki:", "ki: 1.0e+9 #", 1))
+    shutil.copy(ROOT / "config" / "decoupler-xyz200m.yaml", tmp_path / "decoupler-xyz200m.yaml")
+    cfg_bad = experiment_config(rate_hz=500.0, patch={"ident.enabled": False, "control.servo": str(bad)})
+    with pytest.raises(ModelError, match="unstable"):
+        Session(cfg_bad)

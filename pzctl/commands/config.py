@@ -39,7 +39,10 @@ def _load_referenced(cfg) -> None:
     from pzctl.daemon.loop import load_decoupler, load_servo
 
     load_decoupler(cfg)
-    load_servo(cfg)  # checked at the loop's rate: an unstable servo is refused here, as at start
+    # checked at the loop's rate, as at start: refused if the mode uses it, else a warning (servo modes off)
+    import sys
+
+    load_servo(cfg, lambda why: print(f"warning: the servo modes are off at this rate: {why}", file=sys.stderr))
     if cfg.driver_name == "sim":
         from pzctl.hw.sim_driver import SimDriver
         from pzctl.sim.stage import load_stage

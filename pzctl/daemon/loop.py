@@ -100,8 +100,9 @@ class Loop:
         self.y = self.row[ROW_FIXED + 2 * n : ROW_FIXED + 3 * n]
         # the control law computes into r and u (row views); reference → decoupler → compensator → blend
         # → limits → commit, all in pzctl.control.law
+        self.servo_unusable: str | None = None  # why the config's servo is left out at this rate (mode comp)
         self.law = ControlLaw(ax, self.ts, comp, decoupler, P.MODE_CODES[cfg.mode], cfg.transition_s,
-                              r=self.r, u=self.u, servo=load_servo(cfg))
+                              r=self.r, u=self.u, servo=load_servo(cfg, self._servo_unusable))
         self.stat = np.zeros(status_size(n))
         self.wbuf = np.zeros(weights.n) if weights is not None else None
         # counters
@@ -536,6 +537,9 @@ class Loop:
             # never by a driver shutdown that would step a held output to the safe value
             self.stop_requested = True
 
+    def _servo_unusable(self, reason: str) -> None:
+        self.servo_unusable = reason
+
     def _event(self, msg: dict) -> None:
         try:
             self.conn.send(msg)
@@ -576,6 +580,8 @@ class Loop:
             if "dec" in m.split("+") and self.dec is None:
                 return {"ok": False, "error": f"mode {m} needs a decoupler: set control.decoupler in the config"}
             if "servo" in m.split("+") and self.law.servo is None:
+                if self.servo_unusable:
+                    return {"ok": False, "error": f"mode {m} needs the servo, not usable here: {self.servo_unusable}"}
                 return {"ok": False, "error": f"mode {m} needs a servo: set control.servo in the config"}
             self.law.set_mode(P.MODE_CODES[m])
             return {"ok": True, "mode": m}
@@ -678,14 +684,49 @@ def load_decoupler(cfg):
     return load(cfg.resolve(cfg.decoupler), axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
 
 
-def load_servo(cfg):
-    """The config's servo (control.servo), discretised and checked at the loop's rate; None without one."""
+def load_servo(cfg, on_unusable=None):
+    """The config's servo (control.servo), discretised and checked at the loop's rate; None without one.
+
+    A servo that cannot run at this rate (a notch above Nyquist, a closed loop unstable there) is an error
+    when the config's mode uses it, with what to do about it. Otherwise (mode comp with the shipped servo at
+    500 Hz) it is left out: None, and ``on_unusable`` gets the reason, which the mode command gives when a
+    servo mode is asked for. A file that is wrong at its own design rate is always an error."""
     path = getattr(cfg, "servo", None)
     if path is None:
         return None
     from pzctl.control.servo import load_servo as load
+    from pzctl.errors import ConfigError, ModelError
 
-    return load(cfg.resolve(path), axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
+    full = cfg.resolve(path)
+    try:
+        return load(full, axes=cfg.axis_names, ts=1.0 / cfg.rate_hz)
+    except (ConfigError, ModelError) as exc:
+        design_ts = _servo_design_ts(full)
+        if design_ts is None or design_ts == 1.0 / cfg.rate_hz:
+            raise  # not a question of the rate: the file itself
+        load(full, axes=cfg.axis_names, ts=design_ts)  # raises if the file is wrong at its own rate too
+        reason = (f"{exc} (control.servo {path} was designed at {1.0 / design_ts:g} Hz, the loop runs at "
+                  f"{cfg.rate_hz:g} Hz: re-design it at this rate with pzctl identify --servo-out, or run at "
+                  f"{1.0 / design_ts:g} Hz)")
+        if "servo" in cfg.mode.split("+"):
+            raise ConfigError("control.servo", path, f"a servo usable at the loop's rate for mode {cfg.mode}: "
+                              f"{reason}; or a mode without the servo") from None
+        if on_unusable is not None:
+            on_unusable(reason)
+        return None
+
+
+def _servo_design_ts(path: str) -> float | None:
+    """The sample time a servo file was designed at (its ``ts``), or None when it cannot be read."""
+    try:
+        import yaml
+
+        from pzctl.validate import read_referenced
+
+        ts = yaml.safe_load(read_referenced(path, "control.servo")).get("ts")
+        return float(ts) if isinstance(ts, int | float) and not isinstance(ts, bool) and ts > 0 else None
+    except Exception:
+        return None
 
 
 def loop_main(cfg, shm_names: dict, conn, driver_factory=None) -> int:
