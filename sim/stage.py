@@ -366,13 +366,18 @@ class Stage:
             a, w, ph = self._hum
             y += fx.tone(t, a, w, ph)
         if self._quant:
-            if self._qmask is None:
-                y *= self._inv_lsb
-                np.rint(y, out=y)
-                y *= self._lsb
-            else:
-                q = self._qmask
-                y[q] = np.rint(y[q] * self._inv_lsb[q]) * self._lsb[q]
+            self._quantise(y)
+
+    def _quantise(self, y: np.ndarray) -> None:
+        """Round a sample (n,) or a block (N, n) in place to each axis's resolution (an axis with 0 is
+        left as it is); one home for step() and simulate(), bit for bit the same."""
+        if self._qmask is None:
+            y *= self._inv_lsb
+            np.rint(y, out=y)
+            y *= self._lsb
+        else:
+            q = self._qmask
+            y[..., q] = np.rint(y[..., q] * self._inv_lsb[q]) * self._lsb[q]
 
     # ---- batch --------------------------------------------------------------------------------------
     def simulate(self, U: np.ndarray) -> np.ndarray:
@@ -437,13 +442,7 @@ class Stage:
             a, w, ph = self._hum
             Y += fx.tone(t[:, None], a, w, ph)
         if self._quant:
-            if self._qmask is None:
-                Y *= self._inv_lsb
-                np.rint(Y, out=Y)
-                Y *= self._lsb
-            else:
-                q = self._qmask
-                Y[:, q] = np.rint(Y[:, q] * self._inv_lsb[q]) * self._lsb[q]
+            self._quantise(Y)
         self.k = k0 + n_s
         if self._dout.on:
             Y = self._dout.batch(Y, k0)

@@ -20,7 +20,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 
@@ -82,8 +82,18 @@ def _asdict(obj: Any) -> Any:
 
 
 class _Plain:
+    #: fields left out of to_dict(): always (``_omit``), or when their value is None (``_omit_none``)
+    _omit: ClassVar[tuple[str, ...]] = ()
+    _omit_none: ClassVar[tuple[str, ...]] = ()
+
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: _asdict(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+        out = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            if f.name in self._omit or (v is None and f.name in self._omit_none):
+                continue
+            out[f.name] = _asdict(v)
+        return out
 
 
 # ---- per-axis sections ------------------------------------------------------------------------------------
@@ -185,11 +195,7 @@ class MpiConfig(_Plain):
             x0=x0_default if self.x0 is None else self.x0,
         )
 
-    def to_dict(self) -> dict[str, Any]:
-        d = super().to_dict()
-        if self.x0 is None:
-            d.pop("x0")
-        return d
+    _omit_none: ClassVar[tuple[str, ...]] = ("x0",)
 
 
 @dataclass(frozen=True)
@@ -236,11 +242,7 @@ class HysteresisConfig(_Plain):
             mpi=mpi,
         )
 
-    def to_dict(self) -> dict[str, Any]:
-        d = super().to_dict()
-        if self.mpi is None:
-            d.pop("mpi")
-        return d
+    _omit_none: ClassVar[tuple[str, ...]] = ("mpi",)
 
 
 @dataclass(frozen=True)
@@ -332,10 +334,7 @@ class AxisConfig(_Plain):
             sensor=SensorConfig.parse(d.get("sensor"), f"{path}.sensor", c),
         )
 
-    def to_dict(self) -> dict[str, Any]:
-        d = super().to_dict()
-        d.pop("name")
-        return d
+    _omit: ClassVar[tuple[str, ...]] = ("name",)
 
 
 # ---- coupling ---------------------------------------------------------------------------------------------
