@@ -127,6 +127,37 @@ def gain_change(gains: dict[str, np.ndarray]) -> dict[str, Any]:
     return out
 
 
+def fsm_coupling_ratios(directory: str, band_hz: tuple[float, float] = (2.0, 10.0)) -> dict[str, Any]:
+    """The FSM benchmark's coupling against its driving actuator's own response, per level: column-
+    normalised |G_ij|/|G_jj| (same actuator j, another output i: the output-side share of the motion) and
+    the phase of G_ij/G_jj [°], mean over the lines in ``band_hz`` (the estimator of ``pzctl.control.fsm``).
+    A coupling proportional to the actuator's own displacement (the stage's model) keeps the ratio at every
+    level; its phase tells whether the coupling has dynamics (0° or 180°: static)."""
+    from pzctl.control.fsm import fsm_frf
+
+    out: dict[str, Any] = {}
+    for lv in FSM_LEVELS:
+        G = fsm_frf(directory, lv).band(*band_hz).H.mean(axis=0)
+        d = np.diag(G)[None, :]
+        out[lv] = {"ratio": np.abs(G) / np.abs(d), "phase_deg": np.degrees(np.angle(G / d))}
+    return out
+
+
+def smarthysteresis_latency(path: str, max_delay: int = 150) -> tuple[int | None, float]:
+    """The measured input → displacement latency of the SmartHysteresis record [samples, s], from its
+    turning points after the step at 3.26 s (``pzctl.ident.offline.turning_point_latency``: independent of
+    the loop model; the offline fit's cross-validation picks the same delay)."""
+    from pzctl.analysis.io import load_smarthysteresis
+    from pzctl.ident.offline import turning_point_latency
+
+    rec = load_smarthysteresis(path)
+    u, y = rec.u["x"], rec.y["x"]
+    ts = float(np.median(np.diff(rec.t)))
+    lo = int(np.searchsorted(rec.t, 3.4))
+    d, _ = turning_point_latency(u, y, lo, u.size, max_delay)
+    return d, (d * ts if d is not None else float("nan"))
+
+
 def stage_gain_levels(stage, axis: str = "x", peaks_v: tuple[float, ...] = (2 / 3, 4 / 3, 2.0),
                       f_hi: float = 10.0, n_period: int = 8192, seed: int = 1) -> dict[str, float]:
     """The stage's low-frequency gain [µm/V] on one axis at several excitation levels, measured as the FSM's

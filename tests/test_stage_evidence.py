@@ -73,3 +73,35 @@ def test_stage_creep_continues_beyond_the_compensators_slowest_eigenvalue():
     # log(t): about the same growth in every decade, also beyond 10 s
     assert d_late == pytest.approx(per_decade, rel=0.35), (d_early, d_late)
     assert d_early == pytest.approx(per_decade, rel=0.35), (d_early, d_late)
+
+
+def test_fsm_coupling_is_static_and_follows_its_actuator():
+    """Evidence for the stage's coupling model (issue 10, round 4): on the real FSM the output-side share
+    of an actuator's motion keeps its phase at 0° or 180° within 5° over 2–10 Hz (no coupling dynamics at the
+    trajectories' frequencies) and, from 100 to 300 mV, changes by at most 11 % on five of the six
+    off-diagonal elements (the smallest one, |G_12|/|G_22| ≈ 0.14, by −31 %): a coupling proportional to the
+    driving actuator's displacement, as the stage models it; no amplitude-dependent coupling to add."""
+    from pzctl.sim.calibration import fsm_coupling_ratios
+
+    r = fsm_coupling_ratios(str(FSM))
+    off = ~np.eye(3, dtype=bool)
+    for lv in ("100", "200", "300"):
+        ph = np.abs(r[lv]["phase_deg"][off])
+        assert np.all(np.minimum(ph, 180.0 - ph) < 8.0), (lv, r[lv]["phase_deg"])
+    change = (r["300"]["ratio"] / r["100"]["ratio"])[off]
+    assert np.sum(np.abs(change - 1.0) <= 0.11) == 5 and change.min() == pytest.approx(0.69, abs=0.03)
+
+
+SMART = ROOT.parent / "shared" / "data" / "smarthysteresis_piezo" / "hysteresis_v_150_1hz.csv"
+
+
+@pytest.mark.skipif(not SMART.exists(), reason="../shared/data/smarthysteresis_piezo absent")
+def test_smarthysteresis_has_a_10_ms_latency():
+    """A real piezo set-up's input → measured displacement latency: 54 samples at 5 kHz (10.8 ms) from the
+    turning points. The FSM benchmark's (diagonal phase 8° at 125 Hz, 19° at 350 Hz) is ≈ 0.15 ms: a property
+    of the measurement chain, not of the actuator; the XYZ200M's chain is unmeasured, so the stage's delay
+    effect stays off (docs/table1.md)."""
+    from pzctl.sim.calibration import smarthysteresis_latency
+
+    d, s = smarthysteresis_latency(str(SMART))
+    assert d is not None and 45 <= d <= 60 and s == pytest.approx(d / 5000.0, rel=1e-3)
