@@ -158,6 +158,42 @@ def smarthysteresis_latency(path: str, max_delay: int = 150) -> tuple[int | None
     return d, (d * ts if d is not None else float("nan"))
 
 
+def smarthysteresis_preisach_fit(path: str, delay: int = 0, split_s: float = 8.0) -> dict[str, Any]:
+    """The stage's Preisach class fitted to the SmartHysteresis loop (40 plays on ±150 V, the stage's four
+    shape parameters + an output offset, least squares on 3.3 s … ``split_s``, input delayed by ``delay``
+    samples): rms residual [µm] on the fit and on the rest (hold-out), beside the record's rest noise.
+    Compare ``pzctl fit FILE --train-until 8`` (the mPI class) on the same record."""
+    from pzctl.sim.hysteresis import PreisachBank
+    from pzctl.sim.stage_config import HysteresisConfig
+    from scipy.optimize import least_squares
+
+    from pzctl.analysis.io import load_smarthysteresis
+
+    rec = load_smarthysteresis(path)
+    t, u, y = rec.t, rec.u["x"], rec.y["x"]
+    if delay:
+        u = np.r_[np.full(delay, u[0]), u[:-delay]]
+    tr, ho = (t >= 3.3) & (t < split_s), t >= split_s
+
+    def model(p: np.ndarray) -> np.ndarray:
+        h = HysteresisConfig(n_plays=40, r_max_v=150.0, scale_um_per_v=abs(p[0]), width=float(np.clip(p[1], 0, 0.99)),
+                             decay_v=abs(p[2]), asymmetry=float(np.clip(p[3], -0.99, 0.99)))
+        return PreisachBank([h]).batch(u[:, None], None)[:, 0] + p[4]
+
+    best = None
+    for w0 in (0.2, 0.4, 0.6):
+        for d0 in (20.0, 50.0, 100.0):
+            r = least_squares(lambda p: (model(p) - y)[tr], [0.13, w0, d0, 0.0, -1.7], x_scale=[0.01, 0.1, 10, 0.1, 1])
+            if best is None or r.cost < best.cost:
+                best = r
+    assert best is not None
+    e = y - model(best.x)
+    return {"delay_samples": delay, "params": dict(zip(("scale_um_per_v", "width", "decay_v", "asymmetry", "offset_um"),
+                                                       map(float, best.x), strict=True)),
+            "rms_fit_um": float(np.sqrt(np.mean(e[tr] ** 2))), "rms_holdout_um": float(np.sqrt(np.mean(e[ho] ** 2))),
+            "rest_noise_um": float(np.std(y[(t > 0.5) & (t < 3.2)]))}
+
+
 def stage_gain_levels(stage, axis: str = "x", peaks_v: tuple[float, ...] = (2 / 3, 4 / 3, 2.0),
                       f_hi: float = 10.0, n_period: int = 8192, seed: int = 1) -> dict[str, float]:
     """The stage's low-frequency gain [µm/V] on one axis at several excitation levels, measured as the FSM's
