@@ -144,6 +144,11 @@ def run(args) -> int:
                 # a loaded machine misses ticks (held outputs, the reference jumps): say so beside the figures
                 "ticks": last.get("ticks"), "missed": last.get("missed"),
                 "rate_achieved_hz": last.get("rate_achieved_hz")})
+    # what the identification did (a loaded machine's databases span missed ticks and are not used: then no
+    # model is ever published and the demo shows the linear start model; say so instead of a bare figure)
+    sv = last.get("solver") or {}
+    res["identification"] = {k: sv.get(k) for k in ("solves", "published", "failures", "rejected_missed_ticks",
+                                                    "last_reason")}
     res["paper"] = paper_row(args.trajectory, args.mode)
     if args.json:
         print(json.dumps(res, indent=2))
@@ -151,6 +156,11 @@ def run(args) -> int:
         print(f"{args.trajectory}, mode {args.mode}, first {args.periods:g} periods after the start-up "
               f"identification: NRMSE " + ", ".join(f"{a} {v:.4f}" for a, v in res["nrmse"].items())
               + "; mean |error| " + ", ".join(f"{a} {v:.3f} µm" for a, v in res["mean_abs_um"].items()))
+        idn = res["identification"]
+        if not idn.get("published") and idn.get("rejected_missed_ticks"):
+            print(f"note: no identified model was published ({idn['rejected_missed_ticks']} databases spanned "
+                  f"missed ticks: the loop ran at {res.get('rate_achieved_hz') or 0:.0f} of {args.rate:g} Hz); "
+                  "these figures are the start model's, on a machine too loaded for this rate")
         if res["paper"]:
             print("paper's Table 1 (hardware, same column): " + ", ".join(
                 f"{a} {v:.4f} (demo/paper {res['nrmse'].get(a, float('nan')) / v:.2f}×)"
