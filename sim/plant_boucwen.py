@@ -5,8 +5,9 @@
       ─► coupling ON THE INPUT through a lag  x_i + g_ij·lag(x_j)          (stage: on h, lead-lag)
       ─► creep on the input  + Σ γ_k lag_τk(·)
       ─► mode ω²/(s²+2ζωs+ω²) TUSTIN-discretised, WIENER order (dynamics before the hysteresis)
-      ─► Bouc-Wen hysteresis (n = 1) on the mode output, dissipation falling with the rate if on,
-         plus a mild static asymmetry                                       = p [µm]
+      ─► Bouc-Wen hysteresis (n = 1) on the mode output in the piezo form p = k·m − k_h·w (Low & Guo
+         1995), passive (β ≥ |γ|), dissipation falling with the rate if on, plus a mild static
+         asymmetry                                                           = p [µm]
       ─► (extra resonance: a parallel mode, (1 − r)·p + r·M₂(p))
       ─► + c·lag(p_j²) (cross-coupling) + drift r·t + q·t²
       ─► sensor: p + a·p|p|/R + b·p³/R² (if on), + mains tone with its 3rd harmonic, + noise,
@@ -16,27 +17,23 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from pzctl.sim import effects as fx
-from pzctl.sim.plant_preisach import lag_filter, quantise16
+from pzctl.sim.linear import resonance_tustin
+from pzctl.sim.plant_preisach import AXES, U_CENTER, U_RANGE, Plant, lag_filter, quantise16
 from scipy.signal import lfilter
 
-AXES = ("x", "y")
-U_CENTER = 5.0
-U_RANGE = (0.0, 10.0)
+__all__ = ["AXES", "U_CENTER", "U_RANGE", "BoucWenWienerPlant", "bouc_wen", "draw_cause", "tustin_mode"]
 
 
 def tustin_mode(freq_hz: float, damping: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
-    """ω²/(s²+2ζωs+ω²) by the bilinear transform with pre-warping at ω (no latency of its own)."""
-    w = 2 * math.pi * freq_hz
-    ww = 2.0 / ts * math.tan(w * ts / 2.0)
-    K = 2.0 / ts
-    den = np.array([K * K + 2 * damping * ww * K + ww * ww, -2 * K * K + 2 * ww * ww,
-                    K * K - 2 * damping * ww * K + ww * ww])
-    return ww * ww * np.array([1.0, 2.0, 1.0]) / den[0], den / den[0]
+    """ω²/(s²+2ζωs+ω²) by the bilinear transform with pre-warping at ω (no latency of its own): the
+    stage's own discretisation (``pzctl.sim.linear.resonance_tustin``)."""
+    s = resonance_tustin(freq_hz, damping, ts)
+    return s.b, s.a
 
 
 def bouc_wen(x: np.ndarray, A: float, beta: float, gamma: float, rho_k: np.ndarray | None,
@@ -60,10 +57,7 @@ def bouc_wen(x: np.ndarray, A: float, beta: float, gamma: float, rho_k: np.ndarr
 
 
 @dataclass
-class BoucWenWienerPlant:
-    ts: float
-    seed: int
-    effects: dict[str, dict[str, Any]] = field(default_factory=dict)
+class BoucWenWienerPlant(Plant):
     family: str = "boucwen_wiener"
 
     def __post_init__(self) -> None:
@@ -73,16 +67,21 @@ class BoucWenWienerPlant:
         self.coupling = {(0, 1): float(rng.uniform(0.01, 0.04)), (1, 0): float(rng.uniform(-0.04, -0.01))}
         self.coupling_tau = float(rng.uniform(0.01, 0.03))
         self.creep = ((0.03, 0.3, 3.0, 30.0), tuple(float(rng.uniform(0.008, 0.015)) for _ in range(4)))
-        # β < γ: the slope is smallest right after a reversal (as in a Preisach/PI loop); loop opening 3–10 %
-        self.bw = [(1.0, float(rng.uniform(0.0, 0.08)), float(rng.uniform(0.15, 0.3))) for _ in AXES]
+        # passive Bouc-Wen, β ≥ |γ| (Ismail, Ikhouane & Rodellar 2009, the model's thermodynamically
+        # admissible class): w's slope is largest right after a reversal, so p = k·m − k_h·w has its
+        # smallest slope there and the loop runs counter-clockwise (the position lags the input), as a
+        # piezo's does. (Until round 4 this read β < γ with p = k·m + k_h·w: a clockwise loop, the output
+        # ahead of the input — an active element, which no PI/mPI with positive play weights can be, so
+        # the twin's plays all came out 0.) Loop opening 3–10 % of the stroke.
+        self.bw = []
+        for _ in AXES:
+            gamma = float(rng.uniform(0.0, 0.08))
+            beta = float(rng.uniform(0.15, 0.3))
+            self.bw.append((1.0, beta, gamma))
         self.k_lin = [float(rng.uniform(5.0, 6.0)) for _ in AXES]   # µm/V of the reversible part
-        self.k_hys = [float(rng.uniform(1.0, 1.8)) for _ in AXES]   # µm per unit w
+        self.k_hys = [float(rng.uniform(0.5, 1.0)) for _ in AXES]   # µm per unit w
         self.asym = [float(rng.uniform(-2e-3, 2e-3)) for _ in AXES]  # 1/µm, static output asymmetry
         self.noise_um = 0.004
-
-    def on(self, cause: str, i: int) -> dict[str, Any] | None:
-        e = self.effects.get(cause)
-        return e if e is not None and AXES[i] in e.get("axes", ()) else None
 
     def simulate(self, U: np.ndarray) -> np.ndarray:
         U = np.asarray(U, dtype=float)
@@ -110,7 +109,7 @@ class BoucWenWienerPlant:
             if e:
                 rk = float(e["k_s"]) * fx.rate_rho(m, self.ts, float(e["tau_s"]))
             A, beta, gamma = self.bw[i]
-            p = self.k_lin[i] * m + self.k_hys[i] * bouc_wen(m, A, beta, gamma, rk)
+            p = self.k_lin[i] * m - self.k_hys[i] * bouc_wen(m, A, beta, gamma, rk)
             P[:, i] = p + self.asym[i] * p * p
             e = self.on("resonance", i)
             if e:

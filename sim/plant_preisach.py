@@ -52,12 +52,25 @@ def quantise16(y: np.ndarray, range_um: float = SENSOR_RANGE_UM) -> np.ndarray:
 
 
 @dataclass
-class PreisachLagPlant:
-    """Built by :func:`make_plant` with drawn nominal parameters; ``effects`` {cause: params incl. axes}."""
+class Plant:
+    """What every plant family written for the analysis has: sample time, seed (it draws the nominal
+    parameters and the noise), the hidden causes {cause: params incl. ``axes``}, and a family name."""
 
     ts: float
     seed: int
     effects: dict[str, dict[str, Any]] = field(default_factory=dict)
+    family: str = ""
+
+    def on(self, cause: str, i: int) -> dict[str, Any] | None:
+        """The cause's parameters if it acts on axis i, else None."""
+        e = self.effects.get(cause)
+        return e if e is not None and AXES[i] in e.get("axes", ()) else None
+
+
+@dataclass
+class PreisachLagPlant(Plant):
+    """Drawn nominal parameters (from ``seed``); ``effects`` {cause: params incl. axes}."""
+
     family: str = "preisach_lag"
 
     def __post_init__(self) -> None:
@@ -88,10 +101,6 @@ class PreisachLagPlant:
         for i in range(len(AXES)):
             full = float(self.mus[i].sum())  # relay part swing from −1 to +1 is 2·Σμ
             self.mus[i] *= (0.45 * 2 * 5.0 * self.k_rev[i] / 0.55) / (2 * full)
-
-    def on(self, cause: str, i: int) -> dict[str, Any] | None:
-        e = self.effects.get(cause)
-        return e if e is not None and AXES[i] in e.get("axes", ()) else None
 
     def _preisach(self, xc: np.ndarray, mu: np.ndarray, widen: np.ndarray | None) -> np.ndarray:
         n = xc.size

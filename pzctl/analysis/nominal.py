@@ -338,20 +338,18 @@ def select_nominal_structure(u: np.ndarray, y: np.ndarray, ts: float, split: Spl
     """The offline fit's structure selection (:func:`pzctl.ident.offline.select_structure`: the latency
     from the input's turning points over 0..``latency_max_samples``, every model kind and size of
     ``spec["kinds"]`` by blocked cross-validation, the one-standard-error rule) on the fit part of one
-    axis (the amplifier-limited input). Returns (Structure, creep lags for it)."""
-    from pzctl.ident.offline import excited_taus, segments, select_structure, with_noise_floor
+    axis (the amplifier-limited input). Returns (the one-SE choice, every CV-scored candidate)."""
+    from pzctl.ident.offline import segments, select_structure, with_noise_floor
 
     hi = min(split.n_fit, max(split.burn, 0) + SELECT_ROWS)
     seg = with_noise_floor(segments(u, ts, 0, hi, detect_burn_in=True, n_folds=5), y)
-    chosen, _ = select_structure(u, y, ts, seg, max_delay=int(spec["latency_max_samples"]),
-                                 kinds=tuple(spec["kinds"]),
-                                 progress=(lambda m: progress(f"nominal structure: {m}")) if progress else None)
-    taus = excited_taus(u, ts, seg) if chosen.kind == "mpi+creep" else ()
-    return chosen, tuple(taus)
+    return select_structure(u, y, ts, seg, max_delay=int(spec["latency_max_samples"]),
+                            kinds=tuple(spec["kinds"]),
+                            progress=(lambda m: progress(f"nominal structure: {m}")) if progress else None)
 
 
 def forced_taus(u: np.ndarray, y: np.ndarray, ts: float, split: Split, s: Any) -> tuple[float, ...]:
-    """The creep lags a given structure gets: those the fit part excites (as the selection gives them)."""
+    """The creep lags a structure gets: those the fit part excites (as the selection gives them)."""
     if s.kind != "mpi+creep":
         return ()
     from pzctl.ident.offline import excited_taus, segments
@@ -360,11 +358,148 @@ def forced_taus(u: np.ndarray, y: np.ndarray, ts: float, split: Split, s: Any) -
     return tuple(excited_taus(u, ts, segments(u, ts, 0, hi, detect_burn_in=True, n_folds=5)))
 
 
+#: of every model kind, the candidate the twin itself also tries besides the CV's choices: its richest
+#: superposition operator at a middle play count. The offline fit's blocked CV scores a *static* mPI
+#: free-running over each left-out block: steps make the structural mode ring there, and a block whose
+#: input leaves the other blocks' range makes S extrapolate with its outermost slope, so its ranking of
+#: the superposition sizes is noise on such records (measured: CV 0.18 ± 0.05 for mPI(4, ±3) against
+#: 0.10 ± 0.008 for mPI(4, ±1) on effect-free stage data, where the fitted twins reach 0.045 and 0.096 on
+#: the report part; ``python -m pzctl.analysis.twin_error --oracle``)
+RICH = {"pi": (8, 0), "mpi": (12, 3), "mpi+creep": (12, 3)}
+#: a richer candidate is taken only if it lowers the twin's choose-part NRMSE by more than this share
+#: (the simplest of the near-equal ones, as the one-SE rule would)
+SIMPLER_WITHIN = 0.02
+
+
+def shortlist(per_axis: Sequence[tuple[Any, dict[Any, Any]]], kinds: Sequence[str]) -> list[tuple[str, int, int]]:
+    """(kind, plays, sup) the twin is fitted with and scored on the choose part: every axis's one-SE
+    choice and CV minimum, and RICH of every kind in ``kinds`` (ordered simplest first)."""
+    out: set[tuple[str, int, int]] = set()
+    for chosen, scored in per_axis:
+        out.add((chosen.kind, chosen.n_play, chosen.n_sup))
+        ok = {s: v for s, v in scored.items() if s.delay == chosen.delay and math.isfinite(v[0].mean)}
+        if ok:
+            b = min(ok, key=lambda s: ok[s][0].mean)
+            out.add((b.kind, b.n_play, b.n_sup))
+    for k in kinds:
+        if k in RICH:
+            out.add((k, *RICH[k]))
+    order = {k: i for i, k in enumerate(("linear", "pi", "mpi", "mpi+creep"))}
+    return sorted(out, key=lambda c: (order.get(c[0], 9), c[2], c[1]))
+
+
+def choose_nrmse(record: Record, model: TwinModel, sts: Sequence[States], split: Split) -> np.ndarray:
+    """Per axis, the twin's NRMSE on the choose part over the comparable rows (as the analysis scores)."""
+    from pzctl.analysis.effects import comparable_rows
+
+    U = record.U()
+    Y = record.Y()
+    Yh = model.simulate(U, list(sts))
+    sl = split.choose
+    ok = comparable_rows(U, split, record.ts)[sl]
+    rows = np.arange(Y.shape[0])[sl]
+    if ok.sum() >= 0.2 * rows.size:
+        rows = rows[ok]
+    return np.array([nrmse(Y[rows][:, [i]], Yh[rows][:, [i]]) for i in range(model.n)])
+
+
 def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=None,
                 structures: Sequence[Any] | None = None) -> tuple[TwinModel, list[States]]:
-    """The nominal twin on the fit part. ``structures`` (per axis, ``offline.Structure``): the hysteresis
-    structure to use instead of the offline fit's selection (the twin-error measurement's oracle,
-    :mod:`pzctl.analysis.twin_error`); None: the selection chooses."""
+    """The nominal twin on the fit part.
+
+    Its structure per axis: the latency from the offline fit's selection, and of the selection's
+    candidates (:func:`shortlist`) the one whose fitted twin has the lowest NRMSE on the choose part
+    (the simplest within SIMPLER_WITHIN of it). The twin, not the static mPI the offline CV scores, is
+    what the analysis compares with the record. ``structures`` (per axis, ``offline.Structure``): use
+    these instead (the twin-error measurement's oracle, :mod:`pzctl.analysis.twin_error`)."""
+    if structures is not None:
+        return _fit_structures(record, base, split, structures, progress)
+    from pzctl.ident.offline import Structure
+
+    spec = nominal_spec(base)
+    amp = amplifier_from(base, record.axes)
+    ue = input_chain(record.U(), amp, record.ts)
+    Y = record.Y()
+    per_axis = [select_nominal_structure(ue[:, i], Y[:, i], record.ts, split, spec, progress)
+                for i in range(len(record.axes))]
+    delays = [c.delay for c, _ in per_axis]
+    short = shortlist(per_axis, spec["kinds"])
+    if len(short) == 1 or split.n_choose is None:  # nothing to choose between, or nowhere to choose
+        return _fit_structures(record, base, split, [c for c, _ in per_axis], progress)
+    m0, st0 = _fit_structures(record, base, split, [c for c, _ in per_axis], progress)
+    cur = [(c.kind, c.n_play, c.n_sup) for c, _ in per_axis]
+    errs = {}
+    for c in short:
+        errs[c] = screen(record, m0, st0, split, c, ue)
+        if progress:
+            progress(f"nominal twin {c[0]}({c[1]}, ±{c[2]}): choose-part NRMSE "
+                     + ", ".join(f"{a} {v:.4f}" for a, v in zip(record.axes, errs[c], strict=True)))
+    pick = []
+    for i in range(len(record.axes)):
+        best = min(e[i] for e in errs.values())
+        pick.append(next(c for c in short if errs[c][i] <= best * (1 + SIMPLER_WITHIN)))
+    if pick == cur:
+        return m0, st0
+    m, st = _fit_structures(record, base, split, [Structure(*c, d) for c, d in zip(pick, delays, strict=True)],
+                            None)
+    if progress:
+        progress("nominal: " + ", ".join(f"axis {a}: {s}" for a, s in zip(record.axes, m.structures, strict=True))
+                 + " (the twin's choose-part error among the offline fit's candidates)")
+    return m, st
+
+
+def screen(record: Record, m0: TwinModel, st0: Sequence[States], split: Split, c: tuple[str, int, int],
+           ue: np.ndarray) -> np.ndarray:
+    """Per axis, the choose-part NRMSE of the twin ``m0`` with its hysteresis replaced by structure ``c``
+    (kind, plays, sup) on every axis: the mPI identified on the output with m0's dynamics and coupling
+    taken out, one pass of the linear part and one re-identification (a pass of :func:`converge`; the
+    full fixpoint is run for the structure chosen only)."""
+    from pzctl.ident.offline import Structure
+
+    Y = record.Y()
+    rows = split.fit
+    m = m0.copy()
+    sts = []
+    for i in range(m0.n):
+        s = Structure(*c, 0)
+        taus = forced_taus(ue[:, i], Y[:, i], record.ts, split, s)
+        mpi = s.kind in ("mpi", "mpi+creep")
+        yf = Y[rows, i]
+        g = make_grids(ue[:, i], yf - 0.5 * (float(yf.min()) + float(yf.max())), record.ts,
+                       float(m0.amp.u_center[i]), split.n_fit * record.ts,
+                       n_play=1 if s.kind == "linear" else s.n_play, n_sup=s.n_sup if mpi else 0, creep_taus=taus)
+        m.grids[i] = g
+        sts.append(shifted(states(ue[:, i], g), int(m0.latency[i]) if m0.latency is not None else 0))
+    m, ok = reidentify_on(m, m0, st0, sts, Y, rows)
+    if not ok.all():
+        return np.full(m0.n, np.inf)
+    priors = [m0.modes[i] for i in range(m0.n)]
+    decim = max(1, split.n_fit // 8000)
+    m = fit_linear(m, m.hysteresis(sts), Y, rows, priors, decim=decim)
+    m = reidentify(m, sts, Y, rows)
+    return choose_nrmse(record, m, sts, split)
+
+
+def reidentify_on(m: TwinModel, m0: TwinModel, st0: Sequence[States], sts: Sequence[States], Y: np.ndarray,
+                  rows: slice) -> tuple[TwinModel, np.ndarray]:
+    """The mPI of every axis of ``m`` (its grids, states ``sts``) identified on the output with what the
+    twin ``m0`` adds after its own mPI (dynamics, coupling, output terms, offset) taken out; and per axis
+    whether the identification succeeded."""
+    H0 = m0.hysteresis(list(st0))
+    Yh0 = m0.output(m0.linear(H0), np.arange(Y.shape[0]) * m0.ts)
+    out = m.copy()
+    ok = np.zeros(m.n, dtype=bool)
+    for i in range(m.n):
+        p = identify(sts[i], m.grids[i], Y[:, i] - (Yh0[:, i] - H0[:, i]), rows, m0.rw(i))
+        if p is not None:
+            out.params[i] = p
+            ok[i] = True
+    return out, ok
+
+
+def _fit_structures(record: Record, base: dict[str, Any], split: Split, structures: Sequence[Any],
+                    progress=None) -> tuple[TwinModel, list[States]]:
+    """The nominal twin with the given hysteresis structure per axis (its latency as the start)."""
     axes = record.axes
     ts = record.ts
     U, Y = record.U(), record.Y()
@@ -398,14 +533,10 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
         yf = Y[rows, i]
         yr = 0.5 * (float(yf.min()) + float(yf.max()))
         y_ref.append(yr)
-        if structures is None:
-            chosen, taus = select_nominal_structure(ue[:, i], Y[:, i], ts, split, spec, progress)
-        else:
-            chosen, taus = structures[i], forced_taus(ue[:, i], Y[:, i], ts, split, structures[i])
+        chosen = structures[i]
+        taus = forced_taus(ue[:, i], Y[:, i], ts, split, chosen)
         structs.append(chosen)
         lat[i] = chosen.delay
-        if progress:
-            progress(f"nominal: axis {a}: {chosen.label()} (the offline fit's selection)")
         mpi = chosen.kind in ("mpi", "mpi+creep")
         # plays span the whole record's input (known, it drives the simulation); S⁻¹ the fit part's output
         g = make_grids(ue[:, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts,
@@ -422,7 +553,7 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
         sts.append(st)
         base_sts.append(st0)
         if progress:
-            progress(f"nominal: mPI of axis {a} identified")
+            progress(f"nominal: mPI of axis {a} identified ({chosen.label()})")
     priors = [mode_prior(base, a, fs) for a in axes]
     gains = base.get("coupling", {}).get("gains", {}) or {}
     cpl = {}
