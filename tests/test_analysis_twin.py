@@ -1,0 +1,115 @@
+"""The nominal twin on effect-free records (issue 15): its structure choice, the plant families' loops,
+and the twin-error measurement (``pzctl.analysis.twin_error``).
+
+Evaluation seeds only (41–43, as ``tests/test_analysis_unseen.py``): nothing here set a threshold.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+from pzctl.sim.plant_boucwen import BoucWenWienerPlant
+from pzctl.sim.plant_preisach import PreisachLagPlant
+from pzctl.sim.scenarios import Case, case_record
+
+from pzctl.analysis.nominal import Split, base_config, fit_nominal, shortlist
+from pzctl.analysis.twin_error import twin_error
+from pzctl.ident.offline import CVScore, Structure
+
+FS = 2000.0
+
+
+def _branches(y: np.ndarray, x: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ascending, descending) branch of y over x on ``grid`` (one period of a triangle)."""
+    dx = np.gradient(x)
+    up = np.interp(grid, x[dx > 0], y[dx > 0])
+    o = np.argsort(x[dx < 0])
+    dn = np.interp(grid, x[dx < 0][o], y[dx < 0][o])
+    return up, dn
+
+
+@pytest.mark.parametrize("cls", [BoucWenWienerPlant, PreisachLagPlant])
+@pytest.mark.parametrize("seed", [41, 42, 43])
+def test_plant_loops_run_counter_clockwise_as_a_piezos(cls, seed):
+    """A piezo's position lags its input: on a slow triangle the descending branch lies above the
+    ascending one everywhere (a passive loop). boucwen_wiener's loop ran the other way until round 4
+    (β < γ with +k_h·w), which no PI/mPI with non-negative play weights can represent. Loop opening
+    3–12 % of the stroke (the families' stated 3–10 %, with creep adding to it)."""
+    ts = 1.0 / FS
+    t = np.arange(int(20 * FS)) * ts
+    x = 4 * (2 * np.abs(2 * ((0.1 * t) % 1.0) - 1) - 1)
+    U = np.column_stack([5 + x, 5 + x])
+    Y = cls(ts, seed).simulate(U)
+    sl = slice(int(10 * FS), int(20 * FS))
+    grid = np.linspace(-3.8, 3.8, 39)
+    for i in range(2):
+        up, dn = _branches(Y[sl, i], x[sl], grid)
+        gap = dn - up
+        assert gap.min() > 0, f"axis {i}: descending below ascending by {gap.min():.3g} µm (a clockwise loop)"
+        if cls is BoucWenWienerPlant:
+            share = gap.max() / np.ptp(Y[sl, i])
+            assert 0.03 <= share <= 0.12, share
+
+
+def test_shortlist_holds_the_cv_choices_and_every_kinds_richest():
+    def sc(m):
+        return (CVScore(m, 0.01, ()), None)
+
+    scored = {Structure("linear", 1, 0, 1): sc(0.20), Structure("mpi", 4, 1, 1): sc(0.10),
+              Structure("mpi", 8, 2, 1): sc(0.09), Structure("mpi", 8, 2, 3): sc(0.01)}  # other delay: ignored
+    got = shortlist([(Structure("mpi", 4, 1, 1), scored)], ["linear", "pi", "mpi"])
+    assert got == [("pi", 8, 0), ("mpi", 4, 1), ("mpi", 8, 2), ("mpi", 12, 3)]
+    # a kind not allowed by the nominal spec never enters
+    assert all(k != "mpi+creep" for k, _, _ in got)
+
+
+@cache
+def _stage_null(seed: int, seconds: float = 16.0):
+    return case_record(Case("stage", "multisine_steps", {}, {}, seed), seconds=seconds, fs=FS)
+
+
+def test_twin_choice_beats_the_offline_one_se_choice_on_effect_free_stage_data():
+    """Round 3's regression at its cause: on multisine + steps of the project's stage (no hidden effect)
+    the offline fit's one-SE rule picks mPI(4, ±1) or smaller (its static CV is dominated by the mode
+    ringing after steps and by S extrapolating in left-out blocks). The twin's own choose-part choice
+    must be at least as good on the report part — data used by neither choice — on both axes, and
+    clearly better on one."""
+    rec = _stage_null(43)
+    chosen = twin_error(rec)
+    base = base_config(rec, None)
+    from pzctl.analysis.nominal import amplifier_from, nominal_spec, select_nominal_structure
+    from pzctl.analysis.twin import input_chain
+
+    split = Split.of_record(rec.n, rec.ts, 0.4)
+    ue = input_chain(rec.U(), amplifier_from(base, rec.axes), rec.ts)
+    one_se = [select_nominal_structure(ue[:, i], rec.Y()[:, i], rec.ts, split, nominal_spec(base))[0]
+              for i in range(2)]
+    forced = twin_error(rec, structures=one_se)
+    a = np.array(list(chosen["nrmse_report"].values()))
+    b = np.array(list(forced["nrmse_report"].values()))
+    assert (a <= b * 1.05).all(), (chosen, forced)
+    assert (a <= 0.8 * b).any(), (chosen, forced)
+
+
+def test_twin_error_is_what_analyze_reports():
+    """The measurement is the analysis's own nominal twin: the same split, structure and report-part
+    NRMSE as ``analyze`` (no candidate causes fitted)."""
+    from pzctl.analysis.diagnose import analyze
+
+    rec = case_record(Case("boucwen_wiener", "periodic", {}, {}, 41), seconds=8.0, fs=FS)
+    res = analyze(rec, None, causes=())
+    te = twin_error(rec)
+    assert te["structures"] == res.ctx.nominal.structures
+    for a in rec.axes:
+        assert te["nrmse_report"][a] == pytest.approx(res.nominal_nrmse_per_axis[a], rel=1e-9)
+
+
+def test_forced_structures_are_the_twins():
+    rec = case_record(Case("preisach_lag", "triangle", {}, {}, 42), seconds=6.0, fs=FS)
+    split = Split.of_record(rec.n, rec.ts, 0.4)
+    s = [Structure("mpi", 8, 2, 1), Structure("pi", 6, 0, 0)]
+    m, _ = fit_nominal(rec, base_config(rec, None), split, structures=s)
+    assert m.structures == [x.label() for x in s]
+    assert m.params[0].r_s.size == 5 and m.params[1].r_s.size == 1 and m.params[1].r_h.size == 6
