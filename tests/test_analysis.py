@@ -97,8 +97,6 @@ REGRESSED = {
     ("drift", 1): "named saturation (gain 0.093)",
     ("resonance", 0): "named none",
     ("cross_coupling", 0): "named none (cross_coupling gain 0.16 on choose, not significant)",
-    ("periodic_disturbance", 0): "named right (142.98 Hz, 0.97 µm) but report-part gain 0.056 < 0.20",
-    ("periodic_disturbance", 1): "named saturation (gain 0.094)",
     ("saturation", 0): "named none (saturation gains 0.685 but is not significant)",
 }
 
@@ -129,8 +127,7 @@ def test_hidden_effect_is_named_with_its_parameters_and_gain(cause, seed):
     assert d["holdout"]["from_s"] < d["holdout"]["to_s"]
 
 
-@pytest.mark.parametrize("seed", _cases([0, 1], {0: "nominal NRMSE on the axis 0.077 (>= 0.05)",
-                                                 1: "nominal NRMSE on the axis 0.073 (>= 0.05)"}))
+@pytest.mark.parametrize("seed", [0, 1])
 def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(seed):
     """Documented limitation: a static gauge nonlinearity on one axis's position is absorbed by the mPI's
     superposition operator S (y = f(S[H[x]]) is again an mPI), so the nominal twin already explains it
@@ -144,7 +141,6 @@ def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(se
 
 # 8: the worst seed of the threshold calibration (0–12); 13, 14: outside
 @pytest.mark.parametrize("seed", _cases([8, 13, 14], {
-    8: "named none, but a candidate's report gain reaches its threshold (not significant on choose)",
     13: "drift named (gain 0.563): the stage's log(t) creep beyond the chosen twin's (no creep lags)"}))
 def test_no_hidden_effect_gives_none(seed):
     res, _ = analysed("none", seed)
