@@ -90,6 +90,11 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
     if ev.get("on_excluded_tone"):
         return False, (f"the line ({float(e['freq_hz']):.4g} Hz) sits on a harmonic/product of the input's lines "
                        f"(within {float(ev.get('excluded_tol_hz', 0.0)):.3g} Hz): the plant's own answer")
+    lk = ev.get("harmonic_leakage")
+    if lk and float(lk["left_there_um"]) >= float(lk["line_um"]):
+        return False, (f"the line at {float(e['freq_hz']):.4g} Hz is leakage of the input's multiple at "
+                       f"{float(lk['nearest_multiple_hz']):.4g} Hz that does not cancel from period to period "
+                       f"({float(lk['left_there_um']):.3g} µm left there >= {float(lk['line_um']):.3g} µm)")
     n_bins = max(int(ev.get("searched_bins", 1)), 1)
     need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
     prom = float(ev.get("peak_to_background", 0.0))
@@ -259,45 +264,79 @@ def step_test(ctx: Context, cand: Candidate, i: int, gain_c: float) -> tuple[boo
     return True, ""
 
 
-#: placebo extensions per axis and column count (the null's size: a gain above all of them has p < 1/40)
+#: placebo extensions per cause and axis (the null's size: a gain above all of them has p < 1/40)
 PLACEBO_DRAWS = 39
-#: extra columns of each gain-based cause's placebo: its number of fitted parameters
-PLACEBO_COLUMNS = {"delay": 1, "rate_dependence": 2, "drift": 3, "resonance": 2, "cross_coupling": 2,
-                   "saturation": 3}
 
 
-def placebo_null(ctx: Context, i: int, k: int, draws: int = PLACEBO_DRAWS) -> np.ndarray:
-    """The choose-part gains of ``draws`` placebo extensions of axis i with k extra columns each, built
-    from the record itself so that they carry no true cause: the nominal twin's own output, its rate,
-    its square and the other axis's output, circularly shifted by a random lag (every other one also
-    time-reversed), fitted by least squares to the nominal residual on the fit part. On a record whose
-    input repeats, a shifted output is another periodic signal of the same period, so a placebo absorbs
-    as much of the twin's mismatch that repeats with the period as a k-parameter cause can; on any
-    record, as much of the residual as its own spectrum lets k unaligned columns explain. The seed is
-    derived from the record (reproducible, no global state)."""
+def cause_signature(cause: str, Yh: np.ndarray, i: int, ts: float) -> np.ndarray | None:
+    """The columns by which each cause changes the twin's output on axis i, to first order — computed
+    from a given output (the twin's own, or a time-shifted copy of it: then they carry no true cause):
+    delay a rate term; rate dependence rate × |rate| and |rate|; resonance the output's 2nd and 3rd
+    derivatives (a mode's low-frequency signature); cross-coupling the other axis's output and its
+    square; saturation the output beyond its 90 % / below its 10 % quantile and the rate. Drift: None."""
+    y = Yh[:, i] - Yh[:, i].mean()
+    dy = np.gradient(y) / ts
+    if cause == "delay":
+        cols = [dy]
+    elif cause == "rate_dependence":
+        cols = [dy * np.abs(dy), np.abs(dy)]
+    elif cause == "resonance":
+        d2 = np.gradient(dy) / ts
+        cols = [d2, np.gradient(d2) / ts]
+    elif cause == "cross_coupling":
+        j = next((j for j in range(Yh.shape[1]) if j != i), None)
+        if j is None:
+            return None
+        yj = Yh[:, j] - Yh[:, j].mean()
+        cols = [yj, yj**2]
+    elif cause == "saturation":
+        q10, q90 = np.quantile(y, [0.1, 0.9])
+        cols = [np.maximum(y - q90, 0.0), np.maximum(q10 - y, 0.0), dy]
+    else:
+        return None
+    F = np.column_stack(cols)
+    return (F - F.mean(axis=0)) / (F.std(axis=0) + 1e-300)
+
+
+def placebo_null(ctx: Context, i: int, cause: str, draws: int = PLACEBO_DRAWS) -> np.ndarray:
+    """The choose-part gains of ``draws`` placebo extensions of ``cause`` on axis i
+    (:func:`placebo_gains` on the nominal twin's output and residual, fit and choose rows where the
+    comparison is fair)."""
     n = ctx.Y.shape[0]
-    y0 = ctx.Yh[:, i] - ctx.Yh[:, i].mean()
-    feats = [y0, np.gradient(y0) / ctx.ts, y0**2]
-    for j in range(ctx.Yh.shape[1]):
-        if j != i:
-            feats.append(ctx.Yh[:, j] - ctx.Yh[:, j].mean())
-    F = np.column_stack(feats[: max(1, min(k, len(feats)))])
-    F = (F - F.mean(axis=0)) / (F.std(axis=0) + 1e-300)
-    r = ctx.resid[:, i]
     fit = np.arange(ctx.split.burn, ctx.split.n_fit)
-    fit = fit[ctx.valid[fit]]
     ch = np.arange(n)[ctx.split.choose]
-    ch = ch[ctx.valid[ch]]
-    if fit.size < 10 or ch.size < 10:
+    seed = [n, i, len(cause), int(abs(float(np.sum(ctx.Y[:: max(1, n // 64), i]))) * 1e3) % 2**31]
+    return placebo_gains(cause, ctx.Yh, ctx.resid[:, i], fit[ctx.valid[fit]], ch[ctx.valid[ch]], i, ctx.ts,
+                         draws, seed)
+
+
+def placebo_gains(cause: str, Yh: np.ndarray, r: np.ndarray, fit: np.ndarray, choose: np.ndarray, i: int,
+                  ts: float, draws: int = PLACEBO_DRAWS, seed: Any = 0) -> np.ndarray:
+    """Placebo extensions built from the record itself, so that they carry no true cause: the cause's
+    own first-order columns (:func:`cause_signature`) computed from the twin's output circularly shifted
+    by a random lag of 20–80 % of the record (every other draw also time-reversed), fitted by least
+    squares (with a constant) to the residual r on the ``fit`` rows; returned: their gains
+    1 − ‖r − ĉ‖/‖r‖ on the ``choose`` rows. On a record whose input repeats, a shifted output is another
+    signal of the same period, so a placebo absorbs as much of the twin's mismatch that repeats with the
+    period as the cause's columns could without being aligned with the input in time. Drift has no
+    placebo (its columns are of time, not of the output: a shifted residual's trend was measured to be as
+    large for a true linear drift as for a random walk); the cross-prediction of its replication is its
+    null. The seed comes from the record."""
+    n = Yh.shape[0]
+    if fit.size < 10 or choose.size < 10:
         return np.zeros(0)
-    e0 = float(np.sum(r[ch] ** 2))
-    rng = np.random.default_rng([n, i, k, int(abs(float(np.sum(ctx.Y[:: max(1, n // 64), i]))) * 1e3) % 2**31])
+    e0 = float(np.sum(r[choose] ** 2))
+    rng = np.random.default_rng(seed)
     out = np.empty(draws)
+    F = cause_signature(cause, Yh, i, ts)
+    if F is None:
+        return np.zeros(0)
     for d in range(draws):
-        G = np.roll(F[::-1] if d % 2 else F, int(rng.integers(n // 5, 4 * n // 5)), axis=0)
+        lag = int(rng.integers(n // 5, 4 * n // 5))
+        G = np.roll(F[::-1] if d % 2 else F, lag, axis=0)
         A = np.column_stack([G, np.ones(n)])
         c, *_ = np.linalg.lstsq(A[fit], r[fit], rcond=None)
-        e1 = float(np.sum((r[ch] - A[ch] @ c) ** 2))
+        e1 = float(np.sum((r[choose] - A[choose] @ c) ** 2))
         out[d] = 1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0
     return out
 
@@ -517,7 +556,7 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             elif cause == "sensor_nonlinearity":
                 ok, why = step_test(ctx, cand, i, gain_c)
             else:
-                null = placebo_null(ctx, i, PLACEBO_COLUMNS.get(cause, 2))
+                null = placebo_null(ctx, i, cause)
                 cand.evidence["placebo_gain_max"] = float(null.max()) if null.size else None
                 ok, why = significance(cause, gain_c, nc, n_c, block_gains(ctx, ctx.Yh, Yh, i), null)
             ev = dict(cand.evidence, not_significant_because=why) if why else cand.evidence
@@ -621,7 +660,7 @@ def explain_away(ctx: Context, ranked: list[Ranked], say: Callable[[str], None],
                 sig = step_test(ctx2, cand, i, g2)
             else:
                 sig = significance(r.cause, g2, n_top, n2, block_gains(ctx2, ctx2.Yh, Y2, i),
-                                   placebo_null(ctx2, i, PLACEBO_COLUMNS.get(r.cause, 2)))
+                                   placebo_null(ctx2, i, r.cause))
             if best is None or g2 > best[0]:
                 best = (g2, cand, i, sig)
         if best is None:

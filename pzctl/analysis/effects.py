@@ -694,10 +694,8 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
         f_rep = 1.0 / (lag * ctx.ts)
         excl = np.arange(1, int(0.5 / ctx.ts / f_rep) + 1) * f_rep
         lo = b0 + math.ceil(lag) + 1
-        # and at least the Hann window's main lobe (±2 bins of the searched span) around each multiple: a
-        # harmonic whose phase creeps from period to period (a plant still settling: creep, drift) does not
-        # cancel, and its leakage is no disturbance. If that leaves nothing, a tone is not identifiable here.
-        tol = max(PERIOD_EXCLUDE_SHARE * f_rep, 2.0 / ((nf - lo) * ctx.ts))
+        # (at least half a bin of the searched span; if that leaves nothing, a tone is not identifiable here)
+        tol = max(PERIOD_EXCLUDE_SHARE * f_rep, 0.5 / ((nf - lo) * ctx.ts))
         src = period_difference(ctx.resid[:, i], lag)
         lag_s: float | None = lag * ctx.ts
     else:
@@ -733,11 +731,21 @@ def fit_periodic(ctx: Context, i: int) -> Candidate:
     e = m.effects["periodic_disturbance"]
     # the refinement may walk onto an excluded frequency (a peak between bins next to a harmonic): say so
     near = float(np.min(np.abs(excl - f_best))) if excl.size else math.inf
+    leak = None
+    if lag_s is not None:
+        # a harmonic whose phase creeps from period to period (a plant still settling: creep on the input,
+        # drift) does not cancel in the difference, and its window leakage makes a line next to it: the
+        # line must stand above what is left at the nearest multiple itself (both fitted as plain tones on
+        # the differenced residual)
+        f_h = round(f_best / f_rep) * f_rep
+        a_h = _tone_ls(r, t, f_h)[0] if f_h > 0 else 0.0
+        a_f = _tone_ls(r, t, f_best)[0]
+        leak = {"nearest_multiple_hz": f_h, "left_there_um": a_h, "line_um": a_f}
     ev = {"peak_hz": f0, "peak_to_background": prom, "peak_to_background_db": 10 * math.log10(max(prom, 1e-300)),
           "input_lines_hz": [round(x, 4) for x, _ in lines[:8]], "excluded_tones": int(excl.size),
           "searched_bins": n_bins, "searched_from_hz": f_lo,
           "excluded_tol_hz": tol, "on_excluded_tone": bool(near <= tol), "ts": ctx.ts,
-          "period_lag_samples": lag}
+          "period_lag_samples": lag, "harmonic_leakage": leak}
     return Candidate("periodic_disturbance", (m0.axes[i],), {k: v for k, v in e.items() if k != "axes"}, m,
                      list(ctx.sts), ev)
 
