@@ -1,6 +1,7 @@
 """The core benchmarks run and report their figures (no timing assertions: these machines are shared)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -63,8 +64,10 @@ def test_bench_loop_over_the_emulated_serial_front_end():
     the front-end's clock pacing it); functional only (ticks, clean exit), 1 s at 1 kHz (the shipped
     servo's notch needs a Nyquist frequency above 329 Hz)."""
     res = _bench("loop", "--rate", "1000", "--duration", "1", "--warmup", "0.5", "--serve", "serial",
-                 "--no-solver", "--no-record")
+                 "--no-solver", "--no-record", "--serve-cpu", "auto")
     assert res["driver"] == "serial" and res["clock"] == "device"
+    # auto: pinned to a CPU the loop (the shipped config's loop.cpu 1) does not use, where there are two
+    assert res["emulator_cpu"] == (0 if (os.cpu_count() or 1) > 1 else None)
     assert res["ticks"] > 200 and res["daemon_exit_code"] == 0
     assert res["status_poll_errors"] == 0
 

@@ -126,6 +126,8 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
     out: dict = {"solver": solver, "rate_hz": args.rate, "duration_s": args.duration,
                  "driver": (raw.get("driver") or {}).get("name"),
                  "clock": ((raw.get("driver") or {}).get("options") or {}).get("clock", "host")}
+    if getattr(args, "serve_info", None):
+        out["emulator_cpu"] = args.serve_info.get("emulator_cpu")
     stop_poll = threading.Event()
     polls = {"n": 0, "errors": 0}
 
@@ -445,6 +447,16 @@ def run_stress(args, workdir: Path) -> dict:
     return out
 
 
+def _config_cpu(args) -> int | None:
+    """The loop's CPU in the base config (``loop.cpu``), or None."""
+    base = Path(args.config) if getattr(args, "config", None) else _default_config()
+    try:
+        cpu = (yaml.safe_load(base.read_text()) or {}).get("loop", {}).get("cpu")
+    except (OSError, yaml.YAMLError, AttributeError):
+        return None
+    return cpu if isinstance(cpu, int) else None
+
+
 @contextlib.contextmanager
 def serve_emulator(args):
     """``--serve serial|serial-ascii``: the emulated front-end (``pzctl sim serve``, its own process, as
@@ -458,17 +470,30 @@ def serve_emulator(args):
 
     from pzctl.bench.io import _serve
 
+    # The emulator stands in for a front-end whose sample clock is a firmware timer that uses no host CPU.
+    # Here it is a Python process on the same (2) CPUs: --serve-cpu N pins it (e.g. off the loop's CPU;
+    # "auto": the first CPU the loop does not use); not pinned by default (round 3's setup). Which is
+    # better on a 2-CPU machine (beside the supervisor and solver, or beside the loop) is measured with it.
+    want = getattr(args, "serve_cpu", None)
+    if want == "auto":
+        ncpu = os.cpu_count() or 1
+        loop_cpu = args.cpu if args.cpu is not None else _config_cpu(args)
+        want = next((c for c in range(ncpu) if c != loop_cpu), -1) if ncpu > 1 else -1
+    want = -1 if want is None else int(want)
+    extra = ["--serial"] + (["--ascii"] if args.serve == "serial-ascii" else [])
+    if want >= 0:
+        extra += ["--cpu", str(want)]
     sargs = types.SimpleNamespace(plant="stage", config="xyz200m-sim.yaml", rate=args.rate, cpu=None,
                                   nice=-10, sched_fifo=False)
-    extra = ["--serial"] + (["--ascii"] if args.serve == "serial-ascii" else [])
     proc, info = _serve(sargs, extra)
+    info = {**info, "emulator_cpu": want if want >= 0 else None}
     opts: dict = {"port": info["port"], "timeout_s": 0.5}
     if args.serve == "serial":
         opts["clock"] = args.serve_clock
         opts["watchdog_ms"] = 1000
     else:
         opts["axis_ids"] = info["axes"]
-    args.serve_info = {"options": opts, "axes": info["axes"]}
+    args.serve_info = {"options": opts, "axes": info["axes"], "emulator_cpu": info["emulator_cpu"]}
     try:
         yield info
     finally:

@@ -28,6 +28,9 @@ def register(bsub) -> None:
                    help="start the emulated front-end (pzctl sim serve, a pty) and run the loop's driver over it")
     p.add_argument("--serve-clock", choices=("host", "device"), default="device",
                    help="--serve serial: device = the front-end's sample clock paces the loop (default)")
+    p.add_argument("--serve-cpu", default=None, type=lambda v: v if v == "auto" else int(v),
+                   help="--serve: pin the emulator to this CPU (auto: the first CPU the loop does not use; "
+                   "default: not pinned)")
     p.add_argument("--no-solver", action="store_true", help="identification disabled")
     p.add_argument("--compare", action="store_true", help="run with and without the solver, side by side")
     p.add_argument("--no-record", action="store_true", help="do not record")
