@@ -118,7 +118,7 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         t0 = time.monotonic() - U.shape[0] * ts  # as if these samples were just measured
         chunk = 100
         K = np.arange(U.shape[0], dtype=float)
-        K[2 * n_k + 123 :] += 4  # the loop missed 4 ticks inside database 2 (the rows' tick indices jump)
+        K[2 * n_k + 123 :] += 40  # the loop missed 40 ticks inside database 2 (> 1 % of its 500 samples)
         for k in range(0, U.shape[0], chunk):  # all queued before the solver can take the first
             inq.put(("data", U[k : k + chunk], Y[k : k + chunk], t0 + k * ts, ts, K[k : k + chunk]))
         ups = []
@@ -139,6 +139,7 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         assert any("coalesced" in (u["reason"] or "") for u in ups)
         pub = [u for u in ups if u.get("published")]
         assert pub and pub[-1] is last  # the newest database's model is the one published
+        assert all(0 < u["cpu_s"] <= u["wall_s"] + 1e-3 for u in pub)  # its own CPU time, within its wall time
         assert last["t_sample"] == pytest.approx(t0 + (n_db * n_k - 1) * ts)
         buf = weights.read_latest()
         assert buf is not None and int(buf[0]) == last["version"] and buf.size >= W_HDR

@@ -203,6 +203,9 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
                                   "max": float(lat_a.max())}
         out["solver_compute_ms"] = {"qp_p50": float(np.median(qp)), "qp_max": float(qp.max()),
                                     "wall_p50": float(np.median(wall)), "wall_max": float(wall.max())}
+        cpu = [m["cpu_s"] * 1e3 for m in pub.values() if m.get("cpu_s") is not None]
+        if cpu:  # the solver's own CPU time for the same work: wall − cpu is time it waited for the CPU
+            out["solver_compute_ms"]["cpu_p50"] = float(np.median(cpu))
         out["swap_latency_minus_solver_ticks"] = {"p50": float(np.median(over_a)), "max": float(over_a.max())}
         out["swap_install_us_max"] = max(ev["install_us"] for ev in s["swap_log"])
     # identification keeping up: swaps per database, over all databases and over those after the window

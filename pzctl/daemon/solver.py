@@ -113,8 +113,11 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
                 os.sched_setaffinity(0, others)
         except OSError:
             pass
-    with _quiet():
-        os.nice(5)
+    # No nice: the solver runs at the supervisor's priority. At nice 5 (round 3) it got about a quarter of
+    # its CPU while the supervisor's drain and recorder were busy on the same core (CFS weights 335 vs
+    # 1024), which stretched the swap latency (~5 ms of solver work, 10.9 ms p50 from a complete database
+    # to weights in use); the loop has its own CPU and priority, the supervisor's drain only waits (the
+    # ring holds seconds of rows). The published updates carry the solver's CPU time beside its wall time.
     weights = SeqBuffer(weights_n, name=weights_name)
     try:
         from pzctl.daemon.model import unpack_model
@@ -183,6 +186,7 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
         # ticks are not used
         K = None if any(len(c) < 6 for c in chunks) else np.concatenate([c[5] for c in chunks])
         t_in = time.monotonic()  # every sample of these databases is here: they are complete
+        c_in = time.thread_time()
         try:
             ups = ident.push(U, Y, coalesce=True, k=K)
         except Exception as exc:
@@ -214,7 +218,8 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             weights.publish(buf)
             lag["lag_s"] = t_pub - t_sample
             outq.put({"kind": "update", "ok": True, "reason": up.reason, "solve_s": up.solve_s,
-                      "wall_s": t_pub - t_in, "runs": runs, "failures": failures + c["solve_failures"],
+                      "wall_s": t_pub - t_in, "cpu_s": time.thread_time() - c_in, "runs": runs,
+                      "failures": failures + c["solve_failures"],
                       "solves": c["solves"], "published": True,
                       "version": version, "t_db": t_in, "t_sample": t_sample, "t_pub": t_pub, **lag})
     log.info("solver stopped", runs=runs, failures=failures, counters=dict(ident.counters))
@@ -229,11 +234,3 @@ def _sample_time(spans: list[tuple[int, float, float]], index: int) -> float:
         if f <= index:
             first, t0, ts = f, t, p
     return t0 + (index - first) * ts
-
-
-class _quiet:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True
