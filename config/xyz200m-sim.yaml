@@ -12,7 +12,9 @@
 # EVIDENCE (docs/sim-stage.md, tests/test_stage_evidence.py): the amplitude-dependent gain of this stage
 # (+11-12 % over a 1:3 amplitude span) lies inside what the real FSM benchmark measures (+7 % whole matrix,
 # up to +17 % per element, 100 -> 300 mV); its log(t) creep runs 3 decades beyond the compensator's
-# slowest creep eigenvalue (tau 10 s).
+# slowest creep eigenvalue (tau 10 s). Its coupling is static and proportional to the driving actuator, as
+# the FSM's is (phase 0/180°, level-independent to 11 %); the real SmartHysteresis loop lies inside the
+# mPI class (fitted to the sensor noise), so no non-mPI shape is added (docs/table1.md).
 #
 # CALIBRATION (docs/sim-stage.md): width, asymmetry, decay_v, sensitivity_um_per_v, creep.per_decade and
 # the x-y coupling gains were tuned so that the UNCOMPENSATED open-loop NRMSE of the paper's five
@@ -165,6 +167,8 @@ effects:
   # Each effect is off by default; enable in YAML or with load_stage(..., overrides={"effects": {...}}).
   # "axes" lists the axes it acts on.
   delay:                        # pure latency (DAQ/amplifier pipeline)
+    # off: a latency belongs to the measurement chain (SmartHysteresis' set-up 10.8 ms, the FSM benchmark's
+    # 0.15 ms: tests/test_stage_evidence.py); the XYZ200M's is unmeasured (docs/table1.md)
     enabled: false
     samples: 3                  # [samples] input -> amplifier delay
     output_samples: 0           # [samples] sensor -> caller delay
