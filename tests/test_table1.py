@@ -179,3 +179,18 @@ def test_a_servo_unusable_at_the_rate_only_turns_the_servo_modes_off(tmp_path):
     cfg_bad = experiment_config(rate_hz=500.0, patch={"ident.enabled": False, "control.servo": str(bad)})
     with pytest.raises(ModelError, match="unstable"):
         Session(cfg_bad)
+
+
+def test_decomposition_of_the_first_sinusoid_row():
+    """pzctl.experiments.decompose on the first row of the sequence (sinusoid x, after the daemon's start-up
+    identification, mode comp): the replay is bit-exact, the stage's own inverse leaves far less than the
+    compensator (the other axis is still, so no coupling floor), and the hysteresis-model share is most of c²."""
+    from pzctl.experiments.decompose import decompose, format_table
+
+    res = decompose(names=("sinusoid_x",), variants=("base",), periods=1.0)
+    assert res["replay_max_dev_um"] == {"base": 0.0}
+    (row,) = res["rows"]
+    assert (row["trajectory"], row["axis"]) == ("sinusoid", "x")
+    assert row["nrmse"]["ideal"] < 0.3 * row["nrmse_c"]
+    assert row["share"]["hysteresis_model"] > 0.8
+    assert "sinusoid" in format_table(res)
