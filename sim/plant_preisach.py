@@ -32,6 +32,8 @@ U_CENTER = 5.0
 U_RANGE = (0.0, 10.0)
 #: 16-bit sensor over ±SENSOR_RANGE_UM
 SENSOR_RANGE_UM = 100.0
+#: relays run side by side in chunks of this many (memory: 3 × samples × chunk floats)
+RELAY_CHUNK = 32
 
 
 def zoh_mode(freq_hz: float, damping: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -103,24 +105,28 @@ class PreisachLagPlant(Plant):
             self.mus[i] *= (0.45 * 2 * 5.0 * self.k_rev[i] / 0.55) / (2 * full)
 
     def _preisach(self, xc: np.ndarray, mu: np.ndarray, widen: np.ndarray | None) -> np.ndarray:
-        n = xc.size
-        ar = np.arange(n)
+        """Σ μ·relay over the (α, β) grid, each relay switching along a ramp one level spacing δ wide
+        (up from −1 to +1 as the input rises from α − δ to α, down as it falls from β + δ to β): the
+        density spread evenly over its cell, i.e. a continuous Preisach density. (Until round 4 the
+        relays switched at the levels: the output was a staircase of 23 steps of up to 5 µm, on a
+        triangle a phase-coherent line at |du/dt|/δ and its harmonics.) Each relay is a running clip,
+        z(k) = clip(z(k−1), ramp_up(x), ramp_down(x)) (``pzctl.mpi.operators.clamp_scan``), a chunk of
+        relays at a time."""
+        from pzctl.mpi.operators import clamp_scan
+
         up_x = xc if widen is None else xc - widen
         dn_x = xc if widen is None else xc + widen
         lv = self.levels
-        # last index at which the input reached each α level (going up) / each β level (going down)
-        last_up = np.empty((lv.size, n), dtype=np.int32)
-        last_dn = np.empty((lv.size, n), dtype=np.int32)
-        for q, v in enumerate(lv):
-            last_up[q] = np.maximum.accumulate(np.where(up_x >= v, ar, -1))
-            last_dn[q] = np.maximum.accumulate(np.where(dn_x <= v, ar, -1))
-        out = np.zeros(n)
+        dl = float(lv[1] - lv[0])
+        al, be = lv[self.alpha_i], lv[self.beta_i]
         # virgin (demagnetised) state: relays with s < 0 up
-        s0 = np.where(lv[self.alpha_i] + lv[self.beta_i] < 0, 1.0, -1.0)
-        for k in range(self.alpha_i.size):
-            lu, ld = last_up[self.alpha_i[k]], last_dn[self.beta_i[k]]
-            st = np.where(lu > ld, 1.0, np.where(ld > lu, -1.0, s0[k]))
-            out += mu[k] * st
+        s0 = np.where(al + be < 0, 1.0, -1.0)
+        out = np.zeros(xc.size)
+        for c in range(0, al.size, RELAY_CHUNK):
+            sl = slice(c, c + RELAY_CHUNK)
+            lo = np.clip(2.0 * (up_x[:, None] - al[None, sl]) / dl + 1.0, -1.0, 1.0)
+            hi = np.clip(2.0 * (dn_x[:, None] - be[None, sl]) / dl - 1.0, -1.0, 1.0)
+            out += clamp_scan(lo, hi, s0[sl]) @ mu[sl]
         return out - float(np.dot(mu, s0))  # zero at rest
 
     def simulate(self, U: np.ndarray) -> np.ndarray:

@@ -113,3 +113,19 @@ def test_forced_structures_are_the_twins():
     m, _ = fit_nominal(rec, base_config(rec, None), split, structures=s)
     assert m.structures == [x.label() for x in s]
     assert m.params[0].r_s.size == 5 and m.params[1].r_s.size == 1 and m.params[1].r_h.size == 6
+
+
+def test_preisach_density_is_continuous_no_staircase():
+    """The relays switch along a ramp one level spacing wide (a continuous density): on a slow triangle
+    (8 V in 5 s) the noise-free output moves by at most a few sensor LSB per sample. With relays that
+    switched at the 23 levels it jumped by 5.4 µm at every level crossing — a staircase that made a
+    phase-coherent line at |du/dt|/0.5 V on a triangle (found by H15b as a false periodic disturbance)."""
+    ts = 1.0 / FS
+    t = np.arange(int(20 * FS)) * ts
+    x = 4 * (2 * np.abs(2 * ((0.1 * t + 0.25) % 1.0) - 1) - 1)
+    for seed in (41, 43):
+        plant = PreisachLagPlant(ts, seed)
+        plant.noise_um = 0.0
+        Y = plant.simulate(np.column_stack([5 + x, np.full_like(x, 5.0)]))[:, 0]
+        lsb = 2 * 100.0 / 65536
+        assert np.abs(np.diff(Y[int(2 * FS):])).max() <= 8 * lsb
