@@ -86,18 +86,26 @@ DETECTABLE = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling"
               "saturation")
 
 #: Round 3 (issue 15): the nominal twin became the offline fit's pipeline (its structure selection, the
-#: one-standard-error rule). On these 12 s / 1 kHz records of the rich stage it chooses mPI with 4 plays
-#: and ±1–2 superposition thresholds, no creep, where the twin used to have a fixed 12 plays, 3+3 and
-#: creep lags; its report-part NRMSE on effect-free stage data rose from < 0.05 to 0.07–0.08, and the
-#: record-based replication rule rejects some extensions. These cases fail since, as measured (strict:
-#: they must keep failing until the cause is fixed; a finding, not a loosened test).
-TWIN3 = "round-3 twin (offline fit's one-SE structure selection) on the rich stage: "
+#: one-standard-error rule), which on these 12 s / 1 kHz records chose mPI(4, ±1–2) without creep: its
+#: report-part NRMSE on effect-free stage data rose from < 0.05 to 0.07–0.08 and 15 cases failed. Round 4:
+#: the twin's structure is chosen by its own choose-part error among the fit's candidates (mostly
+#: mPI(12, ±3), with creep where the choose part prefers it); 5 of those pass again. The ones below still
+#: fail, with their reason as measured in round 4 (strict: they must keep failing until the cause is
+#: fixed; a finding, not a loosened test). Mostly the detection side (the replication rule), one the
+#: twin's creep taking part of a drift.
+TWIN3 = "round-4 twin (structure by its choose-part error) on the rich stage: "
 REGRESSED = {
-    ("drift", 0): "named none (drift's choose-part gain below its 0.33 threshold)",
-    ("drift", 1): "named saturation (gain 0.093)",
-    ("resonance", 0): "named none",
-    ("cross_coupling", 0): "named none (cross_coupling gain 0.16 on choose, not significant)",
-    ("saturation", 0): "named none (saturation gains 0.685 but is not significant)",
+    ("drift", 0): "named none: the twin chose creep lags (mpi+creep(12, ±3)), which take part of the "
+                  "exponential drift (τ 12.7 s): drift's choose-part gain 0.159 < its 0.33",
+    ("drift", 1): "named drift on y (report gain 0.295) but fitted as a straight line (−0.51 µm/s, no "
+                  "exponential) against −0.12 µm/s + 2.9 µm·(1 − e^(−t/14 s)): the curve is off by > 40 % rms",
+    ("resonance", 0): "named none: the 72.5 Hz resonance on x leaves the nominal twin at NRMSE 0.31 (its "
+                      "mode pinned at the band's 247.5 Hz, ζ 0.59); the candidate starts from the ARX mode "
+                      "at 45.6 Hz and loses (choose gain −0.14)",
+    ("cross_coupling", 0): "named none: cross_coupling gains 0.33 on choose but its coefficient does not "
+                           "replicate on the halves of the fit part (0.00036 on one)",
+    ("saturation", 0): "named none: saturation gains 0.89 on choose but its rails do not replicate on the "
+                       "halves of the fit part (v_out_min 25.3 vs 36.4)",
 }
 
 
@@ -141,7 +149,8 @@ def test_sensor_nonlinearity_is_not_separable_from_the_superposition_operator(se
 
 # 8: the worst seed of the threshold calibration (0–12); 13, 14: outside
 @pytest.mark.parametrize("seed", _cases([8, 13, 14], {
-    13: "drift named (gain 0.563): the stage's log(t) creep beyond the chosen twin's (no creep lags)"}))
+    13: "rate_dependence named on x (report gain 0.29, choose 0.29, replicates): the twin on x (mpi+creep(12, "
+        "±3)) leaves NRMSE 0.052 of the stage's Preisach bank, which rate-dependent thresholds take up"}))
 def test_no_hidden_effect_gives_none(seed):
     res, _ = analysed("none", seed)
     ranking = [(r.cause, r.axis, round(r.gain, 3)) for r in res.ranked]
