@@ -104,3 +104,26 @@ def test_disturbance_on_a_circle_is_found_on_the_differenced_residual():
     assert abs(res.params["freq_hz"] - 137.33) < 0.05
     assert 0.7 * 0.6 <= res.params["amplitude_um"] <= 1.3 * 0.6
     assert res.ranked[0].evidence["period_lag_samples"] == pytest.approx(FS / 0.3, abs=0.5)
+
+
+def test_bench_sample_on_evaluation_seeds(capsys):
+    """The suite's sample of ``pzctl bench analyze`` (short records, fixed evaluation seeds 2024018–20:
+    effect-free stage and boucwen_wiener on multisine + steps, and a gauge error on a preisach_lag
+    triangle): no false alarm on the two effect-free records, and the gauge error on a record without
+    steps is answered "not identifiable" (with why), not named as something else."""
+    import json
+
+    from pzctl.cli import main
+
+    rc = main(["bench", "analyze", "--cases", "3", "--seed-base", "2024018", "--seconds", "8", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["seed"]: r for r in out["rows"]}
+    assert all("error" not in r for r in rows.values()), [r.get("error") for r in rows.values()]
+    assert [rows[s]["kind"] for s in (2024018, 2024019, 2024020)] == ["null", "null", "single"]
+    assert out["false_alarm_rate"] == {"n": 2, "k": 0, "rate": 0.0}, [(r["named"], r["axis"]) for r in out["rows"]]
+    single = rows[2024020]
+    assert single["causes"] == {"sensor_nonlinearity": "y"}
+    assert single["declared_not_identifiable"] == ["sensor_nonlinearity"]
+    assert single["named"] != "sensor_nonlinearity"
+    assert out["singles_declared_not_identifiable"] == 1

@@ -175,11 +175,6 @@ REPLICATE: dict[str, Callable[[dict, dict], bool]] = {
 }
 
 
-#: a replicated cause fitted on one half of the fit part must gain at least this share of its choose-part
-#: gain on the other half (when its parameters differ beyond the rule above; drift has no parameter rule)
-CROSS_SHARE = 0.5
-
-
 def _rows_gain(ctx: Context, Y0: np.ndarray, Y1: np.ndarray, lo: int, hi: int, i: int, part: Split) -> float:
     """1 − ‖y − ŷ₁‖/‖y − ŷ₀‖ of axis i over rows [lo, hi), ŷ₁ the extension and ŷ₀ the nominal twin, both
     re-identified on ``part`` alone; only rows whose input lies inside the range ``part``'s fit rows
@@ -200,10 +195,10 @@ def replicates(ctx: Context, r: Ranked) -> tuple[bool, str]:
     cause is refitted, on the same axis, on each half of the fit part alone (the nominal twin held); an
     extension that only soaks up the twin's structural mismatch takes whatever parameters the local input
     content favours (a delay of 5 samples on one half, 14 on the other), and is not a cause. And each
-    half's fit must predict the OTHER half (2-fold cross-prediction, ``cross_gains`` in the evidence):
-    both gains > 0, and where the parameters differ beyond the cause's rule (or the cause has none:
-    drift), both ≥ CROSS_SHARE × its choose-part gain — a physical effect fitted on one half explains
-    the other half, a term that absorbs the twin's slow wander or the local input's mismatch does not.
+    half's fit must predict the OTHER half (2-fold cross-validation, ``cross_gains`` in the evidence,
+    each against the nominal re-identified on the same half): their mean must be > 0 — a physical
+    effect fitted on one half explains the other half, a term that absorbs the twin's slow wander or
+    the local input's mismatch does not. The parameter agreement (``REPLICATE``) is reported only.
     On a periodic record both halves hold the same input, so this cannot reject a mismatch that repeats
     with the period (the warning says so)."""
     sp = ctx.split
@@ -226,19 +221,16 @@ def replicates(ctx: Context, r: Ranked) -> tuple[bool, str]:
                                 other[0], other[1], i, part))
     r.evidence["cross_gains"] = [round(g, 4) for g in cross]
     rule = REPLICATE.get(r.cause)
-    same = rule(got[0], got[1]) if rule is not None else False
-    if min(cross) <= 0:
-        return False, (f"the fit on one half of the fit part does not predict the other half (gains "
-                       f"{cross[0]:.3f}, {cross[1]:.3f}): it absorbs the twin's mismatch where the input favours it")
-    if same or min(cross) >= CROSS_SHARE * r.gain_choose:
+    if rule is not None:
+        # reported, no longer decisive: on half a fit part a true cause's parameters scatter (measured,
+        # seeds 7300000–7300026: a true rate dependence 0.34 vs 3.2 V, a true coupling of opposite signs)
+        r.evidence["parameters_agree_on_halves"] = bool(rule(got[0], got[1]))
+        r.evidence["half_parameters"] = [_brief(got[0]), _brief(got[1])]
+    if float(np.mean(cross)) > 0:
         return True, ""
-    if rule is None:
-        return False, (f"the fit on one half of the fit part predicts the other half by only {min(cross):.3f} "
-                       f"(< {CROSS_SHARE} x its choose gain {r.gain_choose:.3f})")
-    return False, (f"its parameters do not replicate on the two halves of the fit part ({_brief(got[0])} vs "
-                   f"{_brief(got[1])}) and the halves predict each other by only {min(cross):.3f} "
-                   f"(< {CROSS_SHARE} x {r.gain_choose:.3f}): it absorbs the twin's mismatch where the input "
-                   "favours it")
+    return False, (f"fitted on one half of the fit part it does not predict the other half (2-fold gains "
+                   f"{cross[0]:.3f}, {cross[1]:.3f}; mean <= 0): it absorbs the twin's mismatch where the "
+                   "input favours it")
 
 
 def _brief(p: dict) -> str:
@@ -562,7 +554,10 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             ev = dict(cand.evidence, not_significant_because=why) if why else cand.evidence
             r = Ranked(cause, cand.axis, float(gain), cand.params, ev, float(n_nom), float(n_ext),
                        ok, cand, gain_choose=float(gain_c))
-            if best is None or r.gain_choose > best.gain_choose:
+            # the axis a cause is on: a significant fit beats a larger but insignificant gain on the other
+            # axis (an input-side cause reaches the other axis through the coupling, and a mismatch there
+            # can gain more without passing the rule)
+            if best is None or (r.significant, r.gain_choose) > (best.significant, best.gain_choose):
                 best = r
         if best is not None and best.significant and (best.cause in REPLICATE or best.cause == "drift"):
             say(f"replicating {cause} on the halves of the fit part")

@@ -17,6 +17,14 @@ def _plt():
     return plt
 
 
+def _save(fig, out: Path, figs: list[tuple[str, str]], name: str, dpi: int, caption: str) -> None:
+    """Lay out, write ``out/name``, close the figure and list it with its caption (every figure the same)."""
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=dpi)
+    _plt().close(fig)
+    figs.append((name, caption))
+
+
 def _dec(n: int, target: int = 6000) -> slice:
     return slice(None, None, max(1, n // target))
 
@@ -51,10 +59,7 @@ def write_report(res, out_dir: str | Path) -> Path:
         ax.legend(loc="upper right", fontsize=8, ncol=4)
     axs[-1, 0].set_xlabel("t [s]")
     fig.suptitle("Measured vs simulated from the measured inputs")
-    fig.tight_layout()
-    fig.savefig(out / "time.png", dpi=90)
-    plt.close(fig)
-    figs.append(("time.png", "Measured position and the twin's free-run simulation (grey: held-out part)."))
+    _save(fig, out, figs, "time.png", 90, "Measured position and the twin's free-run simulation (grey: held-out part).")
 
     # 2) hysteresis loops (held-out part)
     fig, axs = plt.subplots(1, len(axes), figsize=(5.2 * len(axes), 4.2), squeeze=False)
@@ -70,10 +75,7 @@ def write_report(res, out_dir: str | Path) -> Path:
         ax.set_ylabel(f"y_{a} [µm]")
         ax.legend(fontsize=8)
         ax.set_title(f"axis {a}: hysteresis loops (held out)")
-    fig.tight_layout()
-    fig.savefig(out / "loops.png", dpi=90)
-    plt.close(fig)
-    figs.append(("loops.png", "Input–output loops on the held-out part."))
+    _save(fig, out, figs, "loops.png", 90, "Input–output loops on the held-out part.")
 
     # 3) residual diagnostics: time, input, rate, other axis, spectrum
     R = Y - Yn
@@ -105,11 +107,8 @@ def write_report(res, out_dir: str | Path) -> Path:
             axs[i, k].legend(fontsize=7)
         axs[i, k].set_title(f"{a}: residual spectrum [µm²/Hz]", fontsize=9)
         axs[i, k].set_xlabel("f [Hz]", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "residuals.png", dpi=85)
-    plt.close(fig)
-    figs.append(("residuals.png", "Residual of the nominal twin against time, input, rate, the other axis "
-                                  "and frequency: where the structure of what is missing shows."))
+    _save(fig, out, figs, "residuals.png", 85, "Residual of the nominal twin against time, input, rate, the "
+          "other axis and frequency: where the structure of what is missing shows.")
 
     # 4) the ranking
     fig, ax = plt.subplots(figsize=(7.5, 3.4))
@@ -120,10 +119,7 @@ def write_report(res, out_dir: str | Path) -> Path:
     ax.axvline(res.to_dict()["gain_min"], color="k", ls="--", lw=0.8, label="significance threshold (base)")
     ax.set_xlabel("held-out gain 1 − NRMSE_ext / NRMSE_nom")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "ranking.png", dpi=90)
-    plt.close(fig)
-    figs.append(("ranking.png", "Held-out gain of every candidate extension (red: significant)."))
+    _save(fig, out, figs, "ranking.png", 90, "Held-out gain of every candidate extension (red: significant).")
 
     # 5) cause-specific evidence
     if best is not None:
@@ -144,10 +140,7 @@ def write_report(res, out_dir: str | Path) -> Path:
             ax.set_ylabel(f"residual y_{best.axis[0]} [µm]")
             ax.legend(fontsize=8)
         ax.set_title(f"{best.cause}: before / after (held out)")
-        fig.tight_layout()
-        fig.savefig(out / "evidence.png", dpi=90)
-        plt.close(fig)
-        figs.append(("evidence.png", "The evidence for the named cause."))
+        _save(fig, out, figs, "evidence.png", 90, "The evidence for the named cause.")
 
     d = res.to_dict()
     lines = [
