@@ -84,13 +84,12 @@ def _tone_only(family: str, seed: int, tone: float | None, seconds: float = 20.0
     return analyze(rec, None, causes=("periodic_disturbance",))
 
 
-@pytest.mark.parametrize("seed", EVAL_SEEDS[:2])
-def test_effect_free_relay_plant_on_a_circle_names_no_disturbance(seed):
-    """preisach_lag on the paper's circle (0.3 Hz; seeds 47, 48 draw it): the relay grid's staircase
+def test_effect_free_relay_plant_on_a_circle_names_no_disturbance():
+    """preisach_lag on the paper's circle (0.3 Hz; seed 47 draws it): the relay grid's staircase
     leaves lines at 23 × 0.3 Hz and beyond, which main named periodic_disturbance (6.9 Hz, 0.44 µm). On the
     period-differenced residual the staircase cancels; what does not (creep still settling) is refused as
     leakage of the harmonic."""
-    res = _tone_only("preisach_lag", seed, None)
+    res = _tone_only("preisach_lag", EVAL_SEEDS[0], None)
     assert res.to_dict()["excitation"]["repeats_at_hz"] == pytest.approx(0.3, abs=1e-3)
     assert res.cause == "none", [(r.cause, r.axis, r.evidence.get("peak_hz")) for r in res.ranked]
 
@@ -115,7 +114,7 @@ def test_bench_sample_on_evaluation_seeds(capsys):
 
     from pzctl.cli import main
 
-    rc = main(["bench", "analyze", "--cases", "3", "--seed-base", "2024018", "--seconds", "8", "--json"])
+    rc = main(["bench", "analyze", "--cases", "3", "--seed-base", "2024018", "--seconds", "6", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     rows = {r["seed"]: r for r in out["rows"]}

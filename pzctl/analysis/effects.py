@@ -372,7 +372,7 @@ def fit_rate(ctx: Context, i: int) -> Candidate:
 # ---- output-side terms --------------------------------------------------------------------------------------
 
 
-def fit_drift(ctx: Context, i: int) -> Candidate:
+def fit_drift(ctx: Context, i: int) -> Candidate | None:
     """Drift jointly with the mPI (extra regressors t and 1 − e^{−t/τ} in the identification, so the
     mPI cannot absorb the trend), τ by fit-part output error, then refined by output-error least squares."""
     from pzctl.analysis.twin import identify_joint
@@ -418,7 +418,9 @@ def fit_drift(ctx: Context, i: int) -> Candidate:
         if e < (1 - EXP_DRIFT_GAIN) * lin_err and e < best[0]:
             best = (e, m)
     sse0 = float(np.sum(ctx.resid[b0:nf, i] ** 2))
-    m = best[1] if best is not None else m0.copy()
+    m = best[1]
+    if "drift" not in m.effects:
+        return None  # no identification succeeded (too few rows: e.g. half of a short fit part)
     m = _finish_mpi(ctx, m, sts, i, passes=3)
     # output-error refinement of the drift amplitudes with the (now drift-free) mPI held
     has_exp = m.effects["drift"]["exp_amplitude_um"] != 0.0
