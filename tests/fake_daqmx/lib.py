@@ -616,33 +616,33 @@ class FakeDAQmx:
         return 0
 
     # ---- real time -----------------------------------------------------------------------------------
-    def _SetRealTimeReportMissedSamp(self, h: int, value: int) -> int:
+    def _set_flag(self, h: int, flag: str, value: int) -> int:
+        """DAQmxSet<bool attribute>: the task's ``flag`` (a Task field)."""
         t = self._task(h)
         if t is None:
             return self._err(E_INVALID_TASK)
-        t.report_missed = bool(value)
+        setattr(t, flag, bool(value))
         return 0
+
+    def _get_flag(self, h: int, flag: str, out: Any) -> int:
+        """DAQmxGet<bool attribute>: the task's ``flag`` into ``out`` (a bool32 by reference)."""
+        t = self._task(h)
+        if t is None:
+            return self._err(E_INVALID_TASK)
+        out.value = int(getattr(t, flag))
+        return 0
+
+    def _SetRealTimeReportMissedSamp(self, h: int, value: int) -> int:
+        return self._set_flag(h, "report_missed", value)
 
     def _GetRealTimeReportMissedSamp(self, h: int, out: Any) -> int:
-        t = self._task(h)
-        if t is None:
-            return self._err(E_INVALID_TASK)
-        out.value = int(t.report_missed)
-        return 0
+        return self._get_flag(h, "report_missed", out)
 
     def _SetRealTimeConvLateErrorsToWarnings(self, h: int, value: int) -> int:
-        t = self._task(h)
-        if t is None:
-            return self._err(E_INVALID_TASK)
-        t.late_to_warnings = bool(value)
-        return 0
+        return self._set_flag(h, "late_to_warnings", value)
 
     def _GetRealTimeConvLateErrorsToWarnings(self, h: int, out: Any) -> int:
-        t = self._task(h)
-        if t is None:
-            return self._err(E_INVALID_TASK)
-        out.value = int(t.late_to_warnings)
-        return 0
+        return self._get_flag(h, "late_to_warnings", out)
 
     def _WaitForNextSampleClock(self, h: int, timeout: float, is_late: Any) -> int:
         t = self._task(h)
