@@ -338,7 +338,7 @@ def test_record_start_refuses_a_name_whose_extension_picks_no_format(tmp_path):
     and the reply names the extensions; the loop keeps running and a good name still records."""
     area = tmp_path / "state" / "recordings"
     with DaemonProc(tmp_path, _cfg(tmp_path)) as d, d.client() as c:
-        for bad in ("x.txt", "x", "sub.csv/x.dat", "x.csv.bak"):
+        for bad in ("x.txt", "x", "x.dat", "x.csv.bak"):
             rep = c.request("record_start", name=bad)
             assert not rep["ok"] and ".csv, .f64, .h5, .hdf5" in rep["error"], (bad, rep)
         assert sorted(p.name for p in area.iterdir()) == []

@@ -113,6 +113,13 @@ class FileArea:
         os.set_blocking(fd, True)
         return fd, str(name)
 
+    def check(self, name: object) -> str:
+        """``name`` if the policy allows it and its directories can be reached (no symlink, nothing that is not
+        a directory); nothing is created (``create`` checks again): FileAccessError saying why."""
+        parts = check_name(name, self.what)
+        os.close(self._open_dir(parts[:-1]))
+        return str(name)
+
     def create(self, name: object) -> tuple[int, str]:
         """A new file (exclusive, mode 0640), opened for writing: (fd, name)."""
         return self._open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL)

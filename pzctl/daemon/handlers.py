@@ -365,11 +365,11 @@ class Handlers:
         sup = self.sup
         if sup.recorder is not None:
             raise Bad(f"record_start: already recording to {sup.recorder.path}")
-        if isinstance(req.get("name"), str):  # before any file exists (a non-string: the file area says why)
-            try:
-                format_of(req["name"])
-            except ValueError as exc:
-                raise Bad(f"record_start: {exc}") from None
+        self.records.check(req.get("name"))  # the name policy first (absolute, '..', a symlinked directory)
+        try:  # then the format its extension picks, before any file exists
+            format_of(req["name"])
+        except ValueError as exc:
+            raise Bad(f"record_start: {exc}") from None
         # the file is opened (exclusive, non-blocking, regular only) before the recorder lock is taken:
         # the drain thread and shutdown never wait for a client's file
         fd, name = self.records.create(req.get("name"))
