@@ -484,3 +484,82 @@ def test_compiled_params_check_agrees_with_validate(sim, seed):
             assert got == ref
             verdicts.append(ref is None)
     assert verdicts.count(True) >= 2 and verdicts.count(False) >= 20
+
+
+@pytest.fixture(scope="module")
+def sim10k():
+    from pzctl.bench.solver import _config
+    from pzctl.daemon.model import build_initial
+
+    cfg = _config(10000.0, None)  # the 10 kHz sizes: n_k = 5000 rows, ten Gram blocks per database
+    return cfg, build_initial(cfg)
+
+
+@pytest.mark.parametrize("seed", SEEDS[1:])
+def test_blocked_gram_at_10khz_chunked_equals_whole_and_stays_within_1e12_of_one_product(sim10k, seed):
+    """At 10 kHz the online identifier sums the Gram products of 512-row blocks as the chunks arrive
+    (database.blocked_gram). Random chunk sizes (crossing block boundaries) give the same bits as
+    whole-database pushes and as blocked_gram itself; against round 3's single product per database the
+    rounding differs: the weights by at most 1e-12 (absolute; measured 0.6–2e-13, i.e. 1–3e-12 of the
+    largest weight, the QP amplifying 1e-16 in ΦᵀΦ along weakly excited directions) and the compensator's
+    output on a 40 µm, 1.3 Hz sine by at most 1e-12 V."""
+    from pzctl.bench.solver import _stream
+    from pzctl.daemon.solver import make_identifier
+    from pzctl.ident.database import GRAM_BLOCK, blocked_gram
+
+    cfg, plumb = sim10k
+    rng = np.random.default_rng(seed)
+    whole, chunked = make_identifier(cfg, plumb), make_identifier(cfg, plumb)
+    for ident in (whole, chunked):
+        ident.decoupler = None
+        ident.ident.min_excitation = 0.0
+    n_k, n_t = whole.n_k, whole.n_t
+    assert n_k > 4 * GRAM_BLOCK
+    U, Y = _stream(cfg, n_t + 2, n_k, seed)
+    ref = _previous_pipeline(whole, U, Y)  # (fresh QPs on Database.from_regressor: one product)
+    for k in range(n_t + 2):
+        whole.ident.push(U[k * n_k : (k + 1) * n_k], Y[k * n_k : (k + 1) * n_k])
+    pos = 0
+    while pos < U.shape[0]:
+        step = int(rng.integers(1, 1500))
+        chunked.ident.push(U[pos : pos + step], Y[pos : pos + step])
+        pos += step
+    ww = np.concatenate([ax.prior for ax in whole.ident._axes])
+    wc = np.concatenate([ax.prior for ax in chunked.ident._axes])
+    assert np.array_equal(ww, wc)
+    for a, b in zip(whole.ident._axes, chunked.ident._axes, strict=True):
+        assert np.array_equal(a.window.total().A, b.window.total().A)
+    # the incremental sum is blocked_gram's: the newest database in the window against its Φ (still in the
+    # buffer: the stream ends on a database boundary)
+    for ax in whole.ident._axes + chunked.ident._axes:
+        w = ax.window
+        newest = (w._head + len(w) - 1) % w.n_t
+        assert np.array_equal(w._A[newest], blocked_gram(ax.phibuf))
+        assert not np.array_equal(w._A[newest], ax.phibuf.T @ ax.phibuf)  # (and not one product's bits)
+    assert np.abs(ww - ref[-1]).max() <= 1e-12
+    # what the compensator does with the two models
+    m_new, m_old = whole.model, _model_from_weights(whole, ref[-1])
+    c_new, c_old = Compensator(m_new), Compensator(m_old)
+    t = np.arange(20000) * 1e-4
+    yd = np.stack([40.0 * np.sin(2 * np.pi * 1.3 * t + i) for i in range(3)], 1)
+    u_new, u_old = np.empty(3), np.empty(3)
+    worst = 0.0
+    for k in range(yd.shape[0]):
+        c_new.step(yd[k], u_new)
+        c_new.commit(u_new)
+        c_old.step(yd[k], u_old)
+        c_old.commit(u_old)
+        worst = max(worst, float(np.abs(u_new - u_old).max()))
+    assert worst <= 1e-12
+
+
+def _model_from_weights(ident, w):
+    from pzctl.ident.qp import params_from_weights
+
+    axes = ident.ident._axes
+    ps, o = [], 0
+    for ax in axes:
+        n = ax.g.n_params
+        ps.append(params_from_weights(ax.g, w[o : o + n], delay=ax.delay))
+        o += n
+    return ModelSet(ident.model.axes, tuple(ps), ident.model.version, ident.model.meta)

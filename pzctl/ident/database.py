@@ -24,12 +24,39 @@ class Database:
     @classmethod
     def from_regressor(cls, phi: np.ndarray, x: np.ndarray) -> Database:
         """One matrix product per window (not per sample)."""
+        return cls.from_gram(phi.T @ phi, phi, x)
+
+    @classmethod
+    def from_gram(cls, A: np.ndarray, phi: np.ndarray, x: np.ndarray) -> Database:
+        """The database of Φ, x whose ΦᵀΦ is already known (``A``: e.g. :func:`blocked_gram`'s)."""
         # (max − min is what np.ptp computes, without its wrapper's ~10 µs)
-        return cls(phi.T @ phi, phi.T @ x, float(x @ x), int(x.size), float(x.max() - x.min()) if x.size else 0.0)
+        return cls(A, phi.T @ x, float(x @ x), int(x.size), float(x.max() - x.min()) if x.size else 0.0)
 
     def __add__(self, other: Database) -> Database:
         return Database(self.A + other.A, self.b + other.b, self.c + other.c, self.n + other.n,
                         max(self.x_ptp, other.x_ptp))
+
+
+#: rows per block of the online identifier's Gram product (:func:`blocked_gram`)
+GRAM_BLOCK = 512
+
+
+def blocked_gram(phi: np.ndarray, block: int = GRAM_BLOCK) -> np.ndarray:
+    """ΦᵀΦ as the sum of the Gram products of consecutive ``block``-row blocks, first block first.
+
+    The online identifier forms each block's product as soon as its rows are in (the samples arrive in
+    chunks), so a completed database needs only its last block's product: at 10 kHz (5000 rows × 31
+    columns) the Gram is ~0.4 ms per axis, most of the completion's work before the QP. This is the
+    reference for that incremental sum (the same blocks, added in the same order: bit for bit). Against
+    one product over all rows the rounding differs: a window of ≤ ``block`` rows is one product (the same
+    bits); at 5000 rows the identified weights moved by 3e-14 (3e-13 of the largest weight) and the
+    compensator's output by 7e-15 V on the benchmark stream (tests/test_ident_fast.py bounds both)."""
+    A: np.ndarray | None = None
+    for b0 in range(0, phi.shape[0], block):
+        blk = phi[b0 : b0 + block]
+        g = blk.T @ blk
+        A = g if A is None else A + g
+    return A if A is not None else np.zeros((phi.shape[1], phi.shape[1]))
 
 
 class DatabaseWindow:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pzctl.errors import ModelError
-from pzctl.ident.database import Database, DatabaseWindow
+from pzctl.ident.database import GRAM_BLOCK, Database, DatabaseWindow
 from pzctl.ident.grids import Grids
 from pzctl.ident.qp import IdentQP, QPSettings, SolveResult, weights_from_params
 from pzctl.ident.regressor import RegressorState, regressor_into
@@ -51,6 +51,8 @@ class _AxisIdent:
         self.ybuf = np.empty(n_k)
         self.fill = 0
         self.phibuf = np.empty((n_k, g.n_params))  # Φ of the database being filled, C-contiguous
+        self.gram: np.ndarray | None = None  # Σ of its complete blocks' Gram products (blocked_gram)
+        self.gram_rows = 0  # rows already in self.gram
         self.last_x_ptp = 0.0
         self.dirty = False  # the window changed since this axis's last solve (coalesced databases)
         self.prior: np.ndarray | None = None  # last accepted weights: the ridge pulls towards them
@@ -150,12 +152,33 @@ class OnlineIdentifier:
                     xs = np.where(np.isfinite(xs), xs, 0.0)
                     ys = np.where(np.isfinite(ys), ys, 0.0)
                 ax.state = regressor_into(xs, ys, ax.g, ax.state, ax.phibuf[f0:f1])
+                # the Gram product of every block whose rows are all in (blocked_gram's blocks and order)
+                while ax.gram_rows + GRAM_BLOCK <= f1:
+                    g0 = ax.gram_rows
+                    blk = ax.phibuf[g0 : g0 + GRAM_BLOCK]
+                    gb = blk.T @ blk
+                    ax.gram = gb if ax.gram is None else ax.gram + gb
+                    ax.gram_rows = g0 + GRAM_BLOCK
             pos += take
             self.samples += take
             if ax0.fill == ax0.n_k:
                 more = n - pos >= ax0.n_k  # another whole database is already here
                 updates.append(self._complete(solve=not (coalesce and more)))
         return updates
+
+    @staticmethod
+    def _gram_done(ax: _AxisIdent) -> np.ndarray:
+        """ΦᵀΦ of the completed database: the blocks summed as they filled, plus the last (partial) block;
+        the same bits as ``blocked_gram(ax.phibuf)``. Resets the accumulator for the next database."""
+        g0 = ax.gram_rows
+        A = ax.gram
+        if g0 < ax.n_k:
+            blk = ax.phibuf[g0:]
+            gb = blk.T @ blk
+            A = gb if A is None else A + gb
+        ax.gram, ax.gram_rows = None, 0
+        assert A is not None  # n_k >= 10 rows
+        return A
 
     def _complete(self, solve: bool = True) -> IdentUpdate:
         self.counters["databases"] += 1
@@ -174,6 +197,8 @@ class OnlineIdentifier:
             x, y = ax.xbuf, ax.ybuf
             ax.fill = 0
             valid = np.isfinite(x) & np.isfinite(y)
+            if gapped or not valid.all():
+                ax.gram, ax.gram_rows = None, 0  # the window is not used: its block products are dropped
             if not valid.all():
                 # bad sensor values: skip the window (the operator states kept running, push)
                 self.counters["rejected_nonfinite"] += 1
@@ -184,7 +209,7 @@ class OnlineIdentifier:
                 if not (solve and ax.dirty):
                     continue  # nothing new to learn (as for an unexcited window below)
             else:
-                db = Database.from_regressor(ax.phibuf, x)  # Φ was built as the samples came: one Gram product
+                db = Database.from_gram(self._gram_done(ax), ax.phibuf, x)  # Φ and most of ΦᵀΦ came with the samples
                 ax.last_x_ptp = db.x_ptp
                 full_range = 2.0 * (ax.g.r_h[-1] * ax.g.n_h / max(ax.g.n_h - 1, 1)) if ax.g.n_h > 1 else 1.0
                 if db.x_ptp < self.min_excitation * full_range:
