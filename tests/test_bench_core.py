@@ -52,7 +52,8 @@ def test_bench_tick_one_call_beside_the_two_call_tick():
 def test_bench_solver_reports_work_latency_and_agreement():
     res = _bench("solver", "--rate", "1000", "--databases", "14")  # n_t = 12: models from the 12th on
     assert res["n_k"] == 500 and res["feed_chunk_rows"] == 10  # ident.feed_period_s 10 ms at 1 kHz
-    for k in ("compiled_wall_ms_p50", "chunked_latency_ms_p50", "chunked_wall_ms_p50", "reference_wall_ms_p50",
+    for k in ("compiled_wall_ms_p50", "chunked_latency_ms_p50", "chunked_latency_cpu_ms_p50", "chunked_wall_ms_p50",
+              "reference_wall_ms_p50",
               "compiled_qp_ms_p50"):
         assert res[k] > 0, k
     assert res["model_max_abs_diff"] <= 1e-9

@@ -71,6 +71,7 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
     # the chunks its work per database (with the per-chunk overhead)
     chunk = max(1, round(cfg.feed_period_s * cfg.rate_hz))
     latency: list[float] = []
+    latency_cpu: list[float] = []  # the same, this thread's CPU time (what a loaded machine inflates less)
     for k in range(n_db):
         for name, ident in runs.items():
             ctx = kernels.disabled() if name == "reference" else _nullctx()
@@ -85,11 +86,13 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
                             pack_weights(plumb, up.model, k, 0.0, up.solve_s)
                             last[name] = up.model
                     dt = time.perf_counter() - t0
+                    dc = time.thread_time() - c0
                     wall += dt
-                    cpu_s += time.thread_time() - c0
+                    cpu_s += dc
                     qp_s += sum(up.solve_s for up in ups)
                     if ups and name == "chunked":
                         latency.append(dt)
+                        latency_cpu.append(dc)
             times[name].append(wall)
             cpu[name].append(cpu_s)
             qp[name].append(qp_s)
@@ -107,6 +110,7 @@ def measure(rate: float = 5000.0, n_db: int = 16, config: str | None = None, see
         out[f"{name}_qp_ms_p50"] = ms(qp[name])
     out["feed_chunk_rows"] = chunk
     out["chunked_latency_ms_p50"] = ms(latency)  # completing chunk → weights packed (what a swap waits for)
+    out["chunked_latency_cpu_ms_p50"] = ms(latency_cpu)
     out["ratio_reference_over_compiled"] = out["reference_wall_ms_p50"] / out["compiled_wall_ms_p50"]
     out["qp_share_of_compiled_wall"] = out["compiled_qp_ms_p50"] / out["compiled_wall_ms_p50"]
     if "compiled" in last and "reference" in last:
