@@ -3,11 +3,12 @@
 Synchronous and pure-Python-object based, so it can run anywhere: the daemon runs it in a solver
 process (PIQP holds the GIL while solving) and ships the resulting ``ModelSet`` back to the loop.
 
-Per axis: raw (applied input, measured output) samples are collected; every ``n_k`` samples the
-regressor operators run over the window (states carried across windows, never reset), one matrix
-product forms the database, and if the window was excited enough it enters the FIFO of the last
-``n_t`` databases; then the QP over their sum is re-solved. A failed or invalid solve leaves that
-axis's previous parameters in place; the reason is counted.
+Per axis: raw (applied input, measured output) samples are collected; the regressor operators run on
+them as they arrive (states carried across windows, never reset), and the Gram product of each
+512-row block is formed once its rows are in (``database.blocked_gram``). Every ``n_k`` samples the
+database is complete; if the window was excited enough, and did not span too many missed ticks, it
+enters the FIFO of the last ``n_t`` databases, and the QP over their sum is re-solved. A failed or
+invalid solve leaves that axis's previous parameters in place; the reason is counted.
 """
 
 from __future__ import annotations
