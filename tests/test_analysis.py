@@ -99,8 +99,9 @@ REGRESSED = {
     ("cross_coupling", 0): "named none (cross_coupling gain 0.16 on choose, not significant)",
     ("periodic_disturbance", 0): "named right (142.98 Hz, 0.97 µm) but report-part gain 0.056 < 0.20",
     ("periodic_disturbance", 1): "named saturation (gain 0.094)",
-    ("saturation", 0): "named none (saturation gains 0.685 but is not significant)",
 }
+# ("saturation", 0) passes again since round 4: the replication is 2-fold cross-validation (mean gain of
+# the halves on each other > 0) instead of agreeing parameters (docs/analysis.md)
 
 
 def _cases(keys, regressed):
@@ -187,7 +188,7 @@ def test_two_effects_dominant_first_second_in_ranking(case):
                                           "saturation"],
                                          {c: "the hidden cause is not the one named (see REGRESSED), so the "
                                           "written config has no such effect" for c in
-                                          ("resonance", "cross_coupling", "drift", "saturation")}))
+                                          ("resonance", "cross_coupling", "drift")}))
 def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
     """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
     inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
