@@ -93,3 +93,104 @@ def test_json_of_the_cli_has_both_forms(tmp_path, monkeypatch, capsys):
     assert len(res["sequence"]) == 10 and len(res["rows"]) == 10
     assert {"calibrated_rows", "cd_le_paper_rows", "improvement_ge_paper_rows"} <= set(res["checks"]["sequence"])
     assert np.isclose(res["sequence"][0]["improvement"], 1 - 0.012 / 0.02)
+
+
+def _command_ticks(monkeypatch, delay_s: float) -> tuple[int, int]:
+    """Ticks a small (ping) and a large (a 1 MB Samples track) command take to be answered, with the
+    session's sender thread held back ``delay_s`` before it writes (a descheduled thread, as on a loaded
+    machine: the cause of 'no reply to track within 100 ticks' when every command went from a thread)."""
+    import threading
+    import types
+
+    from pzctl.experiments import session as S
+    from pzctl.reference import Samples
+
+    class Held(threading.Thread):
+        def run(self) -> None:
+            import time
+
+            time.sleep(delay_s)
+            super().run()
+
+    monkeypatch.setattr(S, "threading", types.SimpleNamespace(Thread=Held))
+    cfg = experiment_config(patch={"ident.enabled": False})
+    with S.Session(cfg) as s:
+        k0 = s.stats.ticks
+        assert s.command({"kind": "ping"})["ok"]
+        k1 = s.stats.ticks
+        R = np.zeros((45_000, cfg.n_axes))  # 1.1 MB pickled: far above the inline limit and a socket buffer
+        s.play(Samples(1.0 / cfg.rate_hz, R))
+        return k1 - k0, s.stats.ticks - k1
+
+
+def test_a_command_lands_on_the_same_tick_however_late_the_sender_thread_runs(monkeypatch):
+    """The reply's tick depends on the loop's round robin only, never on when a thread gets the CPU: a
+    small command is written inline, a large one's writer is waited for before the first tick."""
+    prompt = _command_ticks(monkeypatch, 0.0)
+    late = _command_ticks(monkeypatch, 0.3)  # 0.3 s: thousands of ticks' worth of compute
+    assert prompt == late
+    assert all(1 <= n <= 8 for n in prompt), prompt  # housekeeping polls the pipe every 4th idle
+
+
+def test_a_replay_of_a_session_is_the_session_bit_for_bit():
+    """The decomposition's oracle runs on a replay of the session's own stage: with the recorded inputs
+    the replay gives the recorded positions exactly (noise, quantisation, states), so the ideal-inverse
+    figure differs from the session only by the inputs."""
+    from pzctl.experiments.decompose import replay
+
+    cfg = experiment_config(patch={"ident.enabled": False})
+    s = run_session(cfg, "comp", ("sinusoid_x",), periods=0.5, keep_session=True)
+    rec = s["recording"]
+    assert rec.t.size > 1000
+    np.testing.assert_array_equal(replay(s["stage"], s["safe_v"], rec, None), rec.y)
+    ideal = replay(s["stage"], s["safe_v"], rec, s["track_t"][0])
+    m = rec.t >= s["trajectories"]["sinusoid_x"]["t_start"]
+    e_ideal = np.abs(rec.r[m, 0] - ideal[m, 0]).mean()
+    e_comp = np.abs(rec.r[m, 0] - rec.y[m, 0]).mean()
+    assert e_ideal < 0.5 * e_comp  # the linear start model (no identification here) is far from the inverse
+
+
+def test_a_servo_unusable_at_the_rate_only_turns_the_servo_modes_off(tmp_path):
+    """The shipped servo's 329 Hz notch cannot run at 500 Hz (Nyquist 250 Hz). In mode comp that leaves
+    the servo out (the loop runs; asking for a servo mode says why and what to do); in a servo mode it is
+    an error naming control.servo; a servo file wrong at its own design rate is an error in any mode."""
+    import pickle
+    import shutil
+
+    from pzctl.errors import ConfigError, ModelError
+    from pzctl.experiments.session import Session
+
+    cfg = experiment_config(rate_hz=500.0, patch={"ident.enabled": False})
+    with Session(cfg) as s:
+        assert s.loop.law.servo is None and "Nyquist" in s.loop.servo_unusable
+        rep = s.command({"kind": "mode", "mode": "comp+servo"})
+        assert not rep["ok"] and "Nyquist" in rep["error"] and "pzctl identify --servo-out" in rep["error"]
+        assert s.command({"kind": "mode", "mode": "comp+dec"})["ok"]
+    with pytest.raises(ConfigError, match=r"control\.servo.*a mode without the servo"):
+        Session(experiment_config(rate_hz=500.0, patch={"ident.enabled": False, "control.mode": "comp+servo"}))
+    # a ConfigError raised in a worker of `sim table1 --jobs N` comes back whole (it used not to unpickle)
+    e = pickle.loads(pickle.dumps(ConfigError("control.servo", "x.yaml", "a servo", "cfg.yaml:3")))
+    assert (e.path, e.value, e.expected, e.where) == ("control.servo", "x.yaml", "a servo", "cfg.yaml:3")
+    # a servo whose own design is broken (unstable at its design rate too) stays an error in mode comp
+    src = ROOT / "config" / "servo-xyz200m.yaml"
+    bad = tmp_path / "servo-bad.yaml"
+    bad.write_text(src.read_text().replace("ki:", "ki: 1.0e+9 #", 1))
+    shutil.copy(ROOT / "config" / "decoupler-xyz200m.yaml", tmp_path / "decoupler-xyz200m.yaml")
+    cfg_bad = experiment_config(rate_hz=500.0, patch={"ident.enabled": False, "control.servo": str(bad)})
+    with pytest.raises(ModelError, match="unstable"):
+        Session(cfg_bad)
+
+
+def test_decomposition_of_the_first_sinusoid_row():
+    """pzctl.experiments.decompose on the first row of the sequence (sinusoid x, after the daemon's start-up
+    identification, mode comp): the replay is bit-exact, the stage's own inverse leaves far less than the
+    compensator (the other axis is still, so no coupling floor), and the hysteresis-model share is most of c²."""
+    from pzctl.experiments.decompose import decompose, format_table
+
+    res = decompose(names=("sinusoid_x",), variants=("base",), periods=1.0)
+    assert res["replay_max_dev_um"] == {"base": 0.0}
+    (row,) = res["rows"]
+    assert (row["trajectory"], row["axis"]) == ("sinusoid", "x")
+    assert row["nrmse"]["ideal"] < 0.3 * row["nrmse_c"]
+    assert row["share"]["hysteresis_model"] > 0.8
+    assert "sinusoid" in format_table(res)

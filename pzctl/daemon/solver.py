@@ -7,7 +7,8 @@ compensator buffers, see :mod:`pzctl.daemon.swap`) and published through the seq
 the loop polls in its idle time. Results and failures go back to the supervisor on a second queue
 (for status and throttled logs).
 
-Messages in: ``("data", U, Y, t_first_mono, ts)``, ``("load", ModelSet)``, ``("stop",)``.
+Messages in: ``("data", U, Y, t_first_mono, ts[, K])`` (K: the rows' tick indices), ``("load", ModelSet)``,
+``("stop",)``.
 Messages out: dicts with ``kind`` = ``ready`` | ``update`` | ``loaded`` | ``error``.
 """
 
@@ -59,14 +60,32 @@ class DaemonIdentifier:
         self.ident = ident
         self.n_t = n_t
         self.decoupler = decoupler
+        self._last_k: int | None = None  # tick index of the last sample fed (the gap check across chunks)
 
     def __getattr__(self, name):
         return getattr(self.ident, name)
 
-    def push(self, U, Y, coalesce: bool = False):
+    def missed(self, k) -> np.ndarray:
+        """Per sample: the ticks the loop missed just before it, from the rows' tick indices ``k`` (ROW_K),
+        also across chunks. An index that does not increase (the loop's count restarted) counts as a whole
+        database missed."""
+        k = np.asarray(k, dtype=np.float64).reshape(-1)
+        m = np.zeros(k.shape[0])
+        if k.shape[0]:
+            if self._last_k is not None:
+                m[0] = k[0] - self._last_k - 1
+            m[1:] = np.diff(k) - 1
+            m[m < 0] = self.ident.n_k
+            self._last_k = int(k[-1])
+        return m
+
+    def push(self, U, Y, coalesce: bool = False, k=None):
+        """``k``: the samples' tick indices (None: no check); a database spanning too many missed ticks is
+        not used (OnlineIdentifier.push ``missed``, counted as ``rejected_missed_ticks``)."""
+        missed = None if k is None else self.missed(k)
         if self.decoupler is not None:
             Y = self.decoupler.decouple(Y)
-        ups = self.ident.push(U, Y, coalesce=coalesce)
+        ups = self.ident.push(U, Y, coalesce=coalesce, missed=missed)
         held = self.ident.counters["databases"] - len(ups)
         out = []
         for up in ups:
@@ -94,8 +113,11 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
                 os.sched_setaffinity(0, others)
         except OSError:
             pass
-    with _quiet():
-        os.nice(5)
+    # No nice: the solver runs at the supervisor's priority. At nice 5 (round 3) it got about a quarter of
+    # its CPU while the supervisor's drain and recorder were busy on the same core (CFS weights 335 vs
+    # 1024), which stretched the swap latency (~5 ms of solver work, 10.9 ms p50 from a complete database
+    # to weights in use); the loop has its own CPU and priority, the supervisor's drain only waits (the
+    # ring holds seconds of rows). The published updates carry the solver's CPU time beside its wall time.
     weights = SeqBuffer(weights_n, name=weights_name)
     try:
         from pzctl.daemon.model import unpack_model
@@ -160,9 +182,13 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             samples += c[1].shape[0]
         U = chunks[0][1] if len(chunks) == 1 else np.concatenate([c[1] for c in chunks])
         Y = chunks[0][2] if len(chunks) == 1 else np.concatenate([c[2] for c in chunks])
+        # the tick indices (a sixth element, from a supervisor that sends them): windows spanning missed
+        # ticks are not used
+        K = None if any(len(c) < 6 for c in chunks) else np.concatenate([c[5] for c in chunks])
         t_in = time.monotonic()  # every sample of these databases is here: they are complete
+        c_in = time.thread_time()
         try:
-            ups = ident.push(U, Y, coalesce=True)
+            ups = ident.push(U, Y, coalesce=True, k=K)
         except Exception as exc:
             failures += 1
             outq.put({"kind": "update", "ok": False, "reason": f"{type(exc).__name__}: {exc}", "runs": runs,
@@ -173,7 +199,8 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             c = ident.counters
             t_sample = _sample_time(spans, up.sample_index)
             # identification lag: the database's last sample in the loop → this result (queueing + work)
-            lag = {"lag_s": time.monotonic() - t_sample, "coalesced": c["coalesced"], "chunks": len(chunks)}
+            lag = {"lag_s": time.monotonic() - t_sample, "coalesced": c["coalesced"], "chunks": len(chunks),
+                   "rejected_missed_ticks": c["rejected_missed_ticks"]}
             if up.model is None or not up.ok:
                 outq.put({"kind": "update", "ok": up.ok, "reason": up.reason, "solve_s": up.solve_s,
                           "runs": runs, "failures": failures + c["solve_failures"], "solves": c["solves"],
@@ -191,7 +218,8 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
             weights.publish(buf)
             lag["lag_s"] = t_pub - t_sample
             outq.put({"kind": "update", "ok": True, "reason": up.reason, "solve_s": up.solve_s,
-                      "wall_s": t_pub - t_in, "runs": runs, "failures": failures + c["solve_failures"],
+                      "wall_s": t_pub - t_in, "cpu_s": time.thread_time() - c_in, "runs": runs,
+                      "failures": failures + c["solve_failures"],
                       "solves": c["solves"], "published": True,
                       "version": version, "t_db": t_in, "t_sample": t_sample, "t_pub": t_pub, **lag})
     log.info("solver stopped", runs=runs, failures=failures, counters=dict(ident.counters))
@@ -206,11 +234,3 @@ def _sample_time(spans: list[tuple[int, float, float]], index: int) -> float:
         if f <= index:
             first, t0, ts = f, t, p
     return t0 + (index - first) * ts
-
-
-class _quiet:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True
