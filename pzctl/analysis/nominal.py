@@ -388,18 +388,35 @@ def shortlist(per_axis: Sequence[tuple[Any, dict[Any, Any]]], kinds: Sequence[st
     return sorted(out, key=lambda c: (order.get(c[0], 9), c[2], c[1]))
 
 
-def choose_nrmse(record: Record, model: TwinModel, sts: Sequence[States], split: Split) -> np.ndarray:
-    """Per axis, the twin's NRMSE on the choose part over the comparable rows (as the analysis scores)."""
+def selection_rows(U: np.ndarray, split: Split, ts: float) -> np.ndarray:
+    """The choose-part rows the twin's structure is judged on: those before the input first leaves the fit
+    part's range (+2 %) on any axis. After an excursion the plays and creep lags keep it (the comparable
+    rows' 50 ms guard is far too short for a hysteresis memory: stage multisine + steps, seed 41, residual
+    rms 3.3 µm just after, 1.3 µm 0.5 s later, 0.5 µm elsewhere) and every candidate extrapolates its
+    unidentified outer weights differently, so the ranking there is noise. Fewer than a fifth of the part
+    left: the comparable rows (:func:`pzctl.analysis.effects.comparable_rows`)."""
     from pzctl.analysis.effects import comparable_rows
 
-    U = record.U()
-    Y = record.Y()
-    Yh = model.simulate(U, list(sts))
     sl = split.choose
-    ok = comparable_rows(U, split, record.ts)[sl]
-    rows = np.arange(Y.shape[0])[sl]
-    if ok.sum() >= 0.2 * rows.size:
-        rows = rows[ok]
+    f = split.fit
+    lo, hi = U[f].min(axis=0), U[f].max(axis=0)
+    m = 0.02 * (hi - lo)
+    inside = np.all((U[sl] >= lo - m) & (U[sl] <= hi + m), axis=1)
+    rows = np.arange(U.shape[0])[sl]
+    first_out = int(np.argmin(inside)) if not inside.all() else rows.size
+    if first_out >= 0.2 * rows.size:
+        return rows[:first_out]
+    ok = comparable_rows(U, split, ts)[sl]
+    return rows[ok] if ok.sum() >= 0.2 * rows.size else rows
+
+
+def choose_nrmse(record: Record, model: TwinModel, sts: Sequence[States], split: Split) -> np.ndarray:
+    """Per axis, the twin's NRMSE on the choose part's :func:`selection_rows`."""
+    sl = split.choose
+    U = record.U()
+    Y = record.Y()[: sl.stop]
+    Yh = model.simulate(U[: sl.stop], [_cut(s, sl.stop) for s in sts])
+    rows = selection_rows(U, split, record.ts)
     return np.array([nrmse(Y[rows][:, [i]], Yh[rows][:, [i]]) for i in range(model.n)])
 
 
@@ -426,11 +443,16 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
     short = shortlist(per_axis, spec["kinds"])
     if len(short) == 1 or split.n_choose is None:  # nothing to choose between, or nowhere to choose
         return _fit_structures(record, base, split, [c for c, _ in per_axis], progress)
-    m0, st0 = _fit_structures(record, base, split, [c for c, _ in per_axis], progress)
-    cur = [(c.kind, c.n_play, c.n_sup) for c, _ in per_axis]
+    # the twin run to its fixpoint first with the richest mPI (the one-SE choice if mPI is not allowed): its
+    # linear part, fitted under a good hysteresis model, is then held while every candidate is screened
+    cur = [("mpi", *RICH["mpi"])] * len(per_axis) if "mpi" in spec["kinds"] else \
+        [(c.kind, c.n_play, c.n_sup) for c, _ in per_axis]
+    m0, st0 = _fit_structures(record, base, split, [Structure(*c, d) for c, d in zip(cur, delays, strict=True)],
+                              progress)
     errs = {}
     for c in short:
-        errs[c] = screen(record, m0, st0, split, c, ue)
+        errs[c] = choose_nrmse(record, m0, st0, split) if [c] * len(cur) == cur else screen(record, m0, st0, split,
+                                                                                             c, ue)
         if progress:
             progress(f"nominal twin {c[0]}({c[1]}, ±{c[2]}): choose-part NRMSE "
                      + ", ".join(f"{a} {v:.4f}" for a, v in zip(record.axes, errs[c], strict=True)))
@@ -448,35 +470,38 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
     return m, st
 
 
+#: the screen identifies each candidate on at most this many rows of the fit part (every k-th sample)
+SCREEN_ROWS = 8000
+
+
 def screen(record: Record, m0: TwinModel, st0: Sequence[States], split: Split, c: tuple[str, int, int],
            ue: np.ndarray) -> np.ndarray:
     """Per axis, the choose-part NRMSE of the twin ``m0`` with its hysteresis replaced by structure ``c``
-    (kind, plays, sup) on every axis: the mPI identified on the output with m0's dynamics and coupling
-    taken out, one pass of the linear part and one re-identification (a pass of :func:`converge`; the
-    full fixpoint is run for the structure chosen only)."""
+    (kind, plays, sup) on every axis, the mPI identified (on every k-th fit-part row, at most
+    SCREEN_ROWS) on the output with m0's dynamics, coupling and output terms taken out: one
+    re-identification, not the fixpoint, which only the structure chosen is run to. The states are
+    built up to the end of the choose part only."""
     from pzctl.ident.offline import Structure
 
     Y = record.Y()
-    rows = split.fit
+    hi = split.choose.stop
+    step = max(1, -(-(split.n_fit - split.burn) // SCREEN_ROWS))
+    rows = slice(split.burn, split.n_fit, step)
     m = m0.copy()
     sts = []
     for i in range(m0.n):
         s = Structure(*c, 0)
         taus = forced_taus(ue[:, i], Y[:, i], record.ts, split, s)
         mpi = s.kind in ("mpi", "mpi+creep")
-        yf = Y[rows, i]
+        yf = Y[split.fit, i]
         g = make_grids(ue[:, i], yf - 0.5 * (float(yf.min()) + float(yf.max())), record.ts,
                        float(m0.amp.u_center[i]), split.n_fit * record.ts,
                        n_play=1 if s.kind == "linear" else s.n_play, n_sup=s.n_sup if mpi else 0, creep_taus=taus)
         m.grids[i] = g
-        sts.append(shifted(states(ue[:, i], g), int(m0.latency[i]) if m0.latency is not None else 0))
-    m, ok = reidentify_on(m, m0, st0, sts, Y, rows)
+        sts.append(shifted(states(ue[:hi, i], g), int(m0.latency[i]) if m0.latency is not None else 0))
+    m, ok = reidentify_on(m, m0, [_cut(s, hi) for s in st0], sts, Y[:hi], rows)
     if not ok.all():
         return np.full(m0.n, np.inf)
-    priors = [m0.modes[i] for i in range(m0.n)]
-    decim = max(1, split.n_fit // 8000)
-    m = fit_linear(m, m.hysteresis(sts), Y, rows, priors, decim=decim)
-    m = reidentify(m, sts, Y, rows)
     return choose_nrmse(record, m, sts, split)
 
 
