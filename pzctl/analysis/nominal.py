@@ -425,8 +425,10 @@ def fit_nominal(record: Record, base: dict[str, Any], split: Split, progress=Non
     """The nominal twin on the fit part.
 
     Its structure per axis: the latency from the offline fit's selection, and of the selection's
-    candidates (:func:`shortlist`) the one whose fitted twin has the lowest NRMSE on the choose part
-    (the simplest within SIMPLER_WITHIN of it). The twin, not the static mPI the offline CV scores, is
+    candidates (:func:`shortlist`) the one with the lowest NRMSE on the choose part's
+    :func:`selection_rows` (the simplest within SIMPLER_WITHIN of it): the twin is run to its fixpoint with
+    mPI(12, ±3), every candidate is screened against it (:func:`screen`), and the one chosen, if another,
+    is run to its fixpoint. The twin, not the static mPI the offline CV scores, is
     what the analysis compares with the record. ``structures`` (per axis, ``offline.Structure``): use
     these instead (the twin-error measurement's oracle, :mod:`pzctl.analysis.twin_error`)."""
     if structures is not None:
