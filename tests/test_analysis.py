@@ -94,6 +94,9 @@ DETECTABLE = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling"
 #: fixed; a finding, not a loosened test). Mostly the detection side (the replication rule), one the
 #: twin's creep taking part of a drift.
 TWIN3 = "round-4 twin (structure by its choose-part error) on the rich stage: "
+# Round 4, detection (H15b): the replication is 2-fold cross-validation (mean gain of the fit-part halves'
+# fits on each other > 0) instead of agreeing parameters; cross_coupling 0 and the closures of
+# cross_coupling and saturation pass since (their strict xfails removed).
 REGRESSED = {
     ("drift", 0): "named none: the twin chose creep lags (mpi+creep(12, ±3)), which take part of the "
                   "exponential drift (τ 12.7 s): drift's choose-part gain 0.159 < its 0.33",
@@ -102,10 +105,9 @@ REGRESSED = {
     ("resonance", 0): "named none: the 72.5 Hz resonance on x leaves the nominal twin at NRMSE 0.31 (its "
                       "mode pinned at the band's 247.5 Hz, ζ 0.59); the candidate starts from the ARX mode "
                       "at 45.6 Hz and loses (choose gain −0.14)",
-    ("cross_coupling", 0): "named none: cross_coupling gains 0.33 on choose but its coefficient does not "
-                           "replicate on the halves of the fit part (0.00036 on one)",
-    ("saturation", 0): "named none: saturation gains 0.89 on choose but its rails do not replicate on the "
-                       "halves of the fit part (v_out_min 25.3 vs 36.4)",
+    ("saturation", 0): "named saturation on x (report gain 0.854; 2-fold cross-validation 0.66 / 0.85) but "
+                       "the upper rail is fitted at 136.9 V against the hidden 120.3 V (lower rail 23.0 vs "
+                       "23.7 V, slew 2420 vs 2489 V/s right): the parameter check fails",
 }
 
 
@@ -192,7 +194,7 @@ def test_two_effects_dominant_first_second_in_ranking(case):
                                           "saturation"],
                                          {c: "the hidden cause is not the one named (see REGRESSED), so the "
                                           "written config has no such effect" for c in
-                                          ("resonance", "cross_coupling", "drift", "saturation")}))
+                                          ("resonance", "drift")}))
 def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
     """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
     inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
