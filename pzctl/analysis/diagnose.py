@@ -317,18 +317,25 @@ def placebo_gains(cause: str, Yh: np.ndarray, r: np.ndarray, fit: np.ndarray, ch
     n = Yh.shape[0]
     if fit.size < 10 or choose.size < 10:
         return np.zeros(0)
-    e0 = float(np.sum(r[choose] ** 2))
     rng = np.random.default_rng(seed)
     out = np.empty(draws)
     F = cause_signature(cause, Yh, i, ts)
     if F is None:
         return np.zeros(0)
+    # a few columns: 8000 rows determine them, 8000 rows score them (cost, not accuracy: r is smooth)
+    fit = fit[:: max(1, fit.size // 8000)]
+    choose = choose[:: max(1, choose.size // 8000)]
+    e0 = float(np.sum(r[choose] ** 2))
+    F1 = np.column_stack([F, np.ones(n)])
     for d in range(draws):
         lag = int(rng.integers(n // 5, 4 * n // 5))
-        G = np.roll(F[::-1] if d % 2 else F, lag, axis=0)
-        A = np.column_stack([G, np.ones(n)])
-        c, *_ = np.linalg.lstsq(A[fit], r[fit], rcond=None)
-        e1 = float(np.sum((r[choose] - A[choose] @ c) ** 2))
+        # row k of the shifted (reversed) columns is row (k − lag) mod n of F (of F[::-1]): only the rows used
+        def rows(k: np.ndarray, lag: int = lag, rev: bool = bool(d % 2)) -> np.ndarray:
+            src = (k - lag) % n
+            return F1[n - 1 - src] if rev else F1[src]
+
+        c, *_ = np.linalg.lstsq(rows(fit), r[fit], rcond=None)
+        e1 = float(np.sum((r[choose] - rows(choose) @ c) ** 2))
         out[d] = 1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0
     return out
 
