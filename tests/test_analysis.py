@@ -92,7 +92,7 @@ DETECTABLE = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling"
 #: mPI(12, ±3), with creep where the choose part prefers it); 5 of those pass again. The ones below still
 #: fail, with their reason as measured in round 4 (strict: they must keep failing until the cause is
 #: fixed; a finding, not a loosened test). Mostly the detection side (the replication rule), one the
-#: twin's creep taking part of a drift.
+#: twin's creep taking part of a drift; two are new (below).
 TWIN3 = "round-4 twin (structure by its choose-part error) on the rich stage: "
 REGRESSED = {
     ("drift", 0): "named none: the twin chose creep lags (mpi+creep(12, ±3)), which take part of the "
@@ -104,8 +104,15 @@ REGRESSED = {
                       "at 45.6 Hz and loses (choose gain −0.14)",
     ("cross_coupling", 0): "named none: cross_coupling gains 0.33 on choose but its coefficient does not "
                            "replicate on the halves of the fit part (0.00036 on one)",
-    ("saturation", 0): "named none: saturation gains 0.89 on choose but its rails do not replicate on the "
-                       "halves of the fit part (v_out_min 25.3 vs 36.4)",
+    ("saturation", 0): "named saturation on x (report gain 0.854) but v_out_max 136.9 V against the hidden "
+                       "120.3 V (tolerance 5 V); v_out_min 23.0 vs 23.7 and the slew are right",
+    # new in round 4, after main's 2-fold cross-prediction rule (diagnose.replicates, H15b): with the round-4
+    # twin (mPI(12, ±3) / mpi+creep) re-identified on one half of the fit part, the other half is predicted
+    # worse; with the round-3 one-SE twin (mPI(4, ±2) and linear; NRMSE y 0.35) both are named right
+    ("delay", 0): "named none: delay gains 0.87 on report, 0.91 on choose, but its fit on the second half "
+                  "predicts the first by −5.8 (the first half's fit the second by 0.87): cross-prediction rule",
+    ("cross_coupling", 1): "named none: cross_coupling gains 0.36 on report, 0.52 on choose, but the halves "
+                           "predict each other by 0.51 and −0.07: cross-prediction rule",
 }
 
 
@@ -192,7 +199,7 @@ def test_two_effects_dominant_first_second_in_ranking(case):
                                           "saturation"],
                                          {c: "the hidden cause is not the one named (see REGRESSED), so the "
                                           "written config has no such effect" for c in
-                                          ("resonance", "cross_coupling", "drift", "saturation")}))
+                                          ("delay", "resonance", "cross_coupling", "drift")}))
 def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
     """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
     inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
