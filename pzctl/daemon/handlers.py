@@ -1,7 +1,7 @@
 """The control socket's request handlers: validate every request, then act through the supervisor.
 
 Every field is checked here, before anything reaches the loop: types (a JSON ``true`` is not a number),
-finiteness, ranges (a move target inside the axis range, a speed in (0, MAX_SPEED]). Files are named
+finiteness, ranges (a move target inside the axis range, a speed in [MIN_SPEED, MAX_SPEED]). Files are named
 relative to the configured directories and opened through :mod:`pzctl.daemon.files` (never a path the
 client chose, never a symlink, never a FIFO; errors do not echo file contents). Trajectories come as data:
 a client reads its own file and sends the knots (``track_data``, in chunks under the request-size limit).
@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from pzctl.daemon import protocol as P
+from pzctl.daemon.config import MAX_SPEED_UM_S, MAX_TRACK_S, MIN_SPEED_UM_S
 from pzctl.daemon.files import FileAccessError, FileArea
 from pzctl.errors import PzctlError
+from pzctl.validate import yaml_error_at
 
-MAX_SPEED_UM_S = 1e6  # 1 m/s: beyond any piezo stage; faster moves are slew-limited steps anyway
 MAX_WEIGHTS_BYTES = 16 * 2**20
 FAST = frozenset({"ping", "status", "stats", "stats_reset", "stop"})  # answered in the server's event loop
 
@@ -153,7 +154,7 @@ class Handlers:
         for i, a in enumerate(self.cfg.axes):
             if not lo[i] <= vals[i] <= hi[i]:
                 raise Bad(f"move: axis {a.name}: {vals[i]:g} µm outside the axis range {lo[i]:g}..{hi[i]:g} µm")
-        speed = number(req, "speed", "move", lo=0.0, lo_open=True, hi=MAX_SPEED_UM_S, default=None)
+        speed = number(req, "speed", "move", lo=MIN_SPEED_UM_S, hi=MAX_SPEED_UM_S, default=None)
         return self.sup.loop_call({"kind": "move", "target": vals, "speed": speed})
 
     def cmd_mode(self, req, session):
@@ -261,6 +262,9 @@ class Handlers:
             if t[0] <= up["t_last"] or (np.diff(t) <= 0).any():
                 self._drop_upload(session)
                 raise Bad("track_data: knot times must increase strictly (across chunks too)")
+            if t[0] < 0 or t[-1] > MAX_TRACK_S:
+                self._drop_upload(session)
+                raise Bad(f"track_data: knot times must lie in [0, {MAX_TRACK_S:g}] s, not up to {t[-1]:g} s")
             up["parts"].append(arr)
             up["n"] += arr.shape[0]
             self.upload_rows += arr.shape[0]
@@ -331,10 +335,8 @@ class Handlers:
         try:
             data = yaml.safe_load(raw.decode("utf-8"))
         except Exception as exc:  # never echo the file's contents: the type (and line) only
-            mark = getattr(exc, "problem_mark", None)
-            where = f" at line {mark.line + 1}" if mark is not None else ""
-            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set ({type(exc).__name__}{where})") \
-                from None
+            raise Bad(f"weights_load: {name}: not a usable pzctl parameter set "
+                      f"({type(exc).__name__}{yaml_error_at(exc)})") from None
         try:
             model = ModelSet.from_dict(data, str(name))
             # against the running configuration, before anything reaches the solver or the loop
