@@ -108,13 +108,11 @@ REGRESSED = {
     ("saturation", 0): "named saturation on x (report gain 0.854; 2-fold cross-validation 0.66 / 0.85) but "
                        "the upper rail is fitted at 136.9 V against the hidden 120.3 V (lower rail 23.0 vs "
                        "23.7 V, slew 2420 vs 2489 V/s right): the parameter check fails",
-    # new in round 4 with the round-4 twin (mPI(12, ±3) / mpi+creep) and the cross-prediction replication
-    # (diagnose.replicates, H15b); with the round-3 one-SE twin (mPI(4, ±2) and linear; NRMSE y 0.35) both
-    # were named right
+    # new in round 4 with the round-4 twin (mPI(12, ±3) / mpi+creep) and the 2-fold cross-validation
+    # replication (diagnose.replicates, H15b); with the round-3 one-SE twin (mPI(4, ±2) and linear, NRMSE
+    # y 0.35) it was named right
     ("delay", 0): "named none: delay gains 0.87 on report, 0.91 on choose, but its fit on the second half "
-                  "predicts the first by −5.8 (the first half's fit the second by 0.87): cross-prediction rule",
-    ("cross_coupling", 1): "named none: cross_coupling gains 0.36 on report, 0.52 on choose, but the halves "
-                           "predict each other by 0.51 and −0.07: cross-prediction rule",
+                  "predicts the first by −5.8 (the first half's fit the second by 0.87; mean <= 0)",
 }
 
 
