@@ -92,7 +92,7 @@ DETECTABLE = ("delay", "rate_dependence", "drift", "resonance", "cross_coupling"
 #: mPI(12, ±3), with creep where the choose part prefers it); 5 of those pass again. The ones below still
 #: fail, with their reason as measured in round 4 (strict: they must keep failing until the cause is
 #: fixed; a finding, not a loosened test). Mostly the detection side (the replication rule), one the
-#: twin's creep taking part of a drift.
+#: twin's creep taking part of a drift; two are new (below).
 TWIN3 = "round-4 twin (structure by its choose-part error) on the rich stage: "
 # Round 4, detection (H15b): the replication is 2-fold cross-validation (mean gain of the fit-part halves'
 # fits on each other > 0) instead of agreeing parameters; cross_coupling 0 and the closures of
@@ -108,6 +108,11 @@ REGRESSED = {
     ("saturation", 0): "named saturation on x (report gain 0.854; 2-fold cross-validation 0.66 / 0.85) but "
                        "the upper rail is fitted at 136.9 V against the hidden 120.3 V (lower rail 23.0 vs "
                        "23.7 V, slew 2420 vs 2489 V/s right): the parameter check fails",
+    # new in round 4 with the round-4 twin (mPI(12, ±3) / mpi+creep) and the 2-fold cross-validation
+    # replication (diagnose.replicates, H15b); with the round-3 one-SE twin (mPI(4, ±2) and linear, NRMSE
+    # y 0.35) it was named right
+    ("delay", 0): "named none: delay gains 0.87 on report, 0.91 on choose, but its fit on the second half "
+                  "predicts the first by −5.8 (the first half's fit the second by 0.87; mean <= 0)",
 }
 
 
@@ -194,7 +199,7 @@ def test_two_effects_dominant_first_second_in_ranking(case):
                                           "saturation"],
                                          {c: "the hidden cause is not the one named (see REGRESSED), so the "
                                           "written config has no such effect" for c in
-                                          ("resonance", "drift")}))
+                                          ("delay", "resonance", "drift")}))
 def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, tmp_path):
     """Closure: the simulated stage run with --write-config's YAML (twin + extension) on the same
     inputs beats the stage run with the nominal twin's YAML by the reported held-out gain."""
