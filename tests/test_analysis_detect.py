@@ -126,3 +126,29 @@ def test_bench_sample_on_evaluation_seeds(capsys):
     assert single["declared_not_identifiable"] == ["sensor_nonlinearity"]
     assert single["named"] != "sensor_nonlinearity"
     assert out["singles_declared_not_identifiable"] == 1
+
+
+def test_bench_stopped_by_sigterm_still_writes_its_result():
+    """A benchmark cut by a `timeout` (SIGTERM) writes the JSON of the cases it finished, says so, and
+    exits 0: a real subprocess, a real signal sent after the first case's verdict line."""
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "pzctl", "bench", "analyze", "--cases", "40", "--seed-base",
+                          "2024019", "--seconds", "2.5", "--families", "boucwen_wiener", "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        line = p.stderr.readline()  # blocks until the first case is finished (or the process died)
+        assert line.startswith("seed 2024019"), line
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    d = json.loads(out)
+    assert d["stopped_early"]["cases_requested"] == 40
+    assert 1 <= d["stopped_early"]["cases_finished"] == d["cases"] == len(d["rows"]) < 40

@@ -68,10 +68,22 @@ def score(case, res) -> dict[str, Any]:
 def run(cases: int, seed_base: int, seconds: float = 60.0, fs: float = 2000.0,
         families: tuple[str, ...] | None = None, excitations: tuple[str, ...] | None = None,
         progress=None) -> dict[str, Any]:
+    rows: list[dict[str, Any]] = []
+    try:
+        _cases(rows, cases, seed_base, seconds, fs, families, excitations, progress)
+    except KeyboardInterrupt:
+        # stopped (Ctrl-C, or SIGTERM from run_cli, e.g. a `timeout`): the cases finished are the result
+        out = summarise(rows, seed_base, seconds, fs)
+        out["stopped_early"] = {"cases_requested": cases, "cases_finished": len(rows)}
+        return out
+    return summarise(rows, seed_base, seconds, fs)
+
+
+def _cases(rows: list[dict[str, Any]], cases: int, seed_base: int, seconds: float, fs: float,
+           families: tuple[str, ...] | None, excitations: tuple[str, ...] | None, progress) -> None:
     from pzctl.analysis.diagnose import analyze
     from pzctl.sim.scenarios import case_record, draw_case
 
-    rows = []
     for k in range(cases):
         seed = seed_base + k
         rng = np.random.default_rng([seed, 15])
@@ -90,7 +102,6 @@ def run(cases: int, seed_base: int, seconds: float = 60.0, fs: float = 2000.0,
         rows.append(row)
         if progress:
             progress(row)
-    return summarise(rows, seed_base, seconds, fs)
 
 
 def _rate(rows: list[dict], key: str) -> dict[str, Any]:
@@ -138,9 +149,16 @@ def summarise(rows: list[dict], seed_base: int, seconds: float, fs: float) -> di
 
 
 def run_cli(args) -> int:
+    import signal
     import sys
 
     seed_base = args.seed_base if args.seed_base is not None else int(time.time()) % 1_000_000 * 100
+
+    def stop(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    # a SIGTERM (a `timeout`, a scheduler) stops after the cases finished and still writes the result
+    signal.signal(signal.SIGTERM, stop)
     fams = tuple(args.families.split(",")) if args.families else None
     excs = tuple(args.excitations.split(",")) if args.excitations else None
 
