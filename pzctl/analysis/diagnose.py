@@ -73,6 +73,12 @@ LINE_ALPHA = 0.01
 LINE_RATIO_MIN = 50.0
 
 
+def line_need(ev: dict[str, Any]) -> float:
+    """How far a line found over ``searched_bins`` bins must stand over its background (see line_test)."""
+    n_bins = max(int(ev.get("searched_bins", 1)), 1)
+    return max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
+
+
 def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple[bool, str]:
     """A periodic disturbance is a statistical question, not an NRMSE one (a 0.5 µm tone under a 3 µm
     structural residual gains little NRMSE but is unmistakable): the residual's periodogram over its
@@ -95,8 +101,8 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
         return False, (f"the line at {float(e['freq_hz']):.4g} Hz is leakage of the input's multiple at "
                        f"{float(lk['nearest_multiple_hz']):.4g} Hz that does not cancel from period to period "
                        f"({float(lk['left_there_um']):.3g} µm left there >= {float(lk['line_um']):.3g} µm)")
+    need = line_need(ev)
     n_bins = max(int(ev.get("searched_bins", 1)), 1)
-    need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
     prom = float(ev.get("peak_to_background", 0.0))
     if prom < need:
         return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"
@@ -561,6 +567,17 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             gain_c = 1.0 - n_c / nc if nc > 0 else 0.0
             if cause == "periodic_disturbance":
                 ok, why = line_test(ctx, cand, ctx.resid, i)
+                ev_ = cand.evidence
+                if (not ok and ev_.get("on_excluded_tone")
+                        and float(ev_.get("peak_to_background", 0.0)) >= line_need(ev_)):
+                    # a strong line, but where the input's own harmonics/products are: not separable here
+                    noid.setdefault(cause, {})[a] = (
+                        "not identifiable from this record, because its strongest line "
+                        f"({float(cand.params['freq_hz']):.5g} Hz, {float(ev_['peak_to_background']):.3g}x over "
+                        "background) lies within "
+                        f"{float(ev_['excluded_tol_hz']):.3g} Hz of a harmonic/product of the input's lines, where "
+                        "the plant's own answer is; would need a longer record (finer resolution) or an input "
+                        "that does not repeat")
             elif cause == "sensor_nonlinearity":
                 ok, why = step_test(ctx, cand, i, gain_c)
             else:
