@@ -496,7 +496,7 @@ def screen(record: Record, m0: TwinModel, st0: Sequence[States], split: Split, c
         taus = forced_taus(ue[:, i], Y[:, i], record.ts, split, s)
         mpi = s.kind in ("mpi", "mpi+creep")
         yf = Y[split.fit, i]
-        g = make_grids(ue[:, i], yf - 0.5 * (float(yf.min()) + float(yf.max())), record.ts,
+        g = make_grids(ue[: split.n_fit, i], yf - 0.5 * (float(yf.min()) + float(yf.max())), record.ts,
                        float(m0.amp.u_center[i]), split.n_fit * record.ts,
                        n_play=1 if s.kind == "linear" else s.n_play, n_sup=s.n_sup if mpi else 0, creep_taus=taus)
         m.grids[i] = g
@@ -565,8 +565,12 @@ def _fit_structures(record: Record, base: dict[str, Any], split: Split, structur
         structs.append(chosen)
         lat[i] = chosen.delay
         mpi = chosen.kind in ("mpi", "mpi+creep")
-        # plays span the whole record's input (known, it drives the simulation); S⁻¹ the fit part's output
-        g = make_grids(ue[:, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts,
+        # plays and S⁻¹ span what the fit part reached, as ``pzctl fit``'s grid rule does: a play whose
+        # threshold lies beyond the fit part's input swing hardly moves there, so its weight is set by
+        # noise, and an excursion of the held-out input then moves it and leaves the twin offset for good
+        # (round 3 spanned the whole record's input: a 60 s preisach_lag record, x offset by ~60 µm after
+        # one excursion to 1.0 V against the fit part's 1.9 V; report NRMSE 4.2)
+        g = make_grids(ue[: split.n_fit, i], yf - yr, ts, float(amp.u_center[i]), split.n_fit * ts,
                        n_play=1 if chosen.kind == "linear" else chosen.n_play, n_sup=chosen.n_sup if mpi else 0,
                        creep_taus=taus)
         st0 = states(ue[:, i], g)
