@@ -73,6 +73,12 @@ LINE_ALPHA = 0.01
 LINE_RATIO_MIN = 50.0
 
 
+def line_need(ev: dict[str, Any]) -> float:
+    """How far a line found over ``searched_bins`` bins must stand over its background (see line_test)."""
+    n_bins = max(int(ev.get("searched_bins", 1)), 1)
+    return max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
+
+
 def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple[bool, str]:
     """A periodic disturbance is a statistical question, not an NRMSE one (a 0.5 µm tone under a 3 µm
     structural residual gains little NRMSE but is unmistakable): the residual's periodogram over its
@@ -95,8 +101,8 @@ def line_test(ctx: Context, cand: Candidate, resid: np.ndarray, i: int) -> tuple
         return False, (f"the line at {float(e['freq_hz']):.4g} Hz is leakage of the input's multiple at "
                        f"{float(lk['nearest_multiple_hz']):.4g} Hz that does not cancel from period to period "
                        f"({float(lk['left_there_um']):.3g} µm left there >= {float(lk['line_um']):.3g} µm)")
+    need = line_need(ev)
     n_bins = max(int(ev.get("searched_bins", 1)), 1)
-    need = max(math.log(n_bins / LINE_ALPHA) / math.log(2.0), LINE_RATIO_MIN)
     prom = float(ev.get("peak_to_background", 0.0))
     if prom < need:
         return False, f"line {prom:.1f}x over background < {need:.1f}x (alpha {LINE_ALPHA} over {n_bins} bins)"
@@ -317,18 +323,25 @@ def placebo_gains(cause: str, Yh: np.ndarray, r: np.ndarray, fit: np.ndarray, ch
     n = Yh.shape[0]
     if fit.size < 10 or choose.size < 10:
         return np.zeros(0)
-    e0 = float(np.sum(r[choose] ** 2))
     rng = np.random.default_rng(seed)
     out = np.empty(draws)
     F = cause_signature(cause, Yh, i, ts)
     if F is None:
         return np.zeros(0)
+    # a few columns: 8000 rows determine them, 8000 rows score them (cost, not accuracy: r is smooth)
+    fit = fit[:: max(1, fit.size // 8000)]
+    choose = choose[:: max(1, choose.size // 8000)]
+    e0 = float(np.sum(r[choose] ** 2))
+    F1 = np.column_stack([F, np.ones(n)])
     for d in range(draws):
         lag = int(rng.integers(n // 5, 4 * n // 5))
-        G = np.roll(F[::-1] if d % 2 else F, lag, axis=0)
-        A = np.column_stack([G, np.ones(n)])
-        c, *_ = np.linalg.lstsq(A[fit], r[fit], rcond=None)
-        e1 = float(np.sum((r[choose] - A[choose] @ c) ** 2))
+        # row k of the shifted (reversed) columns is row (k − lag) mod n of F (of F[::-1]): only the rows used
+        def rows(k: np.ndarray, lag: int = lag, rev: bool = bool(d % 2)) -> np.ndarray:
+            src = (k - lag) % n
+            return F1[n - 1 - src] if rev else F1[src]
+
+        c, *_ = np.linalg.lstsq(rows(fit), r[fit], rcond=None)
+        e1 = float(np.sum((r[choose] - rows(choose) @ c) ** 2))
         out[d] = 1.0 - math.sqrt(e1 / e0) if e0 > 0 else 0.0
     return out
 
@@ -520,6 +533,15 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
 
     ident = assess(ctx.U, ctx.Yh, ctx.resid, ctx.ts, split.fit, nominal.axes, input_lines(ctx.U[: split.n_fit], ctx.ts))
     noid = ident["not_identifiable"]
+    # an axis the nominal twin does not represent (choose-part NRMSE >= POOR_TWIN_NRMSE; decided on choose,
+    # the report part only reports) gets no cause at all: any extension there gains from the twin's failure
+    for a, v in per_axis_c.items():
+        if not v < POOR_TWIN_NRMSE:
+            for c_ in causes:
+                noid.setdefault(c_, {})[a] = (
+                    f"not identifiable from this record, because the nominal twin does not represent axis {a} "
+                    f"(choose-part NRMSE {v:.3g} >= {POOR_TWIN_NRMSE}); would need a stage description "
+                    "(--config: its modes, coupling, amplifier) or another nominal structure")
     ranked: list[Ranked] = []
     for cause in causes:
         best: Ranked | None = None
@@ -545,6 +567,17 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
             gain_c = 1.0 - n_c / nc if nc > 0 else 0.0
             if cause == "periodic_disturbance":
                 ok, why = line_test(ctx, cand, ctx.resid, i)
+                ev_ = cand.evidence
+                if (not ok and ev_.get("on_excluded_tone")
+                        and float(ev_.get("peak_to_background", 0.0)) >= line_need(ev_)):
+                    # a strong line, but where the input's own harmonics/products are: not separable here
+                    noid.setdefault(cause, {})[a] = (
+                        "not identifiable from this record, because its strongest line "
+                        f"({float(cand.params['freq_hz']):.5g} Hz, {float(ev_['peak_to_background']):.3g}x over "
+                        "background) lies within "
+                        f"{float(ev_['excluded_tol_hz']):.3g} Hz of a harmonic/product of the input's lines, where "
+                        "the plant's own answer is; would need a longer record (finer resolution) or an input "
+                        "that does not repeat")
             elif cause == "sensor_nonlinearity":
                 ok, why = step_test(ctx, cand, i, gain_c)
             else:
