@@ -202,3 +202,78 @@ def test_database_spanning_missed_ticks_is_not_used(setup, seed):
     assert all(isinstance(r, SolveResult) for r in ups[ok_db].per_axis.values())
     with pytest.raises(ValueError, match="missed has"):
         gated.ident.push(U[:10], Y[:10], missed=missed[:3])
+
+
+# ---- every published model passes the check a loaded one does ---------------------------------------------
+
+
+def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
+    """A model the identifier produces but `check_model_for` refuses (the check `weights load` and
+    `model.initial` use) is not published: the update says "model rejected: <key and bound>" and the
+    weight buffer keeps the version the loop runs. Found as a flaky real-daemon test: creep weights of 240
+    (bound ±100) were published, then that daemon's own `weights_save` file was refused by `weights_load`.
+    The real solver process on a fork, the real identifier; only the check is replaced, so that every
+    model after the start one is out of bounds (no excitation reliably makes the QP produce one)."""
+    import multiprocessing as mp
+    import queue as _queue
+    import time
+
+    import pzctl.daemon.model as dmodel
+    from pzctl.daemon.shm import SeqBuffer
+    from pzctl.daemon.solver import solver_main
+    from pzctl.errors import ModelError
+
+    cfg, plumb = setup
+    n_k = cfg.ident_options.get("n_k", 500)
+
+    real_check = dmodel.check_model_for
+    calls = [0]
+
+    def refuse_after_start(cfg, model, running=None):
+        calls[0] += 1
+        if calls[0] == 1:  # the start model (build_initial) passes the real check
+            return real_check(cfg, model, running)
+        raise ModelError("axes.x.creep.w: 240.154 is outside -100..100 (dimensionless)")
+
+    def child(*args):
+        dmodel.check_model_for = refuse_after_start  # in the forked solver only
+        solver_main(*args)
+
+    ctx = mp.get_context("fork")
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    inq, outq = ctx.Queue(maxsize=256), ctx.Queue()
+    proc = ctx.Process(target=child, args=(cfg, weights.name, weights.n, inq, outq, None))
+    proc.start()
+    try:
+        ready = outq.get(timeout=120)
+        assert ready["kind"] == "ready", ready
+        v0 = weights.read_latest()
+        n_db = ready["n_t"] + 2
+        U, Y = _stream(cfg, n_db, n_k, 2)
+        ts = 1.0 / cfg.rate_hz
+        t0 = time.monotonic() - U.shape[0] * ts
+        for k in range(0, U.shape[0], 250):
+            inq.put(("data", U[k : k + 250], Y[k : k + 250], t0 + k * ts, ts))
+        ups: list[dict] = []
+        deadline = time.monotonic() + 240
+        while not any("model rejected" in (u.get("reason") or "") for u in ups) and time.monotonic() < deadline:
+            try:
+                m = outq.get(timeout=5)
+            except _queue.Empty:
+                continue
+            if m.get("kind") == "update":
+                ups.append(m)
+        rejected = [u for u in ups if "model rejected" in (u.get("reason") or "")]
+        assert rejected, [u.get("reason") for u in ups]
+        assert "axes.x.creep.w" in rejected[0]["reason"] and rejected[0]["published"] is False
+        assert not any(u.get("published") for u in ups)
+        v1 = weights.read_latest()
+        assert (v0 is None and v1 is None) or (v0 is not None and v1 is not None and int(v1[0]) == int(v0[0]))
+        inq.put(("stop",))
+        proc.join(60)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join(10)
+        weights.close()

@@ -99,7 +99,7 @@ class DaemonIdentifier:
 
 def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | None = None) -> int:
     from pzctl.daemon.logs import configure_logging, get_logger
-    from pzctl.daemon.model import build_initial, pack_weights
+    from pzctl.daemon.model import build_initial, check_model_for, pack_weights
     from pzctl.daemon.shm import SeqBuffer
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -207,6 +207,10 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
                           "published": False, **lag})
                 continue
             try:
+                # the one check every model entering the loop passes (weights load, model.initial): a model
+                # the daemon publishes must load back from its own weights_save (creep weights of 240
+                # against the ±100 bound were published, and the saved file was refused)
+                check_model_for(cfg, up.model)
                 version += 1
                 buf = pack_weights(plumb, up.model, version, t_in, up.solve_s)
             except Exception as exc:
