@@ -533,15 +533,6 @@ def analyze(record: Record, config: Any | None = None, *, causes: Sequence[str] 
 
     ident = assess(ctx.U, ctx.Yh, ctx.resid, ctx.ts, split.fit, nominal.axes, input_lines(ctx.U[: split.n_fit], ctx.ts))
     noid = ident["not_identifiable"]
-    # an axis the nominal twin does not represent (choose-part NRMSE >= POOR_TWIN_NRMSE; decided on choose,
-    # the report part only reports) gets no cause at all: any extension there gains from the twin's failure
-    for a, v in per_axis_c.items():
-        if not v < POOR_TWIN_NRMSE:
-            for c_ in causes:
-                noid.setdefault(c_, {})[a] = (
-                    f"not identifiable from this record, because the nominal twin does not represent axis {a} "
-                    f"(choose-part NRMSE {v:.3g} >= {POOR_TWIN_NRMSE}); would need a stage description "
-                    "(--config: its modes, coupling, amplifier) or another nominal structure")
     ranked: list[Ranked] = []
     for cause in causes:
         best: Ranked | None = None
