@@ -503,6 +503,9 @@ def test_random_command_sequences_against_a_real_daemon(tmp_path):
     with DaemonProc(tmp_path, _cfg(tmp_path, rate=1000)) as d, d.client() as c:
         pids = c.status()["pids"]
         box = {"n": 0}
+        # one recording spans the random run from its first step (the machine's own record rule may draw
+        # no real name in a short run: the limits below were then checked on nothing)
+        assert c.request("record_start", name="0-all.f64")["ok"]
 
         class DaemonMachine(RuleBasedStateMachine):
             @rule(x=coord, y=coord, z=coord, s=speed)
