@@ -3,6 +3,8 @@ solver's sample-time mapping for the identification lag."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,35 @@ def setup():
     cfg = _config(1000.0, None)  # n_k = 500
     plumb = build_initial(cfg)
     return cfg, plumb
+
+
+@contextlib.contextmanager
+def _solver_process(setup, target=None, start_method: str = "spawn"):
+    """The real solver process (real queues and shared memory): yields (weights, inq, outq, ready); on
+    exit it is stopped and must exit 0, or is killed."""
+    import multiprocessing as mp
+
+    from pzctl.daemon.shm import SeqBuffer
+    from pzctl.daemon.solver import solver_main
+
+    cfg, plumb = setup
+    ctx = mp.get_context(start_method)
+    weights = SeqBuffer(plumb.buffer_size, create=True)
+    inq, outq = ctx.Queue(maxsize=256), ctx.Queue()
+    proc = ctx.Process(target=target or solver_main, args=(cfg, weights.name, weights.n, inq, outq, None))
+    proc.start()
+    try:
+        ready = outq.get(timeout=120)
+        assert ready["kind"] == "ready", ready
+        yield weights, inq, outq, ready
+        inq.put(("stop",))
+        proc.join(60)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join(10)
+        weights.close()
 
 
 def _pair(setup):
@@ -93,24 +124,14 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
     """The real solver process (spawned, real queues and shared memory), handed a backlog of data chunks
     at once (as when it fell behind): they are pushed as one block, the newest database is solved and
     published, the others are reported coalesced, and every update carries the identification lag."""
-    import multiprocessing as mp
     import queue as _queue
     import time
 
     from pzctl.daemon.model import W_HDR
-    from pzctl.daemon.shm import SeqBuffer
-    from pzctl.daemon.solver import solver_main
 
     cfg, plumb = setup
     n_k = cfg.ident_options.get("n_k", 500)
-    ctx = mp.get_context("spawn")
-    weights = SeqBuffer(plumb.buffer_size, create=True)
-    inq, outq = ctx.Queue(maxsize=256), ctx.Queue()
-    proc = ctx.Process(target=solver_main, args=(cfg, weights.name, weights.n, inq, outq, None))
-    proc.start()
-    try:
-        ready = outq.get(timeout=120)
-        assert ready["kind"] == "ready", ready
+    with _solver_process(setup) as (weights, inq, outq, ready):
         n_t = ready["n_t"]
         n_db = n_t + 3
         U, Y = _stream(cfg, n_db, n_k, 4)
@@ -143,14 +164,6 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         assert last["t_sample"] == pytest.approx(t0 + (n_db * n_k - 1) * ts)
         buf = weights.read_latest()
         assert buf is not None and int(buf[0]) == last["version"] and buf.size >= W_HDR
-        inq.put(("stop",))
-        proc.join(60)
-        assert proc.exitcode == 0
-    finally:
-        if proc.is_alive():
-            proc.kill()
-            proc.join(10)
-        weights.close()
 
 
 # ---- windows spanning missed ticks (issue 10's fault under load) ----------------------------------------
@@ -214,12 +227,10 @@ def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
     (bound ±100) were published, then that daemon's own `weights_save` file was refused by `weights_load`.
     The real solver process on a fork, the real identifier; only the check is replaced, so that every
     model after the start one is out of bounds (no excitation reliably makes the QP produce one)."""
-    import multiprocessing as mp
     import queue as _queue
     import time
 
     import pzctl.daemon.model as dmodel
-    from pzctl.daemon.shm import SeqBuffer
     from pzctl.daemon.solver import solver_main
     from pzctl.errors import ModelError
 
@@ -239,14 +250,7 @@ def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
         dmodel.check_model_for = refuse_after_start  # in the forked solver only
         solver_main(*args)
 
-    ctx = mp.get_context("fork")
-    weights = SeqBuffer(plumb.buffer_size, create=True)
-    inq, outq = ctx.Queue(maxsize=256), ctx.Queue()
-    proc = ctx.Process(target=child, args=(cfg, weights.name, weights.n, inq, outq, None))
-    proc.start()
-    try:
-        ready = outq.get(timeout=120)
-        assert ready["kind"] == "ready", ready
+    with _solver_process(setup, child, "fork") as (weights, inq, outq, ready):
         v0 = weights.read_latest()
         n_db = ready["n_t"] + 2
         U, Y = _stream(cfg, n_db, n_k, 2)
@@ -269,11 +273,3 @@ def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
         assert not any(u.get("published") for u in ups)
         v1 = weights.read_latest()
         assert (v0 is None and v1 is None) or (v0 is not None and v1 is not None and int(v1[0]) == int(v0[0]))
-        inq.put(("stop",))
-        proc.join(60)
-        assert proc.exitcode == 0
-    finally:
-        if proc.is_alive():
-            proc.kill()
-            proc.join(10)
-        weights.close()
