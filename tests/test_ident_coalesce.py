@@ -49,6 +49,23 @@ def _solver_process(setup, target=None, start_method: str = "spawn"):
         weights.close()
 
 
+def _updates(outq, done, timeout_s: float = 240.0) -> list[dict]:
+    """The solver's update messages until ``done(updates)`` holds or ``timeout_s`` has passed."""
+    import queue as _queue
+    import time
+
+    ups: list[dict] = []
+    deadline = time.monotonic() + timeout_s
+    while not done(ups) and time.monotonic() < deadline:
+        try:
+            m = outq.get(timeout=5)
+        except _queue.Empty:
+            continue
+        if m.get("kind") == "update":
+            ups.append(m)
+    return ups
+
+
 def _pair(setup):
     cfg, plumb = setup
     a, b = make_identifier(cfg, plumb), make_identifier(cfg, plumb)
@@ -124,7 +141,6 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
     """The real solver process (spawned, real queues and shared memory), handed a backlog of data chunks
     at once (as when it fell behind): they are pushed as one block, the newest database is solved and
     published, the others are reported coalesced, and every update carries the identification lag."""
-    import queue as _queue
     import time
 
     from pzctl.daemon.model import W_HDR
@@ -142,15 +158,7 @@ def test_solver_process_coalesces_a_backlog_and_reports_the_lag(setup):
         K[2 * n_k + 123 :] += 40  # the loop missed 40 ticks inside database 2 (> 1 % of its 500 samples)
         for k in range(0, U.shape[0], chunk):  # all queued before the solver can take the first
             inq.put(("data", U[k : k + chunk], Y[k : k + chunk], t0 + k * ts, ts, K[k : k + chunk]))
-        ups = []
-        deadline = time.monotonic() + 240
-        while len(ups) < n_db and time.monotonic() < deadline:
-            try:
-                m = outq.get(timeout=5)
-            except _queue.Empty:
-                continue
-            if m.get("kind") == "update":
-                ups.append(m)
+        ups = _updates(outq, lambda ups: len(ups) >= n_db)
         assert len(ups) == n_db, [u.get("reason") for u in ups]
         assert all(u["lag_s"] >= 0 for u in ups)
         last = ups[-1]
@@ -227,7 +235,6 @@ def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
     (bound ±100) were published, then that daemon's own `weights_save` file was refused by `weights_load`.
     The real solver process on a fork, the real identifier; only the check is replaced, so that every
     model after the start one is out of bounds (no excitation reliably makes the QP produce one)."""
-    import queue as _queue
     import time
 
     import pzctl.daemon.model as dmodel
@@ -258,15 +265,7 @@ def test_solver_does_not_publish_a_model_the_daemon_would_refuse_to_load(setup):
         t0 = time.monotonic() - U.shape[0] * ts
         for k in range(0, U.shape[0], 250):
             inq.put(("data", U[k : k + 250], Y[k : k + 250], t0 + k * ts, ts))
-        ups: list[dict] = []
-        deadline = time.monotonic() + 240
-        while not any("model rejected" in (u.get("reason") or "") for u in ups) and time.monotonic() < deadline:
-            try:
-                m = outq.get(timeout=5)
-            except _queue.Empty:
-                continue
-            if m.get("kind") == "update":
-                ups.append(m)
+        ups = _updates(outq, lambda ups: any("model rejected" in (u.get("reason") or "") for u in ups))
         rejected = [u for u in ups if "model rejected" in (u.get("reason") or "")]
         assert rejected, [u.get("reason") for u in ups]
         assert "axes.x.creep.w" in rejected[0]["reason"] and rejected[0]["published"] is False
