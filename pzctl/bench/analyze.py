@@ -16,6 +16,7 @@ Targets (issue 15): hits ≥ 90 %, false alarms ≤ 5 %, pairs ≥ 80 %.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import defaultdict
 from typing import Any
@@ -23,6 +24,8 @@ from typing import Any
 import numpy as np
 
 TARGETS = {"hit_rate": 0.90, "false_alarm_rate": 0.05, "pair_rate": 0.80}
+#: set by SIGTERM in run_cli: stop after the case running
+STOP = threading.Event()
 
 
 def register(sub) -> None:
@@ -69,8 +72,11 @@ def run(cases: int, seed_base: int, seconds: float = 60.0, fs: float = 2000.0,
         families: tuple[str, ...] | None = None, excitations: tuple[str, ...] | None = None,
         progress=None) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
+    STOP.clear()
     try:
         _cases(rows, cases, seed_base, seconds, fs, families, excitations, progress)
+        if len(rows) < cases:
+            raise KeyboardInterrupt
     except KeyboardInterrupt:
         # stopped (Ctrl-C, or SIGTERM from run_cli, e.g. a `timeout`): the cases finished are the result
         out = summarise(rows, seed_base, seconds, fs)
@@ -85,6 +91,8 @@ def _cases(rows: list[dict[str, Any]], cases: int, seed_base: int, seconds: floa
     from pzctl.sim.scenarios import case_record, draw_case
 
     for k in range(cases):
+        if STOP.is_set():
+            return
         seed = seed_base + k
         rng = np.random.default_rng([seed, 15])
         fam = str(rng.choice(families)) if families else None
@@ -155,9 +163,10 @@ def run_cli(args) -> int:
     seed_base = args.seed_base if args.seed_base is not None else int(time.time()) % 1_000_000 * 100
 
     def stop(signum, frame) -> None:
-        raise KeyboardInterrupt
+        STOP.set()
 
-    # a SIGTERM (a `timeout`, a scheduler) stops after the cases finished and still writes the result
+    # a SIGTERM (a `timeout`, a scheduler) stops after the case running and still writes the result (a flag
+    # checked between cases, not an exception: one raised inside an analysis could be swallowed there)
     signal.signal(signal.SIGTERM, stop)
     fams = tuple(args.families.split(",")) if args.families else None
     excs = tuple(args.excitations.split(",")) if args.excitations else None
