@@ -111,11 +111,8 @@ REGRESSED = {
     # new in round 4 with the round-4 twin (mPI(12, ±3) / mpi+creep) and the 2-fold cross-validation
     # replication (diagnose.replicates, H15b); with the round-3 one-SE twin (mPI(4, ±2) and linear, NRMSE
     # y 0.35) it was named right
-    # new with the round-4 grids over the fit part's range (commit "plays and S⁻¹ over the fit part's range")
-    ("rate_dependence", 0): "named none: rate_dependence's extension gains −0.07 on the report part against "
-                            "the round-4 twin whose grids span the fit part's range only",
-    ("resonance", 1): "named none: the resonance candidate is not started (no oscillatory ARX mode or residual "
-                      "peak ≥ 3× the local median) against the round-4 twin whose grids span the fit part only",
+    # (rate_dependence 0, resonance 1, resonance+tone and the CLI test failed for a few minutes in round 4
+    # from a detection rule since reverted — no cause on an axis whose choose NRMSE >= 0.5 — not the grids)
     ("delay", 0): "named none: delay gains 0.87 on report, 0.91 on choose, but its fit on the second half "
                   "predicts the first by −5.8 (the first half's fit the second by 0.87; mean <= 0)",
 }
@@ -185,9 +182,7 @@ TWO_EFFECTS = {
 }
 
 
-@pytest.mark.parametrize("case", _cases(sorted(TWO_EFFECTS), {
-    "resonance+tone": "named none: the resonance candidate is not started against the round-4 twin whose grids "
-                      "span the fit part's range only (measured, cause not found this round)"}))
+@pytest.mark.parametrize("case", sorted(TWO_EFFECTS))
 def test_two_effects_dominant_first_second_in_ranking(case):
     eff, seed, first, second = TWO_EFFECTS[case]
     rec, cfg = make_record(eff, seed)
@@ -239,7 +234,6 @@ def test_written_config_reproduces_the_measurement_by_the_reported_gain(cause, t
     assert 1 - n_ext / n_nom == pytest.approx(res.gain, abs=0.02)
 
 
-@pytest.mark.xfail(strict=True, reason=TWIN3 + "resonance seed 1 named none (see REGRESSED)")
 def test_cli_json_report_and_write_config(tmp_path, capsys):
     rec = scenario("resonance", 1)[0]
     path = tmp_path / "rec.csv"
