@@ -89,6 +89,7 @@ def _start(raw: dict, base: Path, workdir: Path):
     return proc
 
 
+
 def _ticks(s: dict) -> dict:
     """Ticks, missed ticks and timing since the stats' reset, from the daemon's ``stats`` reply."""
     since = s["since_reset"]
@@ -182,6 +183,9 @@ def run_once(args, solver: bool, workdir: Path) -> dict:
         "solver_failures": s["status"]["solver"].get("failures"),
         "swaps": len(s["swap_log"]), "status_polls": polls["n"], "status_poll_errors": polls["errors"],
         "daemon_exit_code": proc.returncode, "realtime": s["status"]["driver"].get("realtime"),
+        # why databases gave no swap: the solver's reasons, counted (a reason's numbers stripped)
+        "solver_not_published": s["status"]["solver"].get("not_published"),
+        "solver_last_reason": s["status"]["solver"].get("last_reason"),
     })
     # swap latency: join the loop's swap events with the solver's published sets by version
     pub = {m["version"]: m for m in s["solver_log"] if m.get("published")}

@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from pzctl.errors import ModelError
+
 
 def make_identifier(cfg, plumb, start_model=None):
     """The daemon's online identifier for a config (also what offline sessions run, pzctl.experiments)."""
@@ -41,7 +43,10 @@ def make_identifier(cfg, plumb, start_model=None):
 
         dec = load_decoupler(cfg)
     model = plumb.model if start_model is None else start_model
-    return DaemonIdentifier(OnlineIdentifier(plumb.grids, model, n_k=n_k, n_t=n_t, **opts), n_t, dec)
+    from pzctl.daemon.model import check_model_for
+
+    return DaemonIdentifier(OnlineIdentifier(plumb.grids, model, n_k=n_k, n_t=n_t, **opts), n_t, dec,
+                            check=lambda m: check_model_for(cfg, m))
 
 
 class DaemonIdentifier:
@@ -54,12 +59,18 @@ class DaemonIdentifier:
       the paper's trajectories;
     - it publishes nothing until the recursive window is full (n_t databases): a model from the first one
       or two databases is fitted to part of a loop (and to the start's slew from the safe value) and
-      extrapolates wildly outside it — measured: 100 µm excursions during the start-up excitation."""
+      extrapolates wildly outside it — measured: 100 µm excursions during the start-up excitation;
+    - a model it would publish passes ``check`` first (``check_model_for``: the check ``weights load`` and
+      ``model.initial`` use), else the update says "model rejected: <key and bound>" and nothing is
+      published (counted ``rejected_bounds``): a model the daemon runs must load back from its own
+      ``weights_save`` — creep weights of 240 against the ±100 bound were published, and the saved file
+      was then refused."""
 
-    def __init__(self, ident, n_t: int, decoupler=None) -> None:
+    def __init__(self, ident, n_t: int, decoupler=None, check=None) -> None:
         self.ident = ident
         self.n_t = n_t
         self.decoupler = decoupler
+        self.check = check
         self._last_k: int | None = None  # tick index of the last sample fed (the gap check across chunks)
 
     def __getattr__(self, name):
@@ -93,13 +104,20 @@ class DaemonIdentifier:
             if held < self.n_t and up.model is not None:
                 up = type(up)(None, False, f"holding: window {held}/{self.n_t} databases", up.solve_s,
                               up.sample_index, up.per_axis)
+            elif up.model is not None and self.check is not None:
+                try:
+                    self.check(up.model)
+                except ModelError as exc:
+                    self.ident.counters["rejected_bounds"] += 1
+                    up = type(up)(None, False, f"model rejected: {exc}", up.solve_s, up.sample_index,
+                                  up.per_axis)
             out.append(up)
         return out
 
 
 def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | None = None) -> int:
     from pzctl.daemon.logs import configure_logging, get_logger
-    from pzctl.daemon.model import build_initial, check_model_for, pack_weights
+    from pzctl.daemon.model import build_initial, pack_weights
     from pzctl.daemon.shm import SeqBuffer
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -207,10 +225,6 @@ def solver_main(cfg, weights_name: str, weights_n: int, inq, outq, cpu: int | No
                           "published": False, **lag})
                 continue
             try:
-                # the one check every model entering the loop passes (weights load, model.initial): a model
-                # the daemon publishes must load back from its own weights_save (creep weights of 240
-                # against the ±100 bound were published, and the saved file was refused)
-                check_model_for(cfg, up.model)
                 version += 1
                 buf = pack_weights(plumb, up.model, version, t_in, up.solve_s)
             except Exception as exc:

@@ -136,6 +136,9 @@ class Supervisor:
                        "last_reason": None, "last_solve_ms": None, "last_wall_ms": None, "dropped_chunks": 0,
                        "fed_samples": 0, "state": "running" if cfg.ident_enabled else "disabled", "pid": None,
                        "deaths": 0, "restarts": 0, "down_reason": None, "last_exit_code": None,
+                       # why databases published no model, counted by reason (its numbers masked, at most
+                       # 16 kinds): "holding", "model rejected: axes.x.…", "rejected: window spans …"
+                       "not_published": {},
                        # identification lag: a database's last sample → its result (ms), and how many
                        # databases were coalesced (folded into a later solve) because the solver fell behind
                        "lag_ms": None, "coalesced": 0,
@@ -452,6 +455,10 @@ class Supervisor:
                     s["published"] += 1
                     s["last_wall_ms"] = msg["wall_s"] * 1e3
                     self.swap_log.append(msg)
+                else:
+                    why = _masked(msg.get("reason"))
+                    if why in s["not_published"] or len(s["not_published"]) < 16:
+                        s["not_published"][why] = s["not_published"].get(why, 0) + 1
                 if s["failures"] > prev_fail and self.throttle.ready("solver"):
                     self.log.warning("solver failures", total=s["failures"], reason=msg.get("reason"))
             elif kind == "error":
@@ -733,3 +740,10 @@ def socket_gid(cfg) -> int | None:
         return grp.getgrnam(cfg.socket_group).gr_gid
     except KeyError:
         return None
+
+
+def _masked(reason: object) -> str:
+    """A solver reason with its numbers masked, so that one kind of reason counts under one key."""
+    import re
+
+    return re.sub(r"[-+]?\d[\d.e+-]*", "#", str(reason))[:160]
