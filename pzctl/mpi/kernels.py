@@ -360,21 +360,17 @@ def sup_inverse_py(r: np.ndarray, w: np.ndarray, i0: int, r_inv: np.ndarray, w_i
     inv0 = 1.0 / w0
     w_inv[i0] = inv0
     r_inv[i0] = 0.0
+    _sup_side_py(r, w, w0, inv0, i0 + 1, n, 1, r_inv, w_inv)  # the positive thresholds, outward
+    _sup_side_py(r, w, w0, inv0, i0 - 1, -1, -1, r_inv, w_inv)  # the negative ones, outward
+
+
+def _sup_side_py(r: np.ndarray, w: np.ndarray, w0: float, inv0: float, start: int, stop: int, step: int,
+                 r_inv: np.ndarray, w_inv: np.ndarray) -> None:
+    """One side of :func:`sup_inverse_py`: the partial sums from the zero threshold outward."""
     c = 0.0
     d = 0.0
     prev = inv0
-    for k in range(i0 + 1, n):
-        c = c + w[k]
-        sp = w0 + c
-        q = 1.0 / sp
-        w_inv[k] = q - prev
-        prev = q
-        d = d + w[k] * r[k]
-        r_inv[k] = sp * r[k] - d
-    c = 0.0
-    d = 0.0
-    prev = inv0
-    for k in range(i0 - 1, -1, -1):
+    for k in range(start, stop, step):
         c = c + w[k]
         sp = w0 + c
         q = 1.0 / sp
@@ -516,7 +512,8 @@ def numba_enabled() -> bool:
 
 #: scalar helpers the kernels call: compiled first (inlined) and rebound here, so the compiled kernels
 #: resolve them as compiled functions; the plain-Python versions stay in _PY / the functions' py_func
-_HELPERS = ("_max", "_min", "_fmax", "_fmin", "comp_step_py", "creep_follow_py", "_all_finite")
+_HELPERS = ("_max", "_min", "_fmax", "_fmin", "comp_step_py", "creep_follow_py", "_all_finite",
+            "_sup_side_py")
 
 
 def _jit_helpers(njit: Callable[..., Any]) -> None:
